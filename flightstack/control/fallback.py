@@ -1,0 +1,69 @@
+"""Braking fallback: a geometric attitude controller that stops the vehicle when the NMPC cannot be trusted.
+
+It needs nothing but the state estimate and the vehicle parameters, so it also covers a failed or non-finite
+solve. It commands a deceleration ``a = -k_v v`` (limited to ``a_max``) while holding altitude and heading, turns
+that into an attitude and collective thrust by differential flatness, and tracks the attitude with the SO(3)
+controller of Lee et al. (2010), mixed into motor thrusts by the inverse allocation.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+from numpy.typing import NDArray
+
+from flightstack import frames
+from flightstack.model.flatness import attitude_and_thrust
+from flightstack.model.quadrotor import allocation_matrix
+
+if TYPE_CHECKING:
+    from flightstack.config import ControllerConfig, VehicleConfig
+
+Array = NDArray[np.float64]
+
+
+class BrakingController:
+    """Stop and hover.
+
+    Parameters
+    ----------
+    vehicle : VehicleConfig
+    controller : ControllerConfig
+        Supplies ``a_max_m_s2``, the deceleration limit.
+    k_vel_1_s, k_att_1_s2, k_rate_1_s : float
+        Velocity gain (1/s) and attitude/rate gains (normalized by inertia).
+    """
+
+    def __init__(self, vehicle: VehicleConfig, controller: ControllerConfig, *, k_vel_1_s: float = 1.5,
+                 k_att_1_s2: float = 150.0, k_rate_1_s: float = 25.0) -> None:
+        self.vehicle = vehicle
+        self.a_max = controller.a_max_m_s2
+        self.k_vel = k_vel_1_s
+        self.k_att = k_att_1_s2
+        self.k_rate = k_rate_1_s
+        self._inertia = np.asarray(vehicle.inertia_kg_m2, dtype=float)
+        self._alloc_inv = np.linalg.inv(allocation_matrix(vehicle))
+
+    def thrusts(self, state: Array) -> Array:
+        """Motor thrusts (N), shape (4,), that brake the vehicle in state ``state`` (13,)."""
+        x = np.nan_to_num(np.asarray(state, dtype=float))
+        v = x[3:6]
+        q = x[6:10]
+        q = q / np.linalg.norm(q) if np.linalg.norm(q) > 1e-6 else np.array([1.0, 0, 0, 0])
+        omega = x[10:13]
+        acc = -self.k_vel * v
+        norm = np.linalg.norm(acc)
+        if norm > self.a_max:
+            acc *= self.a_max / norm
+        yaw = float(frames.quat_to_euler(q)[2])
+        q_des, thrust = attitude_and_thrust(acc[None, :], yaw, self.vehicle.mass_kg)
+        rot = frames.quat_to_rotmat(q)
+        rot_des = frames.quat_to_rotmat(q_des[0])
+        err = rot_des.T @ rot - rot.T @ rot_des
+        e_r = 0.5 * np.array([err[2, 1], err[0, 2], err[1, 0]])
+        torque = self._inertia * (-self.k_att * e_r - self.k_rate * omega)
+        # Project the desired thrust on the current body z axis: no thrust spent while still tilting away.
+        collective = float(thrust[0]) * max(0.2, float(rot[:, 2] @ rot_des[:, 2]))
+        u = self._alloc_inv @ np.concatenate([[collective], torque])
+        return np.clip(u, self.vehicle.motor_thrust_min_n, self.vehicle.motor_thrust_max_n)

@@ -1,0 +1,170 @@
+"""The one place for frame and quaternion conventions.
+
+Inside flightstack the world frame is ENU (x east, y north, z up), the body frame is FLU (x forward, y left, z up)
+and attitudes are Hamilton unit quaternions ``q_wxyz = [w, x, y, z]`` rotating body vectors into the world frame.
+PX4 and MAVLink use a NED world frame and an FRD body frame; conversions happen here and only at the MAVLink
+boundary.
+
+Every function accepts a single vector/quaternion (shape ``(3,)`` / ``(4,)``) or a batch with the components on
+the last axis (shape ``(..., 3)`` / ``(..., 4)``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+Array = NDArray[np.float64]
+
+#: Rotation that takes ENU world vectors to NED world vectors (and back: it is its own inverse).
+ENU_TO_NED: Array = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+#: Rotation that takes FLU body vectors to FRD body vectors (and back).
+FLU_TO_FRD: Array = np.diag([1.0, -1.0, -1.0])
+#: Quaternion of ENU_TO_NED (NED <- ENU), w, x, y, z.
+Q_NED_FROM_ENU: Array = np.array([0.0, np.sqrt(0.5), np.sqrt(0.5), 0.0])
+#: Quaternion of FLU_TO_FRD read as a rotation (FLU <- FRD, which equals FRD <- FLU), w, x, y, z.
+Q_FLU_FROM_FRD: Array = np.array([0.0, 1.0, 0.0, 0.0])
+
+
+def quat_multiply(q1_wxyz: ArrayLike, q2_wxyz: ArrayLike) -> Array:
+    """Hamilton product ``q1 ⊗ q2``.
+
+    Parameters
+    ----------
+    q1_wxyz, q2_wxyz : array_like, shape (..., 4)
+        Quaternions ``[w, x, y, z]``.
+
+    Returns
+    -------
+    ndarray, shape (..., 4)
+    """
+    a = np.asarray(q1_wxyz, dtype=float)
+    b = np.asarray(q2_wxyz, dtype=float)
+    w1, x1, y1, z1 = np.moveaxis(a, -1, 0)
+    w2, x2, y2, z2 = np.moveaxis(b, -1, 0)
+    return np.stack(
+        [
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+        ],
+        axis=-1,
+    )
+
+
+def quat_conjugate(q_wxyz: ArrayLike) -> Array:
+    """Conjugate (the inverse of a unit quaternion), shape (..., 4)."""
+    q = np.array(q_wxyz, dtype=float)
+    q[..., 1:] *= -1.0
+    return q
+
+
+def quat_normalize(q_wxyz: ArrayLike) -> Array:
+    """Unit quaternion with non-negative ``w`` (one representative of ``±q``), shape (..., 4)."""
+    q = np.asarray(q_wxyz, dtype=float)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return np.where(q[..., :1] < 0.0, -q, q)
+
+
+def quat_to_rotmat(q_wxyz: ArrayLike) -> Array:
+    """Rotation matrix of a unit quaternion (body -> world), shape (..., 3, 3)."""
+    q = np.asarray(q_wxyz, dtype=float)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], axis=-1),
+            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], axis=-1),
+            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=-1),
+        ],
+        axis=-2,
+    )
+
+
+def rotmat_to_quat(rot: ArrayLike) -> Array:
+    """Unit quaternion (``w >= 0``) of a rotation matrix, shape (3, 3) -> (4,). Shepperd's method."""
+    m = np.asarray(rot, dtype=float)
+    trace = m[0, 0] + m[1, 1] + m[2, 2]
+    if trace > 0.0:
+        s = 2.0 * np.sqrt(trace + 1.0)
+        q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
+    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
+        q = [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
+    elif m[1, 1] > m[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
+        q = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
+    else:
+        s = 2.0 * np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
+        q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
+    return quat_normalize(q)
+
+
+def quat_from_euler(roll_rad: float, pitch_rad: float, yaw_rad: float) -> Array:
+    """Quaternion of intrinsic z-y'-x'' (yaw, pitch, roll) Euler angles, shape (4,)."""
+    cr, sr = np.cos(roll_rad / 2), np.sin(roll_rad / 2)
+    cp, sp = np.cos(pitch_rad / 2), np.sin(pitch_rad / 2)
+    cy, sy = np.cos(yaw_rad / 2), np.sin(yaw_rad / 2)
+    return np.array(
+        [
+            cr * cp * cy + sr * sp * sy,
+            sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy,
+        ]
+    )
+
+
+def quat_to_euler(q_wxyz: ArrayLike) -> Array:
+    """Roll, pitch, yaw (rad) of a unit quaternion, intrinsic z-y'-x'', shape (..., 4) -> (..., 3)."""
+    q = np.asarray(q_wxyz, dtype=float)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
+    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return np.stack([roll, pitch, yaw], axis=-1)
+
+
+def quat_from_axis_angle(axis: ArrayLike, angle_rad: float) -> Array:
+    """Quaternion of a rotation by ``angle_rad`` about ``axis`` (normalized here), shape (4,)."""
+    a = np.asarray(axis, dtype=float)
+    a = a / np.linalg.norm(a)
+    return np.concatenate([[np.cos(angle_rad / 2)], np.sin(angle_rad / 2) * a])
+
+
+def enu_to_ned(vec_enu: ArrayLike) -> Array:
+    """World vector ENU -> NED: ``(x, y, z)_ned = (y, x, -z)_enu``; shape (..., 3)."""
+    v = np.asarray(vec_enu, dtype=float)
+    return np.stack([v[..., 1], v[..., 0], -v[..., 2]], axis=-1)
+
+
+#: NED -> ENU is the same permutation.
+ned_to_enu = enu_to_ned
+
+
+def flu_to_frd(vec_flu: ArrayLike) -> Array:
+    """Body vector FLU -> FRD: ``(x, -y, -z)``; also body rates ``(p, -q, -r)``. Shape (..., 3)."""
+    v = np.asarray(vec_flu, dtype=float)
+    return np.stack([v[..., 0], -v[..., 1], -v[..., 2]], axis=-1)
+
+
+#: FRD -> FLU is the same sign flip.
+frd_to_flu = flu_to_frd
+
+
+def quat_enu_flu_to_ned_frd(q_enu_flu_wxyz: ArrayLike) -> Array:
+    """Attitude FLU->ENU into attitude FRD->NED: ``q_ned_frd = q_ned_enu ⊗ q_enu_flu ⊗ q_flu_frd``; shape (..., 4)."""
+    q = quat_multiply(Q_NED_FROM_ENU, quat_multiply(q_enu_flu_wxyz, Q_FLU_FROM_FRD))
+    return quat_normalize(q)
+
+
+def quat_ned_frd_to_enu_flu(q_ned_frd_wxyz: ArrayLike) -> Array:
+    """Inverse of :func:`quat_enu_flu_to_ned_frd`; shape (..., 4)."""
+    q = quat_multiply(quat_conjugate(Q_NED_FROM_ENU), quat_multiply(q_ned_frd_wxyz, quat_conjugate(Q_FLU_FROM_FRD)))
+    return quat_normalize(q)
+
+
+def yaw_enu_to_ned(yaw_enu_rad: ArrayLike) -> Array:
+    """Heading ENU (counter-clockwise from east) -> NED (clockwise from north), wrapped to (-pi, pi]."""
+    yaw = np.pi / 2 - np.asarray(yaw_enu_rad, dtype=float)
+    return np.arctan2(np.sin(yaw), np.cos(yaw))
