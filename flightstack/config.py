@@ -165,10 +165,10 @@ class ConfigError(Exception):
             text += f"; {self.allowed}"
         if self.note:
             text += f" ({self.note})"
-        return ": ".join([*([str(self.file)] if self.file is not None else []), *filter(None, [self.key_path]), text])
-
-    def __str__(self) -> str:
-        return self._message()
+        where = [str(self.file)] if self.file is not None else []
+        if self.key_path:
+            where.append(self.key_path)
+        return ": ".join([*where, text])
 
     def _fields(self) -> dict[str, Any]:
         kwargs = {"key_path": self.key_path, "allowed": self.allowed, "file": self.file, "note": self.note}
@@ -289,7 +289,8 @@ class _Vector(_Rule):
     none_ok: bool = False
 
     def describe(self) -> str:
-        return f"a list of {self.n} numbers, each {self.element.describe()}" + (" (or left out)" * self.none_ok)
+        text = f"a list of {self.n} numbers, each {self.element.describe()}"
+        return f"{text} (or left out)" if self.none_ok else text
 
     def check(self, value: Any, path: str) -> Any:
         if value is None and self.none_ok:
@@ -759,18 +760,15 @@ class ObstacleConfig(_Validated):
         return times, points
 
     def position_at(self, t_s: float) -> NDArray[np.float64]:
-        """Position at time ``t_s`` (ENU, m), shape (3,).
+        """Position (ENU, m) at mission time ``t_s`` (s).
 
-        Parameters
-        ----------
-        t_s : float
-            Mission time, s.
+        Static: ``position_m``; constant velocity: ``position_m + velocity_m_s t_s``; waypoints: linear
+        interpolation, holding the first waypoint before its time and the last one after.
 
         Returns
         -------
         ndarray, shape (3,)
-            Static: ``position_m``; constant velocity: ``position_m + velocity_m_s t_s``; waypoints: linear
-            interpolation, holding the first waypoint before its time and the last one after.
+            A new array.
         """
         if self.motion.kind == "constant_velocity":
             return np.asarray(self.position_m, dtype=float) + np.asarray(self.motion.velocity_m_s) * float(t_s)
@@ -780,18 +778,10 @@ class ObstacleConfig(_Validated):
         return np.array(self.position_m, dtype=float)
 
     def velocity_at(self, t_s: float) -> NDArray[np.float64]:
-        """Velocity at time ``t_s`` (ENU, m/s), shape (3,).
+        """Velocity (ENU, m/s) at mission time ``t_s`` (s), the derivative of :meth:`position_at`.
 
-        Parameters
-        ----------
-        t_s : float
-            Mission time, s.
-
-        Returns
-        -------
-        ndarray, shape (3,)
-            Zero for a static obstacle and outside the waypoints' time span; at a waypoint's time, the velocity of
-            the segment that starts there.
+        Zero for a static obstacle and outside the waypoints' time span; at a waypoint's time, the velocity of the
+        segment that starts there.
         """
         if self.motion.kind == "constant_velocity":
             return np.array(self.motion.velocity_m_s, dtype=float)
@@ -1163,8 +1153,8 @@ def _read_yaml(path: Path) -> Any:
     except OSError as exc:
         raise ConfigError(f"cannot read the file: {exc.strerror or exc}", file=path) from None
     if len(blob) > MAX_FILE_BYTES:
-        raise ConfigError("file too large", file=path, value=f"{path.stat().st_size} bytes",
-                          allowed=f"configuration files of at most 1 MiB ({MAX_FILE_BYTES} bytes)")
+        raise ConfigError(f"file too large ({path.stat().st_size} bytes)", file=path,
+                          allowed=f"configuration files of at most 1 MiB ({MAX_FILE_BYTES} bytes) are read")
     try:
         text = blob.decode("utf-8")
     except UnicodeDecodeError as exc:

@@ -1,4 +1,4 @@
-# Two quadrotors swap places head-on at 1.5 m/s: the worst case of the paper's detection-range analysis
+# Two quadrotors swap sides head-on at 1.5 m/s: the worst case of the paper's detection-range analysis
 # (section IV-C, Fig. "rd_analysis"). They fly 6 m along x at z = 1.5 m with a 0.1 m lateral offset, so that the
 # symmetric head-on deadlock is broken and the barrier has to steer them around each other.
 name: two_swap

@@ -1,0 +1,545 @@
+"""Batch team simulation of a mission on simulated time: one ECBF-NMPC per vehicle, one physics world.
+
+Loop (``flightstack sim MISSION``): at every control tick (``1 / controller.rate_hz``) each vehicle's controller
+computes its motor thrusts from its own state (true, optionally with Gaussian noise) and the true states of every
+other vehicle and obstacle (the paper's relative information through communication; the controller applies its
+detection ranges). All controllers see the same snapshot. Then the world advances one control period with the new
+commands held; a :class:`~flightstack.sim.metrics.SafetyMonitor` sees the pair distances after every physics step.
+
+The run stops at the duration limit, or one second after every vehicle's reference has ended with every vehicle at
+its goal. The run folder gets ``summary.json``, ``vehicle_<id>.csv`` (controller internals at the control rate),
+``ground_truth.csv`` and ``distances.csv`` (world truth at the control rate), ``distances.png`` and ``paths.png``.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import datetime as _dt
+import inspect
+import json
+import logging
+import math
+import os
+import time
+from collections import Counter
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from flightstack.config import ConfigError, ControllerConfig, MissionConfig, VehicleEntry, auto_detection_ranges
+from flightstack.control.nmpc import ControlOutput, EcbfNmpc
+from flightstack.control.reference import MinimumJerkReference
+from flightstack.model.quadrotor import hover_state
+from flightstack.sim.metrics import GoalMonitor, SafetyMonitor
+from flightstack.sim.world import World
+
+__all__ = [
+    "GOAL_HOLD_S",
+    "MAX_SUMMARY_EVENTS",
+    "apply_controller_overrides",
+    "build_references",
+    "default_run_dir",
+    "make_controller",
+    "run_simulation",
+]
+
+log = logging.getLogger(__name__)
+
+Array = NDArray[np.float64]
+
+#: Seconds the team keeps flying once every vehicle is at its goal, before the run stops.
+GOAL_HOLD_S = 1.0
+#: At most this many safety events are written into ``summary.json`` (``events_total`` counts them all).
+MAX_SUMMARY_EVENTS = 100
+
+_DETECTION_KEYS = ("detection_range_quad_m", "detection_range_obstacle_m")
+_AXES = ("x", "y", "z")
+_STATE_COLUMNS = (
+    [f"pos_{a}_m" for a in _AXES] + [f"vel_{a}_m_s" for a in _AXES] + ["q_w", "q_x", "q_y", "q_z"]
+    + [f"omega_{a}_rad_s" for a in _AXES]
+)
+_VEHICLE_NUMERIC = (
+    ["t_s", *_STATE_COLUMNS] + [f"ref_pos_{a}_m" for a in _AXES] + [f"ref_vel_{a}_m_s" for a in _AXES]
+    + [f"thrust_{k}_n" for k in range(4)] + ["solve_ms", "sqp_iterations", "n_constraints", "min_h_m2", "min_g",
+                                            "max_violation"]
+)
+_VEHICLE_COLUMNS = [*_VEHICLE_NUMERIC, "status", "neighbours"]
+_INTEGER_COLUMNS = frozenset({"sqp_iterations", "n_constraints"})
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Set-up helpers
+
+
+def apply_controller_overrides(mission: MissionConfig, overrides: Mapping[str, Any] | None) -> MissionConfig:
+    """The mission with some controller settings replaced (campaign sweeps, tests).
+
+    Parameters
+    ----------
+    mission : MissionConfig
+    overrides : mapping, optional
+        ``ControllerConfig`` field names to new values, e.g. ``{"ecbf": False, "detection_range_quad_m": 2.0}``;
+        ``"weights"`` may be a mapping of ``WeightsConfig`` fields. Detection ranges whose spec is ``auto`` are
+        recomputed for the new settings.
+
+    Returns
+    -------
+    MissionConfig
+
+    Raises
+    ------
+    ConfigError
+        On an unknown field or an invalid value.
+    """
+    if not overrides:
+        return mission
+    ctrl = mission.controller
+    allowed = [f.name for f in dataclasses.fields(ControllerConfig) if f.metadata.get("yaml", True)]
+    changes = dict(overrides)
+    for key in changes:
+        if key not in allowed:
+            raise ConfigError("unknown controller override", key_path=f"controller.{key}",
+                              allowed=f"one of {', '.join(allowed)}")
+    if isinstance(changes.get("weights"), Mapping):
+        changes["weights"] = dataclasses.replace(ctrl.weights, **changes["weights"])
+    for key in _DETECTION_KEYS:
+        if key in changes:
+            changes[key.removesuffix("_m") + "_spec"] = ""  # the number's text, set by the config's own check
+    try:
+        new = dataclasses.replace(ctrl, **changes)
+    except ConfigError as exc:
+        fields = {"value": exc.value} if exc.has_value else {}
+        raise ConfigError(exc.problem, key_path=f"controller.{exc.key_path}", allowed=exc.allowed,
+                          note="controller_overrides", **fields) from None
+    auto = [key for key in _DETECTION_KEYS if getattr(new, key.removesuffix("_m") + "_spec") == "auto"]
+    if auto:
+        ranges = dict(zip(_DETECTION_KEYS, auto_detection_ranges(
+            new, max_vehicle_radius_m=mission.max_vehicle_radius_m,
+            max_obstacle_radius_m=mission.max_obstacle_radius_m), strict=True))
+        new = dataclasses.replace(new, **{key: ranges[key] for key in auto})
+    return dataclasses.replace(mission, controller=new)
+
+
+def build_references(mission: MissionConfig) -> list[MinimumJerkReference]:
+    """The minimum-jerk reference of every vehicle (mission order), from its start to its goal.
+
+    Parameters
+    ----------
+    mission : MissionConfig
+
+    Returns
+    -------
+    list of MinimumJerkReference
+    """
+    ref = mission.reference
+    return [
+        MinimumJerkReference(entry.start_m, entry.goal_m, peak_speed_m_s=mission.peak_speed_m_s,
+                             a_max_m_s2=mission.controller.a_max_m_s2, legs=ref.legs, hover_s=ref.hover_s,
+                             start_time_s=ref.start_delay_s)
+        for entry in mission.vehicles
+    ]
+
+
+def make_controller(entry: VehicleEntry, mission: MissionConfig) -> EcbfNmpc:
+    """The ECBF-NMPC of one vehicle (with the arena box when the controller accepts one).
+
+    Parameters
+    ----------
+    entry : VehicleEntry
+    mission : MissionConfig
+        Supplies the controller settings and the arena.
+
+    Returns
+    -------
+    EcbfNmpc
+    """
+    kwargs: dict[str, Any] = {"yaw_rad": entry.yaw_rad}
+    params = inspect.signature(EcbfNmpc).parameters
+    if "arena_min_m" in params and "arena_max_m" in params:
+        kwargs["arena_min_m"] = mission.arena.min_m
+        kwargs["arena_max_m"] = mission.arena.max_m
+    return EcbfNmpc(entry.vehicle, mission.controller, **kwargs)
+
+
+def default_run_dir(mission: MissionConfig, *, root: str | os.PathLike[str] = "runs",
+                    now: _dt.datetime | None = None) -> Path:
+    """``runs/sim-<mission name>-<YYYYmmdd-HHMMSS>`` (relative to the working directory), not yet existing.
+
+    Parameters
+    ----------
+    mission : MissionConfig
+    root : str or Path
+        Parent folder.
+    now : datetime, optional
+        Time stamp; default the local time now.
+
+    Returns
+    -------
+    Path
+        A folder name that does not exist yet (``-2``, ``-3``, ... appended if needed).
+    """
+    stamp = (now or _dt.datetime.now()).strftime("%Y%m%d-%H%M%S")
+    safe_name = "".join(c if c.isalnum() or c in "-_." else "_" for c in mission.name)
+    base = Path(root) / f"sim-{safe_name}-{stamp}"
+    candidate, k = base, 1
+    while candidate.exists():
+        k += 1
+        candidate = base.with_name(f"{base.name}-{k}")
+    return candidate
+
+
+def _initial_states(mission: MissionConfig, rng: np.random.Generator, perturbation_m: float) -> Array:
+    """Hover states at each start, each moved by ``perturbation_m`` in a random direction."""
+    states = np.array([hover_state(e.start_m, e.yaw_rad) for e in mission.vehicles], dtype=float)
+    if perturbation_m > 0.0:
+        direction = rng.normal(size=(mission.n_vehicles, 3))
+        direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-12)
+        states[:, 0:3] += perturbation_m * direction
+    return states
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Recording
+
+
+class _Recorder:
+    """Preallocated per-tick records of the controllers and the world's truth."""
+
+    def __init__(self, n_ticks: int, n_vehicles: int, n_obstacles: int, n_pairs: int) -> None:
+        rows = n_ticks + 1  # one more ground-truth row for the final state
+        self.k_ctrl = 0
+        self.k_truth = 0
+        self.vehicle = np.full((n_ticks, n_vehicles, len(_VEHICLE_NUMERIC)), np.nan)
+        self.status: list[list[str]] = [[] for _ in range(n_vehicles)]
+        self.neighbours: list[list[str]] = [[] for _ in range(n_vehicles)]
+        self.truth_t = np.full(rows, np.nan)
+        self.truth_vehicles = np.full((rows, n_vehicles, 6), np.nan)
+        self.truth_obstacles = np.full((rows, n_obstacles, 3), np.nan)
+        self.truth_distances = np.full((rows, n_pairs), np.nan)
+
+    def truth(self, t_s: float, states: Array, obstacle_pos_m: Array, distances_m: Array) -> None:
+        k = self.k_truth
+        self.truth_t[k] = t_s
+        self.truth_vehicles[k] = states[:, 0:6]
+        self.truth_obstacles[k] = obstacle_pos_m
+        self.truth_distances[k] = distances_m
+        self.k_truth += 1
+
+    def control(self, i: int, t_s: float, state: Array, ref_pos: Array, ref_vel: Array, out: ControlOutput) -> None:
+        self.vehicle[self.k_ctrl, i] = np.concatenate([
+            [t_s], state, ref_pos, ref_vel, out.thrusts_n,
+            [out.solve_ms, out.sqp_iterations, out.n_constraints, out.min_h_m2, out.min_g, out.max_violation],
+        ])
+        self.status[i].append(out.status)
+        self.neighbours[i].append(";".join(out.neighbours))
+
+    def next_tick(self) -> None:
+        self.k_ctrl += 1
+
+
+def _fmt(value: float, integer: bool = False) -> str:
+    if integer and math.isfinite(value):
+        return str(int(value))
+    return format(float(value), ".9g")
+
+
+def _write_vehicle_csv(path: Path, rec: _Recorder, i: int) -> None:
+    integer = [name in _INTEGER_COLUMNS for name in _VEHICLE_NUMERIC]
+    with path.open("w", newline="") as stream:
+        writer = csv.writer(stream)
+        writer.writerow(_VEHICLE_COLUMNS)
+        for k in range(rec.k_ctrl):
+            row = [_fmt(v, f) for v, f in zip(rec.vehicle[k, i], integer, strict=True)]
+            writer.writerow([*row, rec.status[i][k], rec.neighbours[i][k]])
+
+
+def _write_ground_truth_csv(path: Path, rec: _Recorder, vehicle_names: Sequence[str],
+                            obstacle_names: Sequence[str]) -> None:
+    header = ["t_s"]
+    for name in vehicle_names:
+        header += [f"{name}_pos_{a}_m" for a in _AXES] + [f"{name}_vel_{a}_m_s" for a in _AXES]
+    for name in obstacle_names:
+        header += [f"{name}_pos_{a}_m" for a in _AXES]
+    with path.open("w", newline="") as stream:
+        writer = csv.writer(stream)
+        writer.writerow(header)
+        for k in range(rec.k_truth):
+            values = np.concatenate([[rec.truth_t[k]], rec.truth_vehicles[k].reshape(-1),
+                                     rec.truth_obstacles[k].reshape(-1)])
+            writer.writerow([_fmt(v) for v in values])
+
+
+def _write_distances_csv(path: Path, rec: _Recorder, pair_names: Sequence[str]) -> None:
+    with path.open("w", newline="") as stream:
+        writer = csv.writer(stream)
+        writer.writerow(["t_s", *[f"{name}_m" for name in pair_names]])
+        for k in range(rec.k_truth):
+            writer.writerow([_fmt(rec.truth_t[k]), *[_fmt(v) for v in rec.truth_distances[k]]])
+
+
+def _json_number(value: float) -> float | None:
+    value = float(value)
+    return value if math.isfinite(value) else None
+
+
+def _leg_windows(references: Sequence[MinimumJerkReference]) -> list[tuple[float, float]]:
+    """Per leg index, the earliest start and latest end over the vehicles."""
+    windows = [ref.leg_windows_s() for ref in references]
+    legs = max((len(w) for w in windows), default=0)
+    merged = []
+    for k in range(legs):
+        spans = [w[k] for w in windows if len(w) > k and w[k][1] > w[k][0]]
+        if spans:
+            merged.append((min(s[0] for s in spans), max(s[1] for s in spans)))
+    return merged
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# The run
+
+
+def run_simulation(
+    mission: MissionConfig,
+    *,
+    out_dir: str | os.PathLike[str] | None = None,
+    seed: int = 0,
+    duration_s: float | None = None,
+    progress: bool = True,
+    controller_overrides: Mapping[str, Any] | None = None,
+    initial_perturbation_m: float = 1e-3,
+    position_noise_m: float = 0.0,
+    velocity_noise_m_s: float = 0.0,
+    stop_at_goal: bool = True,
+    plots: bool = True,
+) -> dict[str, Any]:
+    """Simulate a mission with one ECBF-NMPC per vehicle and write the run folder.
+
+    Parameters
+    ----------
+    mission : MissionConfig
+        The mission (vehicles, obstacles, controller, reference, ``plant_dt_s``, ``duration_s``).
+    out_dir : str or Path, optional
+        Run folder, created if needed; default :func:`default_run_dir` (``runs/sim-<name>-<time>``).
+    seed : int
+        Seed of the initial perturbations and of the state noise.
+    duration_s : float, optional
+        Simulated time limit, s; default ``mission.duration_s``.
+    progress : bool
+        Show a tqdm progress bar of simulated time.
+    controller_overrides : mapping, optional
+        Controller settings to replace, see :func:`apply_controller_overrides`.
+    initial_perturbation_m : float
+        Each start is moved by this distance (m) in a seeded random direction, so that seeds differ.
+    position_noise_m, velocity_noise_m_s : float
+        Standard deviation of Gaussian noise on each vehicle's own position (m) and velocity (m/s) as its
+        controller sees it (others are seen exactly). Default no noise.
+    stop_at_goal : bool
+        Stop :data:`GOAL_HOLD_S` after all vehicles are at their goals with their references ended.
+    plots : bool
+        Write ``distances.png`` and ``paths.png``.
+
+    Returns
+    -------
+    dict
+        The contents of ``summary.json`` plus ``run_dir`` (the folder, as a string). Keys: ``mission``, ``seed``,
+        ``duration_s`` (simulated), ``duration_limit_s``, ``stop_reason``, ``vehicles`` (count), ``vehicle_ids``,
+        ``violations``, ``collisions``, ``min_margin_m`` (``None`` without pairs), ``min_distance_m``,
+        ``goals_reached``, ``time_to_goal_s`` (per vehicle, mission time, ``None`` if not reached),
+        ``goal_distance_m`` (final distance to the goal, m), ``left_arena`` (ids of the vehicles that were outside the
+        arena box at some control tick), ``solve_ms`` {median, p95, max}, ``control_steps``, ``infeasible_steps``,
+        ``status_counts``, ``events`` (at most :data:`MAX_SUMMARY_EVENTS`), ``events_total``, ``pairs``,
+        ``controller``, ``build_s``, ``wall_s`` (simulation loop), ``realtime_factor`` (simulated / wall).
+
+    Raises
+    ------
+    ConfigError
+        On invalid controller overrides.
+    ValueError
+        On a non-positive duration or negative noise.
+    """
+    wall_start = time.perf_counter()
+    mission = apply_controller_overrides(mission, controller_overrides)
+    limit_s = float(mission.duration_s if duration_s is None else duration_s)
+    if not (math.isfinite(limit_s) and limit_s > 0.0):
+        raise ValueError(f"duration_s must be finite and > 0, got {duration_s!r}")
+    if min(initial_perturbation_m, position_noise_m, velocity_noise_m_s) < 0.0:
+        raise ValueError("initial_perturbation_m and the noise levels must be >= 0")
+    run_dir = Path(out_dir) if out_dir is not None else default_run_dir(mission)
+    run_dir.mkdir(parents=True, exist_ok=True)
+
+    rng = np.random.default_rng(seed)
+    world = World(mission, initial_states=_initial_states(mission, rng, initial_perturbation_m))
+    noise_rng = np.random.default_rng([seed, 1])
+    references = build_references(mission)
+    build_start = time.perf_counter()
+    controllers = [make_controller(entry, mission) for entry in mission.vehicles]
+    build_s = time.perf_counter() - build_start
+
+    ctrl_cfg = mission.controller
+    period_s = 1.0 / ctrl_cfg.rate_hz
+    steps_per_tick = mission.plant_steps_per_control
+    n_ticks = max(1, math.ceil(limit_s / period_s - 1e-9))
+    names = world.vehicle_names
+    pairs = world.pairs
+    monitor = SafetyMonitor.from_pairs(pairs)
+    goals = GoalMonitor([ref.final_goal_m for ref in references], [ref.end_time_s for ref in references],
+                        mission.goal_tolerance_m, names)
+    rec = _Recorder(n_ticks, world.n_vehicles, world.n_obstacles, len(pairs))
+    monitor.update(world.time_s, world.pair_distances())
+    world.add_step_listener(monitor.update)
+    statuses: Counter[str] = Counter()
+    solve_ms: list[float] = []
+    infeasible = 0
+    stop_reason = "duration"
+    all_at_goal_since: float | None = None
+    arena_min, arena_max = np.asarray(mission.arena.min_m), np.asarray(mission.arena.max_m)
+    left_arena = np.zeros(world.n_vehicles, dtype=bool)
+
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=round(n_ticks * period_s, 6), unit="s", desc=f"sim {mission.name}", disable=not progress,
+               bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.2f}/{total:.2f} s sim [{elapsed}<{remaining}]")
+    loop_start = time.perf_counter()
+    try:
+        for _tick in range(n_ticks):
+            t = world.time_s
+            states = world.vehicle_states()
+            rec.truth(t, states, world.obstacle_positions(), world.pair_distances())
+            goals.update(t, states[:, 0:3])
+            left_arena |= ~np.all((states[:, 0:3] >= arena_min) & (states[:, 0:3] <= arena_max), axis=1)
+            if stop_at_goal and goals.all_at_goal:
+                all_at_goal_since = t if all_at_goal_since is None else all_at_goal_since
+                if t - all_at_goal_since >= GOAL_HOLD_S - 1e-9:
+                    stop_reason = "goals reached"
+                    rec.k_truth -= 1  # this row is recorded again as the final state below
+                    break
+            else:
+                all_at_goal_since = None
+            thrusts = np.empty((world.n_vehicles, 4))
+            for i, (controller, reference) in enumerate(zip(controllers, references, strict=True)):
+                measured = states[i].copy()
+                if position_noise_m > 0.0:
+                    measured[0:3] += noise_rng.normal(0.0, position_noise_m, 3)
+                if velocity_noise_m_s > 0.0:
+                    measured[3:6] += noise_rng.normal(0.0, velocity_noise_m_s, 3)
+                out = controller.step(t, measured, reference, world.others_for(i))
+                thrusts[i] = out.thrusts_n
+                ref_pos, ref_vel, _ = reference.sample(t)
+                rec.control(i, t, states[i], ref_pos[0], ref_vel[0], out)
+                statuses[out.status] += 1
+                solve_ms.append(out.solve_ms)
+                infeasible += int(out.infeasible)
+            rec.next_tick()
+            world.set_commands(thrusts)
+            for _ in range(steps_per_tick):
+                world.step()
+            bar.update(period_s)
+    except BaseException:
+        stop_reason = "error"
+        raise
+    finally:
+        bar.close()
+        wall_s = time.perf_counter() - loop_start
+        world.remove_step_listener(monitor.update)
+        t_end = world.time_s
+        final_states = world.vehicle_states()
+        rec.truth(t_end, final_states, world.obstacle_positions(), world.pair_distances())
+        goals.update(t_end, final_states[:, 0:3])
+        summary = _summary(mission, seed=seed, limit_s=limit_s, t_end=t_end, stop_reason=stop_reason,
+                           monitor=monitor, goals=goals, solve_ms=solve_ms, statuses=statuses,
+                           infeasible=infeasible, build_s=build_s, wall_s=wall_s, left_arena=left_arena)
+        _write_outputs(run_dir, summary, rec, world, pairs)
+    if plots:
+        _write_plots(run_dir, mission, rec, world, references)
+    summary["run_dir"] = str(run_dir)
+    log.info(
+        "sim %s seed %d: %.2f s simulated in %.1f s (x%.1f), %s; violations %d, collisions %d, min margin %s m, "
+        "goals %d/%d, solve ms median %s p95 %s, infeasible steps %d -> %s",
+        mission.name, seed, t_end, wall_s, summary["realtime_factor"] or 0.0, stop_reason, summary["violations"],
+        summary["collisions"], _short(summary["min_margin_m"]), summary["goals_reached"], summary["vehicles"],
+        _short(summary["solve_ms"]["median"]), _short(summary["solve_ms"]["p95"]), infeasible, run_dir)
+    log.debug("whole run_simulation call %.2f s", time.perf_counter() - wall_start)
+    return summary
+
+
+def _short(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.3g}"
+
+
+def _summary(mission: MissionConfig, *, seed: int, limit_s: float, t_end: float, stop_reason: str,
+             monitor: SafetyMonitor, goals: GoalMonitor, solve_ms: list[float], statuses: Counter[str],
+             infeasible: int, build_s: float, wall_s: float, left_arena: NDArray[np.bool_]) -> dict[str, Any]:
+    times = np.asarray(solve_ms, dtype=float)
+    ctrl = mission.controller
+    stats = {key: None for key in ("median", "p95", "max")}
+    if times.size:
+        stats = {"median": float(np.median(times)), "p95": float(np.percentile(times, 95)),
+                 "max": float(np.max(times))}
+    min_distance = float(np.min(monitor.min_distance_m, initial=math.inf))
+    return {
+        "mission": mission.name,
+        "seed": int(seed),
+        "duration_s": float(t_end),
+        "duration_limit_s": float(limit_s),
+        "stop_reason": stop_reason,
+        "vehicles": mission.n_vehicles,
+        "vehicle_ids": [entry.id for entry in mission.vehicles],
+        "obstacles": len(mission.obstacles),
+        "violations": monitor.violations,
+        "collisions": monitor.collisions,
+        "min_margin_m": _json_number(monitor.min_margin_m),
+        "min_distance_m": _json_number(min_distance),
+        "goals_reached": goals.goals_reached,
+        "time_to_goal_s": goals.time_to_goal_s,
+        "goal_distance_m": [float(d) for d in goals.distance_m],
+        "left_arena": [entry.id for entry, left in zip(mission.vehicles, left_arena, strict=True) if left],
+        "solve_ms": stats,
+        "control_steps": int(times.size),
+        "infeasible_steps": int(infeasible),
+        "status_counts": dict(sorted(statuses.items())),
+        "events": [event.as_dict() for event in monitor.events[:MAX_SUMMARY_EVENTS]],
+        "events_total": len(monitor.events),
+        "pairs": monitor.pair_summary(),
+        "controller": {
+            "ecbf": ctrl.ecbf,
+            "rate_hz": ctrl.rate_hz,
+            "detection_range_quad_m": _json_number(ctrl.detection_range_quad_m),
+            "detection_range_obstacle_m": _json_number(ctrl.detection_range_obstacle_m),
+            "safety_distance_quad_m": ctrl.safety_distance_quad_m,
+            "safety_distance_obstacle_m": ctrl.safety_distance_obstacle_m,
+            "max_sqp_iterations": ctrl.max_sqp_iterations,
+        },
+        "build_s": float(build_s),
+        "wall_s": float(wall_s),
+        "realtime_factor": _json_number(t_end / wall_s) if wall_s > 0 else None,
+    }
+
+
+def _write_outputs(run_dir: Path, summary: dict[str, Any], rec: _Recorder, world: World, pairs: Any) -> None:
+    with (run_dir / "summary.json").open("w") as stream:
+        json.dump(summary, stream, indent=2, allow_nan=False)
+        stream.write("\n")
+    for i, entry in enumerate(world.mission.vehicles):
+        _write_vehicle_csv(run_dir / f"vehicle_{entry.id}.csv", rec, i)
+    _write_ground_truth_csv(run_dir / "ground_truth.csv", rec, world.vehicle_names, world.obstacle_names)
+    _write_distances_csv(run_dir / "distances.csv", rec, pairs.names)
+
+
+def _write_plots(run_dir: Path, mission: MissionConfig, rec: _Recorder, world: World,
+                 references: Sequence[MinimumJerkReference]) -> None:
+    from flightstack.sim.plots import plot_distances, plot_paths
+
+    k = rec.k_truth
+    pairs = world.pairs
+    plot_distances(run_dir / "distances.png", rec.truth_t[:k], rec.truth_distances[:k], pairs.names, pairs.kinds,
+                   pairs.required_m, leg_windows_s=_leg_windows(references),
+                   title=f"{mission.name}: pairwise distances")
+    plot_paths(run_dir / "paths.png", rec.truth_vehicles[:k, :, 0:3], world.vehicle_names,
+               [e.start_m for e in mission.vehicles], [ref.final_goal_m for ref in references],
+               rec.truth_obstacles[:k], world.obstacle_radii_m, obstacle_names=world.obstacle_names,
+               arena_min_m=mission.arena.min_m, arena_max_m=mission.arena.max_m, title=f"{mission.name}: paths")
+
