@@ -52,7 +52,7 @@ from flightstack.control import ecbf
 from flightstack.control.codegen import build_function
 from flightstack.control.fallback import BrakingController
 from flightstack.model import quadrotor
-from flightstack.model.flatness import attitude_and_thrust
+from flightstack.model.flatness import flat_attitude
 
 log = logging.getLogger(__name__)
 
@@ -63,33 +63,29 @@ Array = NDArray[np.float64]
 
 #: RK4 steps per shooting interval (one step over 0.1 s keeps rotations at 6 rad/s accurate to ~1e-3).
 RK4_SUBSTEPS = 1
-#: Bump when the formulation changes so cached compiled code is rebuilt.
-FORMULATION_VERSION = "condensed-ss-v5"
+#: Bump when the generated functions change so cached compiled code is rebuilt.
+FORMULATION_VERSION = "condensed-ss-v6"
 #: Slot parameters: other entity's position (3), velocity (3), required distance D (1).
 SLOT_PARAMS = 7
-#: Exact L1 penalty weights of the merit function: per m^2 of ECBF violation (G / alpha1) and per unit of the
-#: largest state-constraint violation.
-ECBF_L1_PENALTY = 1e5
-STATE_L1_PENALTY = 1e4
-#: DAQP soft-constraint relaxation weight (smaller = stiffer). When soft constraints conflict DAQP minimizes the sum
-#: of squared (scaled) violations, so row scales rank them: the model's validity limits (tilt, body rate) above the
-#: barriers, the barriers above the speed limit. The arena (floor, walls) is hard; only if the QP is then infeasible
-#: is it solved once more with the arena soft (scaled above everything else).
-QP_RHO_SOFT = 1e-6
-ARENA_ROW_SCALE = 100.0
-LIMIT_ROW_SCALE = 30.0
-ECBF_ROW_SCALE = 10.0
-#: Merit weight of an arena violation (m).
-ARENA_L1_PENALTY = 1e6
+#: Exact (L1) penalty weights of the soft constraints, per unit of each row's violation: speed (per m^2/s^2), tilt
+#: (per unit of cos), body rate (per rad/s), ECBF (per m^2 of G / alpha1), arena (per m). The same weights make the
+#: QP's soft-constraint penalties (DAQP's linear soft weights) and the SQP's merit function, so the QP minimizes a
+#: model of the merit (an Sl1QP method). Their order ranks the constraints when they conflict: the arena (hard
+#: unless the QP is infeasible), the model's validity limits (tilt, body rate), the barriers, the speed limit.
+SPEED_PENALTY = 1e3
+TILT_PENALTY = 1e5
+RATE_PENALTY = 1e5
+ECBF_PENALTY = 1e5
+ARENA_PENALTY = 1e6
+#: DAQP's reciprocal quadratic weight of a soft row's violation (large: the penalty is essentially the L1 one).
+QP_RHO_SOFT = 1e6
 #: A nonlinear ECBF violation below this (m^2, G / alpha1) counts as satisfied.
 ECBF_TOLERANCE = 1e-4
 #: Arena walls are kept this far beyond the vehicle radius (m).
 ARENA_MARGIN_M = 0.1
 #: What DAQP takes as an infinite bound.
 INF = 1e30
-#: DAQP constraint-sense flags (warm start, soft constraints), exit flags and iteration cap.
-DAQP_ACTIVE = 1
-DAQP_LOWER = 2
+#: DAQP constraint-sense flags, exit flags and iteration cap.
 DAQP_SOFT = 8
 DAQP_EXIT_SOFT_OPTIMAL = 2
 DAQP_EXIT_INFEASIBLE = -1
@@ -98,8 +94,12 @@ QP_ITERATION_LIMIT = 1000
 TRUST_INIT_N = 1.0
 TRUST_MIN_N = 0.05
 TRUST_MAX_N = 4.0
+#: Factor by which the trust radius regrows at the start of each control step.
+TRUST_REGROWTH = 2.0
 #: Accept an SQP step when the merit falls by at least this fraction of the QP's predicted decrease.
 TRUST_ACCEPT = 0.1
+#: Stop iterating once an accepted step changes no thrust by more than this (N).
+STEP_TOLERANCE_N = 0.02
 #: How long a previous plan may be replayed after solver failures before braking takes over (s).
 PLAN_REUSE_S = 0.1
 
@@ -181,6 +181,35 @@ class ControlOutput:
         return self.status != "ok"
 
 
+@dataclass
+class _Linearization:
+    """Everything one evaluation of the plan ``U`` gives the SQP (shapes for N intervals, K = N - 1 ECBF nodes).
+
+    ``X`` (N, 13) states at nodes 1..N; ``S`` (13 N, 4 N) sensitivities ``d x_{k+1, i} / d u_{j, l}`` at row
+    ``13 k + i``, column ``4 j + l``; ``cost`` and ``grad`` (4 N) of the tracking cost; ``rows`` (n_state, 4 N)
+    with ``lower``/``upper`` (n_state,): the linearized speed, tilt, body-rate and arena constraints
+    ``lower <= rows d <= upper``; ``state_penalty``: the weighted sum of their exact violations;
+    ``G`` (K, n_active) and ``dG`` (K, n_active, 17): ECBF values (``G / alpha1``, m^2) and gradients in
+    ``(x_k, u_k)`` for the occupied slots.
+    """
+
+    X: Array
+    S: Array
+    cost: float
+    grad: Array
+    rows: Array
+    lower: Array
+    upper: Array
+    state_penalty: float
+    G: Array
+    dG: Array
+
+    @property
+    def ecbf_violation(self) -> float:
+        """Sum of the exact ECBF violations (m^2)."""
+        return float(np.sum(np.maximum(0.0, -self.G)))
+
+
 class EcbfNmpc:
     """Decentralized ECBF-NMPC for one quadrotor.
 
@@ -189,14 +218,14 @@ class EcbfNmpc:
     vehicle : VehicleConfig
         The ego vehicle.
     controller : ControllerConfig
-        Horizon, gains, limits, detection ranges, slots and weights.
+        Horizon, gains, limits, detection ranges, slots, iterations and weights.
     yaw_rad : float
         Heading to hold (ENU).
     arena_min_m, arena_max_m : array_like, shape (3,), optional
         Walls, floor and ceiling of the flight volume (ENU); the plan keeps the vehicle's radius plus
         ``ARENA_MARGIN_M`` inside. Without them the volume is unbounded.
     compile_code : bool
-        Compile the linearization to C (default); ``False`` uses CasADi's virtual machine.
+        Compile the generated functions to C (default); ``False`` uses CasADi's virtual machine.
     """
 
     def __init__(self, vehicle: VehicleConfig, controller: ControllerConfig, *, yaw_rad: float = 0.0,
@@ -214,32 +243,67 @@ class EcbfNmpc:
         self._hover_n = quadrotor.hover_thrust_n(vehicle)
         self._umin = vehicle.motor_thrust_min_n
         self._umax = vehicle.motor_thrust_max_n
-        self._arena: tuple[Array, Array] | None = None
+        self._arena: Array | None = None
         if arena_min_m is not None and arena_max_m is not None:
             keep = vehicle.radius_m + ARENA_MARGIN_M
-            self._arena = (np.asarray(arena_min_m, dtype=float) + keep, np.asarray(arena_max_m, dtype=float) - keep)
+            self._arena = np.concatenate([np.asarray(arena_min_m, dtype=float) + keep,
+                                          np.asarray(arena_max_m, dtype=float) - keep])
+        self._n_state_rows = 5 * self.n + (3 * self.n if self._arena is not None else 0)
+        self._yaw_half = np.array([math.cos(self.yaw_rad / 2.0), math.sin(self.yaw_rad / 2.0)])
         self._compile = compile_code
+        self._layout()
         self._build()
-        self._weights()
         self._fallback = BrakingController(vehicle, controller)
         self._u_plan: Array | None = None
         self._t_plan: float | None = None
         self._t_last_good: float = -math.inf
         self._trust_n = TRUST_INIT_N
-        self._qp_multipliers: Array | None = None
+        self._qp_models: dict[int, daqp.Model] = {}
 
     # ------------------------------------------------------------------ build
+    def _layout(self) -> None:
+        """Weights and the index arrays the QP assembly reuses every step."""
+        w = self.config.weights
+        q_diag = np.concatenate([w.position, w.velocity, w.attitude, w.body_rate]).astype(float)
+        q_nodes = np.tile(q_diag, (self.n, 1))
+        q_nodes[-1] *= w.terminal_factor
+        self._q_nodes = q_nodes  # (N, 13)
+        self._sqrt_q_col = np.sqrt(q_nodes).reshape(-1, 1)
+        self._r = float(w.thrust)
+        self._diag = np.diag_indices(self.nu_total)
+        n, k = self.n, self.n_ecbf_nodes
+        self._row_penalty = np.concatenate([
+            np.full(n, SPEED_PENALTY),
+            np.full(n, TILT_PENALTY),
+            np.full(3 * n, RATE_PENALTY),
+            np.full(self._n_state_rows - 5 * n, ARENA_PENALTY),
+            np.full(k * self.m_slots, ECBF_PENALTY),
+        ])
+        self._arena_rows = slice(5 * n, self._n_state_rows)
+        # ECBF row of node k and slot j: d G / dU = dG/dx_k S_k + dG/du_k E_k, computed as one batched product
+        # with the augmented sensitivity [S_k; E_k] (17 x 4N) whose E_k part never changes.
+        self._s_aug = np.zeros((k, 17, self.nu_total))
+        for kk, node in enumerate(self.ecbf_nodes):
+            self._s_aug[kk, 13:17, 4 * node: 4 * node + 4] = np.eye(4)
+        self._no_rows = np.zeros((k, 0))
+        self._no_grad = np.zeros((k, 0, 17))
+
     def _build(self) -> None:
         n, m, k = self.n, self.m_slots, self.n_ecbf_nodes
+        vehicle_key = {name: getattr(self.vehicle, name) for name in (
+            "mass_kg", "inertia_kg_m2", "arm_length_m", "yaw_torque_coefficient_m", "motor_thrust_min_n",
+            "motor_thrust_max_n", "max_body_rate_rad_s", "max_tilt_rad")}
         key = "|".join([
-            FORMULATION_VERSION,
-            repr({name: getattr(self.vehicle, name) for name in (
-                "mass_kg", "inertia_kg_m2", "arm_length_m", "yaw_torque_coefficient_m")}),
-            repr((n, self.dt, m, self.config.alpha1, self.config.alpha2, RK4_SUBSTEPS, ecbf.NORM_EPS)),
-            _source_digest(),
+            FORMULATION_VERSION, repr(vehicle_key),
+            repr((n, self.dt, m, self.config.alpha1, self.config.alpha2, self.config.v_max_m_s, RK4_SUBSTEPS,
+                  ecbf.NORM_EPS, self._arena is not None)),
+            repr(self._q_nodes.tolist()), repr(self._r), _source_digest(),
         ])
+        ns = self._n_state_rows
         self._dyn, info_dyn = build_function(
-            self._make_dynamics, key, "fs_nmpc_dyn", [(13, 1), (4, n)], [(13, n), (13 * n, 4 * n)],
+            self._make_dynamics, key, "fs_nmpc_dyn",
+            [(13, 1), (4, n), (9, n), (2, 1), (6, 1)],
+            [(13, n), (13 * n, 4 * n), (1, 1), (4 * n, 1), (ns, 4 * n), (ns, 1), (ns, 1), (1, 1)],
             compile_code=self._compile)
         self._bar, info_bar = build_function(
             self._make_barrier, key, "fs_nmpc_ecbf", [(13, n), (4, n), (SLOT_PARAMS, m)],
@@ -253,10 +317,12 @@ class EcbfNmpc:
                  self.build_info["cached"], self.build_info["backend"])
 
     def _make_dynamics(self):
-        """``(x0, U) -> (X, S)``: RK4 rollout of nodes 1..N and the condensed sensitivities ``S = dX/dU``.
+        """``(x0, U, ref, yaw_half, arena) -> (X, S, cost, grad, rows, lower, upper, violations)``.
 
-        ``S[13 k + i, 4 j + l] = d x_{k+1, i} / d u_{j, l}``, built by the recursion
-        ``S_{k+1} = A_k S_k + B_k E_k`` from each interval's Jacobians (dense products in the generated C).
+        ``penalty`` is the weighted sum of the state constraints' exact violations along the rollout. ``ref`` (9, N)
+        is the reference position, velocity and acceleration at nodes 1..N; the attitude and thrust
+        references follow from the acceleration by differential flatness. ``S`` comes from the recursion
+        ``S_{k+1} = A_k S_k + B_k E_k`` over each interval's Jacobians (dense products in the generated C).
         """
         import casadi as ca
 
@@ -272,22 +338,79 @@ class EcbfNmpc:
             k4 = f(x + h * k3, uk)
             x = x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
         step = ca.Function("rk4", [xk, uk], [x, ca.jacobian(x, xk), ca.jacobian(x, uk)])
-        # MX keeps the interval function as one called routine: small C code, fast to compile.
+
+        # Per-node reference state and thrust, and the node's constraint rows, as small SX functions.
+        refk = ca.SX.sym("refk", 9)
+        yh = ca.SX.sym("yh", 2)
+        q_ref, thrust_ref = flat_attitude(ca, refk[6], refk[7], refk[8], yh[0], yh[1], self.vehicle.mass_kg)
+        x_ref = ca.vertcat(refk[0:6], *q_ref, 0, 0, 0)
+        u_ref = ca.fmin(ca.fmax(thrust_ref / 4.0, self._umin), self._umax) * ca.DM.ones(4)
+        node_ref = ca.Function("node_ref", [refk, yh], [x_ref, u_ref])
+
+        v, qx, qy, omega = xk[3:6], xk[7], xk[8], xk[10:13]
+        speed = ca.dot(v, v)
+        cos_tilt = 1.0 - 2.0 * (qx * qx + qy * qy)
+        c_expr = ca.vertcat(speed, cos_tilt, omega, xk[0:3])
+        node_con = ca.Function("node_con", [xk], [c_expr, ca.jacobian(c_expr, xk)])
+
         x0 = ca.MX.sym("x0", 13)
         U = ca.MX.sym("U", 4, self.n)
+        ref = ca.MX.sym("ref", 9, self.n)
+        yaw_half = ca.MX.sym("yaw_half", 2)
+        arena = ca.MX.sym("arena", 6)
+        n = self.n
+        w = self.config.weights
+        q_diag = ca.DM(self._q_nodes[0])
+        v_max2 = self.config.v_max_m_s ** 2
+        cos_max = math.cos(self.vehicle.max_tilt_rad)
+        rate_max = self.vehicle.max_body_rate_rad_s
         xs, blocks = [], []
+        cost = 0
+        grad = self._r * ca.vec(U)  # + the state part below, minus R u_ref
+        rows = {"speed": [], "tilt": [], "rate": [], "pos": []}
+        bounds = {"speed": [], "tilt": [], "rate": [], "pos": []}
+        viol_speed, viol_tilt, viol_rate, viol_arena = [], [], [], []
         x = x0
         sens = None
-        for k in range(self.n):
+        for k in range(n):
             x, a, b = step(x, U[:, k])
             xs.append(x)
-            right = ca.MX(13, 4 * (self.n - k - 1))
+            right = ca.MX(13, 4 * (n - k - 1))
             if sens is None:
                 sens = ca.horzcat(ca.densify(b), right)
             else:
                 sens = ca.horzcat(ca.mtimes(ca.densify(a), sens[:, : 4 * k]), ca.densify(b), right)
             blocks.append(sens)
-        return ca.Function("fs_nmpc_dyn", [x0, U], [ca.horzcat(*xs), ca.densify(ca.vertcat(*blocks))])
+            xr, ur = node_ref(ref[:, k], yaw_half)
+            qw = q_diag * (w.terminal_factor if k == n - 1 else 1.0)
+            err = x - xr
+            du = U[:, k] - ur
+            cost = cost + 0.5 * (ca.dot(qw * err, err) + self._r * ca.dot(du, du))
+            grad = grad + ca.mtimes(sens.T, qw * err)
+            grad[4 * k: 4 * k + 4] = grad[4 * k: 4 * k + 4] - self._r * ur
+            c_val, c_jac = node_con(x)
+            c_rows = ca.mtimes(c_jac, sens)
+            rows["speed"].append(c_rows[0, :])
+            bounds["speed"].append(ca.vertcat(-INF, v_max2 - c_val[0]))
+            rows["tilt"].append(c_rows[1, :])
+            bounds["tilt"].append(ca.vertcat(cos_max - c_val[1], INF))
+            rows["rate"].append(c_rows[2:5, :])
+            bounds["rate"].append(ca.horzcat(-rate_max - c_val[2:5], rate_max - c_val[2:5]).T)
+            rows["pos"].append(c_rows[5:8, :])
+            bounds["pos"].append(ca.horzcat(arena[0:3] - c_val[5:8], arena[3:6] - c_val[5:8]).T)
+            viol_speed.append(ca.fmax(0, c_val[0] - v_max2))
+            viol_tilt.append(ca.fmax(0, cos_max - c_val[1]))
+            viol_rate.append(ca.sum1(ca.fmax(0, ca.fabs(c_val[2:5]) - rate_max)))
+            viol_arena.append(ca.sum1(ca.fmax(0, arena[0:3] - c_val[5:8]) + ca.fmax(0, c_val[5:8] - arena[3:6])))
+        groups = ["speed", "tilt", "rate"] + (["pos"] if self._arena is not None else [])
+        all_rows = ca.vertcat(*[ca.vertcat(*rows[g]) for g in groups])
+        all_bounds = ca.horzcat(*[ca.horzcat(*bounds[g]) for g in groups])  # (2, n_state)
+        penalty = SPEED_PENALTY * sum(viol_speed) + TILT_PENALTY * sum(viol_tilt) + RATE_PENALTY * sum(viol_rate)
+        if self._arena is not None:
+            penalty = penalty + ARENA_PENALTY * sum(viol_arena)
+        outputs = [ca.horzcat(*xs), ca.vertcat(*blocks), cost, grad, all_rows, all_bounds[0, :].T,
+                   all_bounds[1, :].T, penalty]
+        return ca.Function("fs_nmpc_dyn", [x0, U, ref, yaw_half, arena], [ca.densify(o) for o in outputs])
 
     def _make_barrier(self):
         """``(X, U, slots) -> (G, dG)``: ECBF of every slot at nodes 1..N-1 and its gradient in ``(x_k, u_k)``."""
@@ -315,32 +438,6 @@ class EcbfNmpc:
         g_all, grad_all = g_fun.map(m * len(nodes))(xk_all, uk_all, prm_all, t_all)
         grad = ca.reshape(grad_all, 17, m * len(nodes)).T
         return ca.Function("fs_nmpc_ecbf", [X, U, slots], [ca.densify(g_all.T), ca.densify(grad)])
-
-    def _weights(self) -> None:
-        """Cost weights and the row/column index arrays the QP assembly reuses every step."""
-        w = self.config.weights
-        q_diag = np.concatenate([w.position, w.velocity, w.attitude, w.body_rate]).astype(float)
-        q_nodes = np.tile(q_diag, (self.n, 1))
-        q_nodes[-1] *= w.terminal_factor
-        self._sqrt_q = np.sqrt(q_nodes)  # (N, 13)
-        self._sqrt_q_col = self._sqrt_q.reshape(-1, 1)
-        self._r = float(w.thrust)
-        self._diag = np.diag_indices(self.nu_total)
-        self._cos_tilt = math.cos(self.vehicle.max_tilt_rad)
-        self._rate_max = self.vehicle.max_body_rate_rad_s
-        nodes = 13 * np.arange(self.n)[:, None]
-        self._rate_rows = (nodes + np.arange(10, 13)).reshape(-1)
-        self._pos_rows = (nodes + np.arange(0, 3)).reshape(-1)
-        self._n_state_rows = 5 * self.n + (3 * self.n if self._arena is not None else 0)
-        n = self.n
-        self._row_scale = np.concatenate([
-            np.ones(n),  # speed
-            np.full(4 * n, LIMIT_ROW_SCALE),  # tilt, body rates
-            np.full(self._n_state_rows - 5 * n, ARENA_ROW_SCALE),
-            np.full(self.n_ecbf_nodes * self.m_slots, ECBF_ROW_SCALE),
-        ])
-        self._no_rows = np.zeros((self.n_ecbf_nodes, 0))
-        self._no_grad = np.zeros((self.n_ecbf_nodes, 0, 17))
 
     # ------------------------------------------------------------------ helpers
     def slot_parameters(self, ego_state: Array, others: Sequence[Other]) -> tuple[Array, list[Other]]:
@@ -382,15 +479,13 @@ class EcbfNmpc:
             slots[6, j] = required
         return slots, [c[1] for c in candidates]
 
-    def _reference(self, t_s: float, reference: Reference) -> tuple[Array, Array]:
-        times = t_s + self.dt * np.arange(1, self.n + 1)
-        pos, vel, acc = reference.sample(times)
-        q_ref, thrust_ref = attitude_and_thrust(acc, self.yaw_rad, self.vehicle.mass_kg)
-        x_ref = np.concatenate([pos, vel, q_ref, np.zeros((self.n, 3))], axis=1)  # (N, 13)
-        u_ref = np.clip(np.repeat(thrust_ref[:, None] / 4.0, 4, axis=1), self._umin, self._umax)  # (N, 4)
-        return x_ref, u_ref
+    def _reference(self, t_s: float, reference: Reference) -> Array:
+        """Reference position, velocity and acceleration at nodes 1..N, shape (9, N)."""
+        pos, vel, acc = reference.sample(t_s + self.dt * np.arange(1, self.n + 1))
+        return np.concatenate([pos, vel, acc], axis=1).T
 
     def _warm_start(self, t_s: float) -> Array:
+        """The previous plan shifted by the time elapsed since it was made (hover thrust at first), (N, 4)."""
         if self._u_plan is None or self._t_plan is None:
             return np.full((self.n, 4), self._hover_n)
         shift = max(0.0, (t_s - self._t_plan) / self.dt)
@@ -422,235 +517,188 @@ class EcbfNmpc:
         """
         start = time.perf_counter()
         x0 = np.array(state, dtype=float).reshape(13)
-        if not np.all(np.isfinite(x0)):
-            log.error("non-finite state estimate %s: braking fallback", x0)
-            return self._fallback_output(t_s, x0, start, "non-finite state")
-        q_norm = np.linalg.norm(x0[6:10])
-        x0[6:10] /= q_norm
+        if not np.all(np.isfinite(x0)) or np.linalg.norm(x0[6:10]) < 1e-6:
+            log.error("invalid state estimate %s: braking fallback", x0)
+            return self._fallback_output(t_s, x0, start, "invalid state")
+        x0[6:10] /= np.linalg.norm(x0[6:10])
+        # q and -q are the same rotation: use the one in the reference's hemisphere (yaw-only reference).
+        if x0[6] * self._yaw_half[0] + x0[9] * self._yaw_half[1] < 0.0:
+            x0[6:10] = -x0[6:10]
         try:
-            x_ref, u_ref = self._reference(t_s, reference)
-            if np.dot(x0[6:10], x_ref[0, 6:10]) < 0.0:
-                x0[6:10] = -x0[6:10]  # same rotation, the reference's hemisphere
+            ref = self._reference(t_s, reference)
             slots, chosen = self.slot_parameters(x0, others)
-            result = self._solve(t_s, x0, x_ref, u_ref, slots, len(chosen))
+            result = self._solve(t_s, x0, ref, slots, len(chosen))
         except Exception as exc:
             log.exception("NMPC step failed: %s", exc)
             return self._fallback_output(t_s, x0, start, f"exception: {exc}")
         if result is None:
             return self._fallback_output(t_s, x0, start, "QP failed")
-        u_plan, x_plan, iterations, min_g, max_violation, relaxed = result
+        u_plan, lin, iterations, relaxed = result
         self._u_plan, self._t_plan, self._t_last_good = u_plan, t_s, t_s
         min_h = math.inf
         if chosen:
             p_rel = slots[0:3, : len(chosen)].T - x0[0:3]
             min_h = float(np.min(np.sum(p_rel * p_rel, axis=1) - slots[6, : len(chosen)] ** 2))
+        max_violation = max(0.0, float(np.max(-lin.G, initial=0.0)))
         status = "relaxed" if (relaxed or max_violation > ECBF_TOLERANCE) else "ok"
         return ControlOutput(
             thrusts_n=np.clip(u_plan[0], self._umin, self._umax),
-            predicted_states=np.vstack([x0, x_plan]),
+            predicted_states=np.vstack([x0, lin.X]),
             status=status,
             solve_ms=(time.perf_counter() - start) * 1e3,
             sqp_iterations=iterations,
             n_constraints=len(chosen),
             min_h_m2=min_h,
-            min_g=min_g,
+            min_g=float(np.min(lin.G, initial=math.inf)),
             max_violation=max_violation,
             neighbours=tuple(o.ident for o in chosen),
         )
 
-    def _solve(self, t_s: float, x0: Array, x_ref: Array, u_ref: Array, slots: Array,
-               n_active: int) -> tuple[Array, Array, int, float, float, bool] | None:
+    def _solve(self, t_s: float, x0: Array, ref: Array, slots: Array,
+               n_active: int) -> tuple[Array, _Linearization, int, bool] | None:
         """Trust-region SQP on the exact-penalty merit; ``None`` when the very first QP fails.
 
-        Returns the plan ``U`` (N, 4), its states (N, 13), the iterations used, the smallest ``G / alpha1``, the
-        largest exact ECBF violation and whether the last accepted QP had to relax constraints.
+        Returns the plan ``U`` (N, 4), its linearization, the iterations used and whether the last accepted QP had
+        to relax soft constraints.
         """
         n = self.n
         U = self._warm_start(t_s)
-        lin = self._evaluate(x0, U, slots, n_active)
+        lin = self._evaluate(x0, U, ref, slots, n_active)
         if n_active == 0:
-            sol = self._solve_qp(*self._qp(U, lin, x_ref, u_ref, n_active, math.inf))
+            sol = self._solve_qp(n_active, *self._qp(U, lin, n_active, math.inf))
             if sol is None:
                 return None
             # Real-time iteration: one full step, states predicted by the linearization.
-            dU = sol[0].reshape(n, 4)
-            U = np.clip(U + dU, self._umin, self._umax)
-            X = lin[0] + (lin[1] @ dU.reshape(-1)).reshape(n, 13)
-            return U, X, 1, math.inf, 0.0, sol[1]
-        merit = self._merit(U, lin, x_ref, u_ref)
+            d = sol[0]
+            U = np.clip(U + d.reshape(n, 4), self._umin, self._umax)
+            lin.X = lin.X + (lin.S @ d).reshape(n, 13)
+            return U, lin, 1, sol[1]
+        merit = self._merit(lin)
         iterations = 0
         relaxed = False
+        # The radius found by the previous step is a good first guess; let it regrow so that one hard step does not
+        # throttle every later one.
+        self._trust_n = min(TRUST_MAX_N, TRUST_REGROWTH * self._trust_n)
         for it in range(1, self.config.max_sqp_iterations + 1):
-            qp = self._qp(U, lin, x_ref, u_ref, n_active, self._trust_n)
-            sol = self._solve_qp(*qp)
+            qp = self._qp(U, lin, n_active, self._trust_n)
+            sol = self._solve_qp(n_active, *qp)
             if sol is None:
                 if it == 1:
                     return None
                 break
             iterations = it
-            d = sol[0]
-            dU = d.reshape(n, 4)
-            predicted = merit - self._model_merit(U, lin, x_ref, u_ref, qp, d)
-            U_try = np.clip(U + dU, self._umin, self._umax)
-            lin_try = self._evaluate(x0, U_try, slots, n_active)
-            merit_try = self._merit(U_try, lin_try, x_ref, u_ref)
-            if predicted > 1e-9:
-                ratio = (merit - merit_try) / predicted
-            else:
-                ratio = 1.0 if merit_try <= merit else -1.0
-            step_inf = float(np.max(np.abs(dU)))
+            d, qp_relaxed = sol
+            predicted = merit - self._model_merit(lin, qp, d)
+            U_try = np.clip(U + d.reshape(n, 4), self._umin, self._umax)
+            lin_try = self._evaluate(x0, U_try, ref, slots, n_active)
+            merit_try = self._merit(lin_try)
+            ratio = (merit - merit_try) / predicted if predicted > 1e-9 else (1.0 if merit_try <= merit else -1.0)
+            step_inf = float(np.max(np.abs(d)))
             if ratio < TRUST_ACCEPT:
                 self._trust_n = max(TRUST_MIN_N, 0.25 * min(self._trust_n, step_inf))
                 continue
             if ratio > 0.75 and step_inf >= 0.9 * self._trust_n:
                 self._trust_n = min(TRUST_MAX_N, 2.0 * self._trust_n)
-            U, lin, merit, relaxed = U_try, lin_try, merit_try, sol[1]
-            if float(np.max(-lin[2])) <= ECBF_TOLERANCE and step_inf < 0.9 * self._trust_n:
-                break  # inside the trust region and the exact nonlinear ECBF holds along the plan
-        return U, lin[0], iterations, float(np.min(lin[2])), max(0.0, float(np.max(-lin[2]))), relaxed
+            U, lin, merit, relaxed = U_try, lin_try, merit_try, qp_relaxed
+            inside = step_inf < 0.9 * self._trust_n
+            if step_inf < STEP_TOLERANCE_N or (inside and float(np.max(-lin.G)) <= ECBF_TOLERANCE):
+                break  # converged, or inside the trust region with the exact nonlinear ECBF satisfied
+        return U, lin, iterations, relaxed
 
-    def _evaluate(self, x0: Array, U: Array, slots: Array, n_active: int) -> tuple[Array, Array, Array, Array]:
-        """Nonlinear rollout, condensed sensitivities and the ECBF rows of the occupied slots at ``U``.
-
-        Returns ``X`` (N, 13) nodes 1..N, ``S`` (13 N, 4 N) with ``S[13 k + i, 4 j + l] = d x_{k+1, i} / d u_{j, l}``,
-        ``G`` (K, n_active) and ``dG`` (K, n_active, 17) for the K = N - 1 ECBF nodes.
-        """
-        X, S = self._dyn(x0, U.T)
+    def _evaluate(self, x0: Array, U: Array, ref: Array, slots: Array, n_active: int) -> _Linearization:
+        """Roll out ``U`` (N, 4) through the nonlinear model and linearize cost and constraints around it."""
+        arena = self._arena if self._arena is not None else np.zeros(6)
+        X, S, cost, grad, rows, lower, upper, penalty = self._dyn(x0, U.T, ref, self._yaw_half, arena)
         X = X.T.copy()
-        S = np.ascontiguousarray(S)
-        if n_active == 0:
-            return X, S, self._no_rows, self._no_grad
-        G, dG = self._bar(X.T, U.T, slots)
-        k, m = self.n_ecbf_nodes, self.m_slots
-        return X, S, G.reshape(k, m)[:, :n_active].copy(), dG.reshape(k, m, 17)[:, :n_active, :].copy()
+        lin = _Linearization(
+            X=X, S=np.ascontiguousarray(S), cost=float(cost[0, 0]), grad=grad[:, 0].copy(), rows=rows.copy(),
+            lower=lower[:, 0].copy(), upper=upper[:, 0].copy(), state_penalty=float(penalty[0, 0]),
+            G=self._no_rows, dG=self._no_grad)
+        if n_active:
+            G, dG = self._bar(X.T, U.T, slots)
+            k, m = self.n_ecbf_nodes, self.m_slots
+            lin.G = G.reshape(k, m)[:, :n_active].copy()
+            lin.dG = dG.reshape(k, m, 17)[:, :n_active, :].copy()
+        return lin
 
-    def _cost(self, U: Array, X: Array, x_ref: Array, u_ref: Array) -> float:
-        """Tracking cost ``0.5 (sum |x_k - x*_k|_Q^2 + R |u_k - u*_k|^2)`` of a plan."""
-        r_x = self._sqrt_q * (X - x_ref)
-        r_u = U - u_ref
-        return 0.5 * float(np.sum(r_x * r_x) + self._r * np.sum(r_u * r_u))
-
-    def _state_violation(self, X: Array) -> tuple[float, float]:
-        """Largest violation along a plan of the speed/tilt/body-rate limits and of the arena (0 when none)."""
-        limits = max(
-            float(np.max(np.sum(X[:, 3:6] ** 2, axis=1) - self.config.v_max_m_s ** 2)),
-            float(np.max(self._cos_tilt - (1.0 - 2.0 * (X[:, 7] ** 2 + X[:, 8] ** 2)))),
-            float(np.max(np.abs(X[:, 10:13]) - self._rate_max)),
-            0.0,
-        )
-        arena = 0.0
-        if self._arena is not None:
-            arena = max(0.0, float(np.max(self._arena[0] - X[:, 0:3])), float(np.max(X[:, 0:3] - self._arena[1])))
-        return limits, arena
-
-    def _merit(self, U: Array, lin: tuple[Array, Array, Array, Array], x_ref: Array, u_ref: Array) -> float:
-        """Exact-penalty merit: nonlinear cost + L1 penalty of the ECBF violations + penalty of the state ones."""
-        X, _, G, _ = lin
-        if not np.all(np.isfinite(X)):
+    def _merit(self, lin: _Linearization) -> float:
+        """Exact-penalty merit of a plan: nonlinear cost + L1 penalties of its constraint violations."""
+        if not np.all(np.isfinite(lin.X)):
             return math.inf
-        ecbf_viol = float(np.sum(np.maximum(0.0, -G)))
-        limits, arena = self._state_violation(X)
-        return self._cost(U, X, x_ref, u_ref) + ECBF_L1_PENALTY * ecbf_viol + STATE_L1_PENALTY * limits \
-            + ARENA_L1_PENALTY * arena
+        return lin.cost + lin.state_penalty + ECBF_PENALTY * lin.ecbf_violation
 
-    def _model_merit(self, U: Array, lin: tuple[Array, Array, Array, Array], x_ref: Array, u_ref: Array,
-                     qp: tuple[Array, Array, Array, Array, Array, Array], d: Array) -> float:
-        """The merit predicted by the QP's linear-quadratic model for the step ``d`` (4 N,)."""
-        H, f, A, bu, bl, row_weight = qp
+    def _model_merit(self, lin: _Linearization, qp: tuple[Array, Array, Array, Array, Array], d: Array) -> float:
+        """The merit the QP's linear-quadratic model predicts for the step ``d`` (4 N,)."""
+        H, _, A, bu, bl = qp
         nb = len(d)
         rows = A @ d
-        violation = (np.maximum(bl[nb:] - rows, 0.0) + np.maximum(rows - bu[nb:], 0.0)) * row_weight
-        n_limits, n_state = 5 * self.n, self._n_state_rows
-        cost = self._cost(U, lin[0], x_ref, u_ref) + float(f @ d + 0.5 * d @ H @ d)
-        return cost + ECBF_L1_PENALTY * float(np.sum(violation[n_state:])) \
-            + STATE_L1_PENALTY * float(np.max(violation[:n_limits], initial=0.0)) \
-            + ARENA_L1_PENALTY * float(np.max(violation[n_limits:n_state], initial=0.0))
+        excess = np.maximum(bl[nb:] - rows, 0.0) + np.maximum(rows - bu[nb:], 0.0)
+        cost = lin.cost + float(lin.grad @ d + 0.5 * d @ (H @ d))
+        return cost + float(self._row_penalty[: len(excess)] @ excess)
 
-    def _qp(self, U: Array, lin: tuple[Array, Array, Array, Array], x_ref: Array, u_ref: Array,
-            n_active: int, trust_n: float) -> tuple[Array, Array, Array, Array, Array, int]:
+    def _qp(self, U: Array, lin: _Linearization, n_active: int,
+            trust_n: float) -> tuple[Array, Array, Array, Array, Array]:
         """The condensed QP in the thrust step ``d`` (4 N): ``min 0.5 d'Hd + f'd``, ``bl <= [d; A d] <= bu``.
 
-        Rows: speed (N), tilt (N), body rates (3 N), arena (3 N, if any), then the ECBF rows (K x n_active, scaled by
-        ``ECBF_ROW_SCALE``). Rows are scaled by their rank (see ``ARENA_ROW_SCALE``); returns
-        ``(H, f, A, bu, bl, 1 / row scale)`` so that violations can be read back in their own units.
+        Rows: speed (N), tilt (N), body rates (3 N), arena (3 N, if any), then the ECBF rows (K x n_active).
         """
-        n, nu = self.n, self.nu_total
-        X, S, G, dG = lin
-        J = S * self._sqrt_q_col
+        J = lin.S * self._sqrt_q_col
         H = J.T @ J
         H[self._diag] += self._r
-        f = J.T @ (self._sqrt_q * (X - x_ref)).reshape(-1) + self._r * (U - u_ref).reshape(-1)
-        S3 = S.reshape(n, 13, nu)
-        n_state = self._n_state_rows
-        n_rows = n_state + self.n_ecbf_nodes * n_active
-        A = np.empty((n_rows, nu))
-        lo = np.empty(n_rows)
-        up = np.empty(n_rows)
-        v = X[:, 3:6]
-        qx, qy = X[:, 7], X[:, 8]
-        # Speed: |v|^2 + 2 v' S_v d <= v_max^2.
-        np.einsum("ki,kij->kj", 2.0 * v, S3[:, 3:6, :], out=A[0:n])
-        up[0:n] = self.config.v_max_m_s ** 2 - np.sum(v * v, axis=1)
-        lo[0:n] = -INF
-        # Tilt: cos(tilt) = 1 - 2 (qx^2 + qy^2) >= cos(max_tilt).
-        A[n:2 * n] = -4.0 * (qx[:, None] * S3[:, 7, :] + qy[:, None] * S3[:, 8, :])
-        lo[n:2 * n] = self._cos_tilt - (1.0 - 2.0 * (qx * qx + qy * qy))
-        up[n:2 * n] = INF
-        # Body rates, two-sided.
-        r = 2 * n
-        A[r: r + 3 * n] = S[self._rate_rows]
-        omega = X[:, 10:13].reshape(-1)
-        lo[r: r + 3 * n] = -self._rate_max - omega
-        up[r: r + 3 * n] = self._rate_max - omega
-        r += 3 * n
-        if self._arena is not None:
-            A[r: r + 3 * n] = S[self._pos_rows]
-            pos = X[:, 0:3]
-            lo[r: r + 3 * n] = (self._arena[0] - pos).reshape(-1)
-            up[r: r + 3 * n] = (self._arena[1] - pos).reshape(-1)
-            r += 3 * n
-        scale = self._row_scale[:n_rows]
-        A[:n_state] *= scale[:n_state, None]
-        lo[:n_state] *= scale[:n_state]
-        up[:n_state] *= scale[:n_state]
+        ns = self._n_state_rows
+        A = np.empty((ns + self.n_ecbf_nodes * n_active, self.nu_total))
+        lo = np.empty(A.shape[0])
+        up = np.empty(A.shape[0])
+        A[:ns] = lin.rows
+        lo[:ns] = lin.lower
+        up[:ns] = lin.upper
         if n_active:
-            rows = np.matmul(dG[:, :, :13], S3[self.ecbf_nodes - 1])  # (K, n_active, 4N)
-            for kk, node in enumerate(self.ecbf_nodes):
-                rows[kk, :, 4 * node: 4 * node + 4] += dG[kk, :, 13:17]
-            A[r:] = ECBF_ROW_SCALE * rows.reshape(-1, nu)
-            lo[r:] = -ECBF_ROW_SCALE * G.reshape(-1)
-            up[r:] = INF
+            self._s_aug[:, :13, :] = lin.S.reshape(self.n, 13, self.nu_total)[self.ecbf_nodes - 1]
+            A[ns:] = np.matmul(lin.dG, self._s_aug).reshape(-1, self.nu_total)
+            lo[ns:] = -lin.G.reshape(-1)
+            up[ns:] = INF
         bl = np.maximum(self._umin - U, -trust_n).reshape(-1)
         bu = np.minimum(self._umax - U, trust_n).reshape(-1)
-        return H, f, A, np.concatenate([bu, up]), np.concatenate([bl, lo]), 1.0 / scale
+        return H, lin.grad, A, np.concatenate([bu, up]), np.concatenate([bl, lo])
 
-    def _solve_qp(self, H: Array, f: Array, A: Array, bu: Array, bl: Array,
-                  _row_weight: Array) -> tuple[Array, bool] | None:
-        """Solve with DAQP; returns the step and whether soft constraints were relaxed, or ``None`` on failure."""
+    def _solve_qp(self, n_active: int, H: Array, f: Array, A: Array, bu: Array,
+                  bl: Array) -> tuple[Array, bool] | None:
+        """Solve with DAQP; returns the step and whether soft rows were relaxed, or ``None`` (logged) on failure.
+
+        One DAQP workspace is kept per number of occupied slots (the QP's layout), so every solve is warm-started
+        from the previous active set of the same layout.
+        """
         nb = H.shape[0]
-        sense = np.zeros(len(bu), dtype=np.int32)
-        sense[nb:] = DAQP_SOFT
-        arena = slice(nb + 5 * self.n, nb + self._n_state_rows)
+        model = self._qp_models.get(n_active)
+        sense = np.full(len(bu), DAQP_SOFT, dtype=np.int32)
+        sense[:nb] = 0
+        arena = slice(nb + self._arena_rows.start, nb + self._arena_rows.stop)
         sense[arena] = 0
-        lam = self._qp_multipliers
-        if lam is not None and len(lam) == len(bu):
-            # Warm start from the previous active set (same layout): usually a handful of iterations.
-            active = lam != 0.0
-            sense[active] |= DAQP_ACTIVE
-            sense[active & (lam < 0.0)] |= DAQP_LOWER
-        x, _, exitflag, info = daqp.solve(H, f, A, bu, bl, sense, iter_limit=QP_ITERATION_LIMIT,
-                                          rho_soft=QP_RHO_SOFT)
+        if model is None:
+            model = daqp.Model()
+            model.settings = {"iter_limit": QP_ITERATION_LIMIT, "rho_soft": QP_RHO_SOFT}
+            if model.setup(H, f, A, bu, bl, sense)[0] < 0:
+                log.warning("DAQP setup failed")
+                return None
+            weights = np.concatenate([np.zeros(nb), self._row_penalty[: len(bu) - nb]])
+            rho = np.full(len(bu), QP_RHO_SOFT)
+            model.soft_weights(rho_l=rho, rho_u=rho, w_l=weights, w_u=weights)
+            self._qp_models[n_active] = model
+        else:
+            model.update(H=H, f=f, A=A, bupper=bu, blower=bl)
+        x, _, exitflag, _ = model.solve()
         if exitflag == DAQP_EXIT_INFEASIBLE and self._arena is not None:
-            sense[arena] |= DAQP_SOFT
             log.info("arena bounds unreachable within the trust region: solving with soft arena rows")
-            x, _, exitflag, info = daqp.solve(H, f, A, bu, bl, sense, iter_limit=QP_ITERATION_LIMIT,
-                                              rho_soft=QP_RHO_SOFT)
+            sense[arena] = DAQP_SOFT
+            model.update(sense=sense)
+            x, _, exitflag, _ = model.solve()
+            sense[arena] = 0
+            model.update(sense=sense)
         if exitflag < 1 or not np.all(np.isfinite(x)):
-            self._qp_multipliers = None
+            del self._qp_models[n_active]  # start the next solve of this layout from scratch
             log.warning("QP solver failed (DAQP exit flag %d)", exitflag)
             return None
-        self._qp_multipliers = np.asarray(info["lam"])
-        return np.asarray(x), exitflag == DAQP_EXIT_SOFT_OPTIMAL
+        return np.array(x), exitflag == DAQP_EXIT_SOFT_OPTIMAL
 
     # ------------------------------------------------------------------ fallback
     def _fallback_output(self, t_s: float, x0: Array, start: float, why: str) -> ControlOutput:

@@ -401,7 +401,7 @@ def run_simulation(
 
     from tqdm.auto import tqdm
 
-    bar = tqdm(total=round(n_ticks * period_s, 6), unit="s", desc=f"sim {mission.name}", disable=not progress,
+    bar = tqdm(total=n_ticks, unit_scale=period_s, unit="s", desc=f"sim {mission.name}", disable=not progress,
                bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.2f}/{total:.2f} s sim [{elapsed}<{remaining}]")
     loop_start = time.perf_counter()
     try:
@@ -437,7 +437,7 @@ def run_simulation(
             world.set_commands(thrusts)
             for _ in range(steps_per_tick):
                 world.step()
-            bar.update(period_s)
+            bar.update(1)
     except BaseException:
         stop_reason = "error"
         raise
@@ -483,7 +483,7 @@ def _summary(mission: MissionConfig, *, seed: int, limit_s: float, t_end: float,
     return {
         "mission": mission.name,
         "seed": int(seed),
-        "duration_s": float(t_end),
+        "duration_s": round(float(t_end), 9),
         "duration_limit_s": float(limit_s),
         "stop_reason": stop_reason,
         "vehicles": mission.n_vehicles,
@@ -494,14 +494,14 @@ def _summary(mission: MissionConfig, *, seed: int, limit_s: float, t_end: float,
         "min_margin_m": _json_number(monitor.min_margin_m),
         "min_distance_m": _json_number(min_distance),
         "goals_reached": goals.goals_reached,
-        "time_to_goal_s": goals.time_to_goal_s,
+        "time_to_goal_s": [None if t is None else round(t, 9) for t in goals.time_to_goal_s],
         "goal_distance_m": [float(d) for d in goals.distance_m],
         "left_arena": [entry.id for entry, left in zip(mission.vehicles, left_arena, strict=True) if left],
         "solve_ms": stats,
         "control_steps": int(times.size),
         "infeasible_steps": int(infeasible),
         "status_counts": dict(sorted(statuses.items())),
-        "events": [event.as_dict() for event in monitor.events[:MAX_SUMMARY_EVENTS]],
+        "events": [{**event.as_dict(), "t_s": round(event.t_s, 9)} for event in monitor.events[:MAX_SUMMARY_EVENTS]],
         "events_total": len(monitor.events),
         "pairs": monitor.pair_summary(),
         "controller": {
