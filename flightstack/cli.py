@@ -65,6 +65,51 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_emulate(args: argparse.Namespace) -> int:
+    from flightstack.config import load_mission, load_vehicle
+    from flightstack.emulator.emulator import Emulator, EmulatorConfig, EmulatorError, default_run_dir, line_mission
+    from flightstack.emulator.mocap import MocapConfig
+
+    if (args.mission is None) == (args.count is None):
+        print("flightstack emulate: give a MISSION file or --count N (not both)", file=sys.stderr)
+        return 2
+    if args.mission is not None:
+        mission = load_mission(args.mission)
+    else:
+        vehicle_file = args.vehicle or Path(__file__).resolve().parents[1] / "vehicles" / "voxl2_quad.yaml"
+        mission = line_mission(args.count, load_vehicle(vehicle_file))
+    overrides = {}
+    for item in args.param:
+        name, _, value = item.partition("=")
+        try:
+            overrides[name.strip()] = float(value)
+        except ValueError:
+            print(f"flightstack emulate: --param {item!r}: expected NAME=NUMBER", file=sys.stderr)
+            return 2
+    config = EmulatorConfig(
+        host=args.host, api_remote_base_port=args.api_port, gcs_remote_port=args.gcs_port,
+        api_local_base_port=args.api_local_port, gcs_local_base_port=args.gcs_local_port,
+        mocap_base_port=args.mocap_port, speedup=args.speedup, require_vision=args.require_vision,
+        legacy_actuator=args.legacy_actuator, seed=args.seed, param_overrides=overrides,
+        mocap=MocapConfig(rate_hz=args.mocap_rate, latency_s=args.mocap_latency, pos_noise_m=args.mocap_noise,
+                          dropout=args.mocap_dropout))
+    run_dir = args.out or default_run_dir(mission)
+    try:
+        emulator = Emulator(mission, config, run_dir=run_dir)
+    except EmulatorError as exc:
+        print(f"flightstack emulate: {exc}", file=sys.stderr)
+        return 2
+    log.warning("emulating %d vehicle(s) of %s; run folder %s; Ctrl-C stops", len(emulator.vehicles), mission.name,
+                run_dir)
+    try:
+        summary = emulator.run(duration_s=args.duration)
+    except KeyboardInterrupt:
+        summary = emulator.close()
+    print(json.dumps({key: summary[key] for key in ("mission", "vehicles", "world_time_s", "violations",
+                                                    "collisions", "min_margin_m", "loop")}, indent=2))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``flightstack`` argument parser with all subcommands."""
     parser = argparse.ArgumentParser(prog="flightstack", description=__doc__.splitlines()[0])
@@ -101,6 +146,33 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--mission", type=Path, default=None, help="take controller settings from this mission")
     b.add_argument("--json", action="store_true", help="print one JSON object")
     b.set_defaults(func=_cmd_bench)
+
+    p = sub.add_parser("emulate", help="PX4-like MAVLink emulator hosting every vehicle of a mission in real time")
+    p.add_argument("mission", type=Path, nargs="?", default=None, help="mission YAML file (or use --count)")
+    p.add_argument("--count", type=int, default=None, help="N vehicles on the floor on a line, 1.5 m apart")
+    p.add_argument("--vehicle", type=Path, default=None, help="vehicle file for --count (default voxl2_quad)")
+    p.add_argument("--speedup", type=float, default=1.0, help="world seconds per wall-clock second")
+    p.add_argument("--require-vision", action="store_true",
+                   help="mocap-lab setup: a position estimate only while fused vision input arrives")
+    p.add_argument("--legacy-actuator", action="store_true",
+                   help="honour SET_ACTUATOR_CONTROL_TARGET like PX4 <= v1.13 (current PX4 ignores it)")
+    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                   help="initial value of an emulated PX4 parameter, e.g. COM_OBL_RC_ACT=4 (repeatable)")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind and send to")
+    p.add_argument("--api-port", type=int, default=14540, help="vehicle k's API link sends to this port + k")
+    p.add_argument("--gcs-port", type=int, default=14550, help="ground-station links send to this port")
+    p.add_argument("--api-local-port", type=int, default=14580, help="local API port + k (0: any)")
+    p.add_argument("--gcs-local-port", type=int, default=18570, help="local GCS port + k (0: any)")
+    p.add_argument("--mocap-port", type=int, default=14640, help="vehicle k's mocap frames go to this port + k "
+                                                                 "(0: no mocap)")
+    p.add_argument("--mocap-rate", type=float, default=100.0, help="mocap frames per second")
+    p.add_argument("--mocap-latency", type=float, default=0.005, help="mocap latency (s)")
+    p.add_argument("--mocap-noise", type=float, default=0.0005, help="mocap position noise (m, std)")
+    p.add_argument("--mocap-dropout", type=float, default=0.0, help="probability that a mocap frame is lost")
+    p.add_argument("--duration", type=float, default=None, help="stop after this many world seconds")
+    p.add_argument("--seed", type=int, default=0, help="seed of the sensor and mocap noise")
+    p.add_argument("--out", type=Path, default=None, help="run folder (default runs/emulate-<mission>-<time>)")
+    p.set_defaults(func=_cmd_emulate)
     return parser
 
 

@@ -967,6 +967,18 @@ class MissionConfig(_Validated):
         """Largest obstacle radius, m (0 without obstacles)."""
         return max((obstacle.radius_m for obstacle in self.obstacles), default=0.0)
 
+    @property
+    def max_obstacle_speed_m_s(self) -> float:
+        """Largest speed any scripted obstacle reaches, m/s (0 when all are static)."""
+        speeds = [0.0]
+        for obstacle in self.obstacles:
+            motion = obstacle.motion
+            if motion.kind == "constant_velocity":
+                speeds.append(float(np.linalg.norm(motion.velocity_m_s)))
+            for (t0, p0), (t1, p1) in zip(motion.waypoints, motion.waypoints[1:]):
+                speeds.append(float(np.linalg.norm(np.subtract(p1, p0))) / (t1 - t0))
+        return max(speeds)
+
     def _check(self) -> None:
         self._check_timing()
         self._check_names()
@@ -1035,7 +1047,7 @@ class MissionConfig(_Validated):
 
 
 def auto_detection_ranges(controller: ControllerConfig, *, max_vehicle_radius_m: float,
-                          max_obstacle_radius_m: float) -> tuple[float, float]:
+                          max_obstacle_radius_m: float, max_obstacle_speed_m_s: float = 0.0) -> tuple[float, float]:
     """The paper's non-conservative discrete minimum detection ranges for these settings.
 
     Parameters
@@ -1046,13 +1058,16 @@ def auto_detection_ranges(controller: ControllerConfig, *, max_vehicle_radius_m:
         Largest vehicle radius of the team, m.
     max_obstacle_radius_m : float
         Largest obstacle radius, m (0 without obstacles).
+    max_obstacle_speed_m_s : float
+        Largest speed of a scripted (non-reacting) obstacle, m/s. The paper treats moving obstacles like
+        quadrotors that do not cooperate, so it adds to the relative speed of the obstacle bound.
 
     Returns
     -------
     quad_m : float
         Between quadrotors: ``v_rel,max = 2 v_max``, ``D = d_s + 2 r_max``.
     obstacle_m : float
-        To obstacles: ``v_rel,max = v_max``, ``D = d_so + r_max + r_o,max``.
+        To obstacles: ``v_rel,max = v_max + v_o,max``, ``D = d_so + r_max + r_o,max``.
 
     Raises
     ------
@@ -1068,7 +1083,7 @@ def auto_detection_ranges(controller: ControllerConfig, *, max_vehicle_radius_m:
             v_rel_max_m_s=2.0 * controller.v_max_m_s,
             required_distance_m=controller.safety_distance_quad_m + 2.0 * max_vehicle_radius_m, **common)
         obstacle = bounds.detection_range_bounds(
-            v_rel_max_m_s=controller.v_max_m_s,
+            v_rel_max_m_s=controller.v_max_m_s + max_obstacle_speed_m_s,
             required_distance_m=controller.safety_distance_obstacle_m + max_vehicle_radius_m + max_obstacle_radius_m,
             **common)
     except ValueError as exc:
@@ -1096,7 +1111,8 @@ def _resolve_auto(mission: MissionConfig) -> MissionConfig:
     if "auto" not in specs.values():
         return mission
     ranges = auto_detection_ranges(controller, max_vehicle_radius_m=mission.max_vehicle_radius_m,
-                                   max_obstacle_radius_m=mission.max_obstacle_radius_m)
+                                   max_obstacle_radius_m=mission.max_obstacle_radius_m,
+                                   max_obstacle_speed_m_s=mission.max_obstacle_speed_m_s)
     changes = {key: range_m for (key, spec), range_m in zip(specs.items(), ranges, strict=True) if spec == "auto"}
     return dataclasses.replace(mission, controller=dataclasses.replace(controller, **changes))
 

@@ -140,7 +140,8 @@ def build_function(make: Callable[[], object], key: str, name: str, in_shapes: l
         If the compiler fails on the generated code.
     """
     start = time.perf_counter()
-    digest = hashlib.sha256((key + opt_flags).encode()).hexdigest()[:20]
+    # The shapes are part of the key: a library loaded with buffers of the wrong size would corrupt memory.
+    digest = hashlib.sha256(repr((key, opt_flags, name, in_shapes, out_shapes)).encode()).hexdigest()[:20]
     folder = cache_dir() / f"{name}-{digest}"
     lib_path = folder / f"lib{name}.so"
     cc = _compiler() if compile_code else None

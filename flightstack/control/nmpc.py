@@ -7,11 +7,11 @@ Optimal control problem (one vehicle, horizon ``N`` intervals of ``dt``; paper s
   (single shooting, so the QP has only 4 N primal variables plus slacks);
 - cost: ``sum_k |x_k - x*_k|_Q^2 + |u_k - u*_k|_R^2`` with a terminal weight, ``x*`` from the minimum-jerk reference
   (position, velocity, the flat attitude of the reference acceleration) and ``u*`` its flat thrust;
-- constraints: motor-thrust bounds (hard); speed ``|v_k| <= v_max``, tilt, body-rate and arena bounds, and one ECBF
-  ``G_jk >= 0`` per detected neighbour ``j`` and node ``k = 1 .. N-1`` with the conservative relative velocity and
-  constant-velocity neighbours (:mod:`flightstack.control.ecbf`). These are *soft* in DAQP's sense: the QP
-  satisfies every one of them whenever that is possible (so its solution equals the hard-constrained one), and
-  only when they conflict does it relax them, by the least squared violation.
+- constraints: motor thrusts, body rates and the arena (floor, walls, ceiling) are hard; the speed limit
+  ``|v_k| <= v_max`` and the tilt limit share one slack; one ECBF ``G_jk >= 0`` per detected neighbour ``j`` at the
+  nodes ``k = 1 .. N-1``, with the conservative relative velocity and constant-velocity neighbours
+  (:mod:`flightstack.control.ecbf`), softened by one slack per neighbour. The slacks carry exact L1 penalties: the
+  solution equals the hard-constrained one whenever that is feasible.
 
 Neighbours enter through a fixed number of constraint slots (``max_constraints``), so the compiled problem never
 changes: the C code evaluates every slot and only the rows of occupied slots are handed to the QP.
@@ -64,30 +64,27 @@ Array = NDArray[np.float64]
 #: RK4 steps per shooting interval (one step over 0.1 s keeps rotations at 6 rad/s accurate to ~1e-3).
 RK4_SUBSTEPS = 1
 #: Bump when the generated functions change so cached compiled code is rebuilt.
-FORMULATION_VERSION = "condensed-ss-v6"
+FORMULATION_VERSION = "condensed-ss-v7"
 #: Slot parameters: other entity's position (3), velocity (3), required distance D (1).
 SLOT_PARAMS = 7
-#: Exact (L1) penalty weights of the soft constraints, per unit of each row's violation: speed (per m^2/s^2), tilt
-#: (per unit of cos), body rate (per rad/s), ECBF (per m^2 of G / alpha1), arena (per m). The same weights make the
-#: QP's soft-constraint penalties (DAQP's linear soft weights) and the SQP's merit function, so the QP minimizes a
-#: model of the merit (an Sl1QP method). Their order ranks the constraints when they conflict: the arena (hard
-#: unless the QP is infeasible), the model's validity limits (tilt, body rate), the barriers, the speed limit.
-SPEED_PENALTY = 1e3
-TILT_PENALTY = 1e5
-RATE_PENALTY = 1e5
+#: Exact (L1) penalties of the slack variables, which are shared by the merit function so that the QP minimizes a
+#: model of the merit (an Sl1QP method): per m^2 of ECBF violation (G / alpha1, one slack per neighbour), per unit
+#: of the relative speed/tilt violation (one slack shared by both), and per unit of an exact violation of the hard
+#: constraints (body rate in rad/s, arena in m) along a nonlinear rollout.
 ECBF_PENALTY = 1e5
-ARENA_PENALTY = 1e6
-#: DAQP's reciprocal quadratic weight of a soft row's violation (large: the penalty is essentially the L1 one).
-QP_RHO_SOFT = 1e6
-#: A nonlinear ECBF violation below this (m^2, G / alpha1) counts as satisfied.
+LIMIT_PENALTY = 1e4
+HARD_PENALTY = 1e6
+#: Small quadratic penalty on the slacks (keeps the QP Hessian positive definite).
+SLACK_QUADRATIC = 1e2
+#: A nonlinear ECBF violation below this (m^2, G / alpha1) counts as satisfied, and so does a QP slack below
+#: ``SLACK_TOLERANCE``.
 ECBF_TOLERANCE = 1e-4
+SLACK_TOLERANCE = 1e-6
 #: Arena walls are kept this far beyond the vehicle radius (m).
 ARENA_MARGIN_M = 0.1
 #: What DAQP takes as an infinite bound.
 INF = 1e30
-#: DAQP constraint-sense flags, exit flags and iteration cap.
-DAQP_SOFT = 8
-DAQP_EXIT_SOFT_OPTIMAL = 2
+#: DAQP exit flag of an infeasible problem, and iteration cap.
 DAQP_EXIT_INFEASIBLE = -1
 QP_ITERATION_LIMIT = 1000
 #: Trust region on the thrust change of one SQP iteration (N): initial, smallest, largest.
@@ -188,7 +185,7 @@ class _Linearization:
     ``X`` (N, 13) states at nodes 1..N; ``S`` (13 N, 4 N) sensitivities ``d x_{k+1, i} / d u_{j, l}`` at row
     ``13 k + i``, column ``4 j + l``; ``cost`` and ``grad`` (4 N) of the tracking cost; ``rows`` (n_state, 4 N)
     with ``lower``/``upper`` (n_state,): the linearized speed, tilt, body-rate and arena constraints
-    ``lower <= rows d <= upper``; ``state_penalty``: the weighted sum of their exact violations;
+    ``lower <= rows d <= upper``; ``state_penalty``: the merit's penalty of their exact violations;
     ``G`` (K, n_active) and ``dG`` (K, n_active, 17): ECBF values (``G / alpha1``, m^2) and gradients in
     ``(x_k, u_k)`` for the occupied slots.
     """
@@ -206,8 +203,8 @@ class _Linearization:
 
     @property
     def ecbf_violation(self) -> float:
-        """Sum of the exact ECBF violations (m^2)."""
-        return float(np.sum(np.maximum(0.0, -self.G)))
+        """Sum over neighbours of the largest exact ECBF violation along the plan (m^2)."""
+        return float(np.sum(np.max(np.maximum(0.0, -self.G), axis=0))) if self.G.size else 0.0
 
 
 class EcbfNmpc:
@@ -237,7 +234,7 @@ class EcbfNmpc:
         self.n = controller.n_intervals
         self.dt = controller.dt_s
         self.m_slots = controller.max_constraints
-        self.ecbf_nodes = np.arange(1, self.n)  # nodes that carry the ECBF (they have an input)
+        self.ecbf_nodes = np.arange(1, min(self.n, 5 + 1))  # nodes that carry the ECBF (they have an input)
         self.n_ecbf_nodes = len(self.ecbf_nodes)
         self.nu_total = 4 * self.n
         self._hover_n = quadrotor.hover_thrust_n(vehicle)
@@ -272,14 +269,11 @@ class EcbfNmpc:
         self._r = float(w.thrust)
         self._diag = np.diag_indices(self.nu_total)
         n, k = self.n, self.n_ecbf_nodes
-        self._row_penalty = np.concatenate([
-            np.full(n, SPEED_PENALTY),
-            np.full(n, TILT_PENALTY),
-            np.full(3 * n, RATE_PENALTY),
-            np.full(self._n_state_rows - 5 * n, ARENA_PENALTY),
-            np.full(k * self.m_slots, ECBF_PENALTY),
+        # Speed and tilt rows are made relative to their limits so that they can share one slack.
+        self._limit_scale = np.concatenate([
+            np.full(n, 1.0 / self.config.v_max_m_s ** 2),
+            np.full(n, 1.0 / (1.0 - math.cos(self.vehicle.max_tilt_rad))),
         ])
-        self._arena_rows = slice(5 * n, self._n_state_rows)
         # ECBF row of node k and slot j: d G / dU = dG/dx_k S_k + dG/du_k E_k, computed as one batched product
         # with the augmented sensitivity [S_k; E_k] (17 x 4N) whose E_k part never changes.
         self._s_aug = np.zeros((k, 17, self.nu_total))
@@ -295,8 +289,8 @@ class EcbfNmpc:
             "motor_thrust_max_n", "max_body_rate_rad_s", "max_tilt_rad")}
         key = "|".join([
             FORMULATION_VERSION, repr(vehicle_key),
-            repr((n, self.dt, m, self.config.alpha1, self.config.alpha2, self.config.v_max_m_s, RK4_SUBSTEPS,
-                  ecbf.NORM_EPS, self._arena is not None)),
+            repr((n, self.dt, m, self.ecbf_nodes.tolist(), self.config.alpha1, self.config.alpha2,
+                  self.config.v_max_m_s, RK4_SUBSTEPS, ecbf.NORM_EPS, self._arena is not None)),
             repr(self._q_nodes.tolist()), repr(self._r), _source_digest(),
         ])
         ns = self._n_state_rows
@@ -317,11 +311,12 @@ class EcbfNmpc:
                  self.build_info["cached"], self.build_info["backend"])
 
     def _make_dynamics(self):
-        """``(x0, U, ref, yaw_half, arena) -> (X, S, cost, grad, rows, lower, upper, violations)``.
+        """``(x0, U, ref, yaw_half, arena) -> (X, S, cost, grad, rows, lower, upper, penalty)``.
 
-        ``penalty`` is the weighted sum of the state constraints' exact violations along the rollout. ``ref`` (9, N)
-        is the reference position, velocity and acceleration at nodes 1..N; the attitude and thrust
-        references follow from the acceleration by differential flatness. ``S`` comes from the recursion
+        ``ref`` (9, N) is the reference position, velocity and acceleration at nodes 1..N; the attitude and thrust
+        references follow from the acceleration by differential flatness. ``penalty`` is the merit's penalty of the
+        state constraints' exact violations along the rollout (the largest relative speed/tilt violation and the
+        largest hard violation, weighted). ``S`` comes from the recursion
         ``S_{k+1} = A_k S_k + B_k E_k`` over each interval's Jacobians (dense products in the generated C).
         """
         import casadi as ca
@@ -369,7 +364,7 @@ class EcbfNmpc:
         grad = self._r * ca.vec(U)  # + the state part below, minus R u_ref
         rows = {"speed": [], "tilt": [], "rate": [], "pos": []}
         bounds = {"speed": [], "tilt": [], "rate": [], "pos": []}
-        viol_speed, viol_tilt, viol_rate, viol_arena = [], [], [], []
+        viol_soft, viol_hard = [], []
         x = x0
         sens = None
         for k in range(n):
@@ -398,16 +393,14 @@ class EcbfNmpc:
             bounds["rate"].append(ca.horzcat(-rate_max - c_val[2:5], rate_max - c_val[2:5]).T)
             rows["pos"].append(c_rows[5:8, :])
             bounds["pos"].append(ca.horzcat(arena[0:3] - c_val[5:8], arena[3:6] - c_val[5:8]).T)
-            viol_speed.append(ca.fmax(0, c_val[0] - v_max2))
-            viol_tilt.append(ca.fmax(0, cos_max - c_val[1]))
-            viol_rate.append(ca.sum1(ca.fmax(0, ca.fabs(c_val[2:5]) - rate_max)))
-            viol_arena.append(ca.sum1(ca.fmax(0, arena[0:3] - c_val[5:8]) + ca.fmax(0, c_val[5:8] - arena[3:6])))
+            viol_soft += [(c_val[0] - v_max2) / v_max2, (cos_max - c_val[1]) / (1.0 - cos_max)]
+            viol_hard.append(ca.fabs(c_val[2:5]) - rate_max)
+            if self._arena is not None:
+                viol_hard += [arena[0:3] - c_val[5:8], c_val[5:8] - arena[3:6]]
         groups = ["speed", "tilt", "rate"] + (["pos"] if self._arena is not None else [])
         all_rows = ca.vertcat(*[ca.vertcat(*rows[g]) for g in groups])
         all_bounds = ca.horzcat(*[ca.horzcat(*bounds[g]) for g in groups])  # (2, n_state)
-        penalty = SPEED_PENALTY * sum(viol_speed) + TILT_PENALTY * sum(viol_tilt) + RATE_PENALTY * sum(viol_rate)
-        if self._arena is not None:
-            penalty = penalty + ARENA_PENALTY * sum(viol_arena)
+        penalty = LIMIT_PENALTY * ca.mmax(ca.vertcat(0, *viol_soft)) + HARD_PENALTY * ca.mmax(ca.vertcat(0, *viol_hard))
         outputs = [ca.horzcat(*xs), ca.vertcat(*blocks), cost, grad, all_rows, all_bounds[0, :].T,
                    all_bounds[1, :].T, penalty]
         return ca.Function("fs_nmpc_dyn", [x0, U, ref, yaw_half, arena], [ca.densify(o) for o in outputs])
@@ -565,14 +558,14 @@ class EcbfNmpc:
         U = self._warm_start(t_s)
         lin = self._evaluate(x0, U, ref, slots, n_active)
         if n_active == 0:
-            sol = self._solve_qp(n_active, *self._qp(U, lin, n_active, math.inf))
-            if sol is None:
+            z = self._solve_qp(n_active, U, *self._qp(U, lin, n_active, math.inf))
+            if z is None:
                 return None
             # Real-time iteration: one full step, states predicted by the linearization.
-            d = sol[0]
+            d = z[: self.nu_total]
             U = np.clip(U + d.reshape(n, 4), self._umin, self._umax)
             lin.X = lin.X + (lin.S @ d).reshape(n, 13)
-            return U, lin, 1, sol[1]
+            return U, lin, 1, bool(z[-1] > SLACK_TOLERANCE)
         merit = self._merit(lin)
         iterations = 0
         relaxed = False
@@ -581,14 +574,15 @@ class EcbfNmpc:
         self._trust_n = min(TRUST_MAX_N, TRUST_REGROWTH * self._trust_n)
         for it in range(1, self.config.max_sqp_iterations + 1):
             qp = self._qp(U, lin, n_active, self._trust_n)
-            sol = self._solve_qp(n_active, *qp)
-            if sol is None:
+            z = self._solve_qp(n_active, U, *qp)
+            if z is None:
                 if it == 1:
                     return None
                 break
             iterations = it
-            d, qp_relaxed = sol
-            predicted = merit - self._model_merit(lin, qp, d)
+            d = z[: self.nu_total]
+            qp_relaxed = bool(np.max(z[self.nu_total:]) > SLACK_TOLERANCE)
+            predicted = merit - self._model_merit(lin, qp, z)
             U_try = np.clip(U + d.reshape(n, 4), self._umin, self._umax)
             lin_try = self._evaluate(x0, U_try, ref, slots, n_active)
             merit_try = self._merit(lin_try)
@@ -627,78 +621,88 @@ class EcbfNmpc:
             return math.inf
         return lin.cost + lin.state_penalty + ECBF_PENALTY * lin.ecbf_violation
 
-    def _model_merit(self, lin: _Linearization, qp: tuple[Array, Array, Array, Array, Array], d: Array) -> float:
-        """The merit the QP's linear-quadratic model predicts for the step ``d`` (4 N,)."""
-        H, _, A, bu, bl = qp
-        nb = len(d)
-        rows = A @ d
-        excess = np.maximum(bl[nb:] - rows, 0.0) + np.maximum(rows - bu[nb:], 0.0)
-        cost = lin.cost + float(lin.grad @ d + 0.5 * d @ (H @ d))
-        return cost + float(self._row_penalty[: len(excess)] @ excess)
+    def _model_merit(self, lin: _Linearization, qp: tuple[Array, Array, Array, Array, Array], z: Array) -> float:
+        """The merit the QP's linear-quadratic model predicts for its solution ``z = [d, slacks]``."""
+        H, f, _, _, _ = qp
+        nu = self.nu_total
+        d = z[:nu]
+        cost = lin.cost + float(lin.grad @ d + 0.5 * d @ (H[:nu, :nu] @ d))
+        return cost + float(f[nu:] @ z[nu:])
 
     def _qp(self, U: Array, lin: _Linearization, n_active: int,
             trust_n: float) -> tuple[Array, Array, Array, Array, Array]:
-        """The condensed QP in the thrust step ``d`` (4 N): ``min 0.5 d'Hd + f'd``, ``bl <= [d; A d] <= bu``.
+        """The condensed QP in ``z = [d (4 N), s_ecbf (n_active), s_limits]``, ``d`` the thrust step.
 
-        Rows: speed (N), tilt (N), body rates (3 N), arena (3 N, if any), then the ECBF rows (K x n_active).
+        ``min 0.5 z'Hz + f'z`` subject to ``bl <= [z; A z] <= bu``. Rows: speed (N) and tilt (N), relative to
+        their limits, sharing ``s_limits``; body rates (3 N) and arena (3 N, if any), hard and two-sided; the ECBF
+        rows (K x n_active), each softened by its neighbour's slack.
         """
+        nu, n = self.nu_total, self.n
+        nv = nu + n_active + 1
         J = lin.S * self._sqrt_q_col
-        H = J.T @ J
+        H = np.zeros((nv, nv))
+        H[:nu, :nu] = J.T @ J
         H[self._diag] += self._r
+        H[nu:, nu:][np.diag_indices(n_active + 1)] = SLACK_QUADRATIC
+        f = np.empty(nv)
+        f[:nu] = lin.grad
+        f[nu: nu + n_active] = ECBF_PENALTY
+        f[-1] = LIMIT_PENALTY
         ns = self._n_state_rows
-        A = np.empty((ns + self.n_ecbf_nodes * n_active, self.nu_total))
+        A = np.zeros((ns + self.n_ecbf_nodes * n_active, nv))
         lo = np.empty(A.shape[0])
         up = np.empty(A.shape[0])
-        A[:ns] = lin.rows
-        lo[:ns] = lin.lower
-        up[:ns] = lin.upper
+        scale = self._limit_scale
+        A[: 2 * n, :nu] = lin.rows[: 2 * n] * scale[:, None]
+        lo[: 2 * n] = lin.lower[: 2 * n] * scale
+        up[: 2 * n] = lin.upper[: 2 * n] * scale
+        A[:n, -1] = -1.0  # speed: row - s <= upper
+        A[n: 2 * n, -1] = 1.0  # tilt: row + s >= lower
+        A[2 * n: ns, :nu] = lin.rows[2 * n:]
+        lo[2 * n: ns] = lin.lower[2 * n:]
+        up[2 * n: ns] = lin.upper[2 * n:]
         if n_active:
-            self._s_aug[:, :13, :] = lin.S.reshape(self.n, 13, self.nu_total)[self.ecbf_nodes - 1]
-            A[ns:] = np.matmul(lin.dG, self._s_aug).reshape(-1, self.nu_total)
+            self._s_aug[:, :13, :] = lin.S.reshape(n, 13, nu)[self.ecbf_nodes - 1]
+            A[ns:, :nu] = np.matmul(lin.dG, self._s_aug).reshape(-1, nu)
+            A[ns:, nu: nu + n_active] = np.tile(np.eye(n_active), (self.n_ecbf_nodes, 1))
             lo[ns:] = -lin.G.reshape(-1)
             up[ns:] = INF
-        bl = np.maximum(self._umin - U, -trust_n).reshape(-1)
-        bu = np.minimum(self._umax - U, trust_n).reshape(-1)
-        return H, lin.grad, A, np.concatenate([bu, up]), np.concatenate([bl, lo])
+        bl = np.concatenate([np.maximum(self._umin - U, -trust_n).reshape(-1), np.zeros(n_active + 1)])
+        bu = np.concatenate([np.minimum(self._umax - U, trust_n).reshape(-1), np.full(n_active + 1, INF)])
+        return H, f, A, np.concatenate([bu, up]), np.concatenate([bl, lo])
 
-    def _solve_qp(self, n_active: int, H: Array, f: Array, A: Array, bu: Array,
-                  bl: Array) -> tuple[Array, bool] | None:
-        """Solve with DAQP; returns the step and whether soft rows were relaxed, or ``None`` (logged) on failure.
+    def _solve_qp(self, n_active: int, U: Array, H: Array, f: Array, A: Array, bu: Array,
+                  bl: Array) -> Array | None:
+        """Solve with DAQP; returns ``z`` or ``None`` (logged) on failure.
 
         One DAQP workspace is kept per number of occupied slots (the QP's layout), so every solve is warm-started
-        from the previous active set of the same layout.
+        from the previous active set of the same layout. If the hard rows cannot be met inside the trust region,
+        the QP is solved once more with the whole thrust range.
         """
-        nb = H.shape[0]
         model = self._qp_models.get(n_active)
-        sense = np.full(len(bu), DAQP_SOFT, dtype=np.int32)
-        sense[:nb] = 0
-        arena = slice(nb + self._arena_rows.start, nb + self._arena_rows.stop)
-        sense[arena] = 0
         if model is None:
             model = daqp.Model()
-            model.settings = {"iter_limit": QP_ITERATION_LIMIT, "rho_soft": QP_RHO_SOFT}
-            if model.setup(H, f, A, bu, bl, sense)[0] < 0:
+            model.settings = {"iter_limit": QP_ITERATION_LIMIT}
+            if model.setup(H, f, A, bu, bl)[0] < 0:
                 log.warning("DAQP setup failed")
                 return None
-            weights = np.concatenate([np.zeros(nb), self._row_penalty[: len(bu) - nb]])
-            rho = np.full(len(bu), QP_RHO_SOFT)
-            model.soft_weights(rho_l=rho, rho_u=rho, w_l=weights, w_u=weights)
             self._qp_models[n_active] = model
         else:
             model.update(H=H, f=f, A=A, bupper=bu, blower=bl)
-        x, _, exitflag, _ = model.solve()
-        if exitflag == DAQP_EXIT_INFEASIBLE and self._arena is not None:
-            log.info("arena bounds unreachable within the trust region: solving with soft arena rows")
-            sense[arena] = DAQP_SOFT
-            model.update(sense=sense)
-            x, _, exitflag, _ = model.solve()
-            sense[arena] = 0
-            model.update(sense=sense)
-        if exitflag < 1 or not np.all(np.isfinite(x)):
+        z, _, exitflag, _ = model.solve()
+        if exitflag == DAQP_EXIT_INFEASIBLE:
+            nu = self.nu_total
+            bu, bl = bu.copy(), bl.copy()
+            bu[:nu] = (self._umax - U).reshape(-1)
+            bl[:nu] = (self._umin - U).reshape(-1)
+            log.info("hard constraints unreachable within the trust region: solving over the whole thrust range")
+            model.update(bupper=bu, blower=bl)
+            z, _, exitflag, _ = model.solve()
+        if exitflag < 1 or not np.all(np.isfinite(z)):
             del self._qp_models[n_active]  # start the next solve of this layout from scratch
             log.warning("QP solver failed (DAQP exit flag %d)", exitflag)
             return None
-        return np.array(x), exitflag == DAQP_EXIT_SOFT_OPTIMAL
+        return np.array(z)
 
     # ------------------------------------------------------------------ fallback
     def _fallback_output(self, t_s: float, x0: Array, start: float, why: str) -> ControlOutput:

@@ -119,7 +119,8 @@ def apply_controller_overrides(mission: MissionConfig, overrides: Mapping[str, A
     if auto:
         ranges = dict(zip(_DETECTION_KEYS, auto_detection_ranges(
             new, max_vehicle_radius_m=mission.max_vehicle_radius_m,
-            max_obstacle_radius_m=mission.max_obstacle_radius_m), strict=True))
+            max_obstacle_radius_m=mission.max_obstacle_radius_m,
+            max_obstacle_speed_m_s=mission.max_obstacle_speed_m_s), strict=True))
         new = dataclasses.replace(new, **{key: ranges[key] for key in auto})
     return dataclasses.replace(mission, controller=new)
 

@@ -1,0 +1,504 @@
+"""The emulator process: every vehicle of a mission in one physics world, each a PX4-like MAVLink system.
+
+One thread runs one selector-based loop: the world is stepped at ``plant_dt_s`` (1 kHz) against the wall clock
+times ``speedup`` (catching up after a late wake-up, and giving up time rather than spiralling when it falls more
+than ``max_catch_up_s`` behind), and between steps every socket is drained without blocking. Each vehicle's
+autopilot turns its setpoints into motor commands before every step; after it, each vehicle sends the telemetry
+and mocap frames that are due.
+
+The run folder gets ``vehicle<k>_api.tlog``, ``vehicle<k>_gcs.tlog`` and ``vehicle<k>_mocap.tlog`` (both
+directions of the MAVLink links, the mocap frames sent), ``ground_truth.csv`` (true states, motor thrusts, armed
+flag, mode and landed state at ``truth_rate_hz``), ``distances.csv`` (every pair's distance at the same rate) and
+``summary.json`` (barrier violations, collisions, margins, hard landings, loop rate and real-time factor, packet
+counters, ports).
+"""
+
+from __future__ import annotations
+
+import csv
+import datetime as _dt
+import json
+import logging
+import math
+import os
+import selectors
+import threading
+import time
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from flightstack.comms.mavlink import MavlinkError, TlogWriter, UdpEndpoint, unix_time_us
+from flightstack.config import (
+    ArenaConfig,
+    ConfigError,
+    MissionConfig,
+    VehicleConfig,
+    VehicleEntry,
+)
+from flightstack.emulator.autopilot import Autopilot
+from flightstack.emulator.mocap import MocapConfig, MocapPublisher
+from flightstack.emulator.params import ParameterError, ParameterStore, default_param_specs, hover_collective
+from flightstack.emulator.physics import GroundedWorld, ground_states
+from flightstack.emulator.telemetry import ImuNoise
+from flightstack.emulator.vehicle import API_LINK_RATES_HZ, GCS_LINK_RATES_HZ, EmulatedVehicle, GlobalOrigin, Link
+from flightstack.sim.metrics import SafetyMonitor
+from flightstack.sim.world import World
+
+__all__ = ["COUNT_SPACING_M", "Emulator", "EmulatorConfig", "EmulatorError", "line_mission"]
+
+log = logging.getLogger(__name__)
+
+Array = NDArray[np.float64]
+
+#: Spacing of the vehicles of ``flightstack emulate --count N``, m.
+COUNT_SPACING_M = 1.5
+_REPORT_EVERY_S = 10.0
+
+
+class EmulatorError(Exception):
+    """The emulator cannot start (a port is taken, the run folder cannot be written)."""
+
+
+@dataclass(frozen=True)
+class EmulatorConfig:
+    """How the emulator is wired and how real its clock and sensors are.
+
+    Attributes
+    ----------
+    host : str
+        Address every socket binds to and sends to (loopback by default).
+    api_remote_base_port : int
+        Vehicle ``k``'s API/offboard link sends to ``api_remote_base_port + k`` (PX4 SITL: 14540).
+    gcs_remote_port : int
+        Every vehicle's ground-station link sends here (14550).
+    api_local_base_port, gcs_local_base_port : int
+        Local ports of those links, ``+ k`` per vehicle (PX4 SITL: 14580, 18570); 0 lets the system choose.
+    mocap_base_port : int
+        Vehicle ``k``'s mocap frames go to ``mocap_base_port + k`` (14640); 0 disables the mocap streams.
+    mocap : MocapConfig
+        Mocap rate, latency, noise and dropouts.
+    speedup : float
+        World seconds per wall-clock second.
+    require_vision : bool
+        The mocap-lab setup: a position estimate only while fused vision arrives (``EMU_REQ_VISION``).
+    legacy_actuator : bool
+        Honour ``SET_ACTUATOR_CONTROL_TARGET`` like PX4 <= v1.13 (``EMU_LEGACY_ACT``).
+    param_overrides : mapping of str to float
+        Initial values of any emulated parameter, for every vehicle.
+    seed : int
+        Seed of the sensor and mocap noise.
+    imu_noise : ImuNoise
+        Noise of HIGHRES_IMU.
+    floor_z_m : float
+        Floor height (ENU z), m.
+    truth_rate_hz : float
+        Ground-truth recording rate, Hz.
+    max_catch_up_s : float
+        Largest lag behind the wall clock that is caught up; beyond it world time slips (counted, logged).
+    tlogs : bool
+        Write ``.tlog`` files.
+    origin : GlobalOrigin
+        Earth position of the local origin (HOME_POSITION).
+    """
+
+    host: str = "127.0.0.1"
+    api_remote_base_port: int = 14540
+    gcs_remote_port: int = 14550
+    api_local_base_port: int = 14580
+    gcs_local_base_port: int = 18570
+    mocap_base_port: int = 14640
+    mocap: MocapConfig = field(default_factory=MocapConfig)
+    speedup: float = 1.0
+    require_vision: bool = False
+    legacy_actuator: bool = False
+    param_overrides: Mapping[str, float] = field(default_factory=dict)
+    seed: int = 0
+    imu_noise: ImuNoise = field(default_factory=ImuNoise)
+    floor_z_m: float = 0.0
+    truth_rate_hz: float = 100.0
+    max_catch_up_s: float = 0.05
+    tlogs: bool = True
+    origin: GlobalOrigin = field(default_factory=GlobalOrigin)
+
+    def __post_init__(self) -> None:
+        for key in ("api_remote_base_port", "gcs_remote_port", "api_local_base_port", "gcs_local_base_port",
+                    "mocap_base_port"):
+            port = getattr(self, key)
+            if not isinstance(port, int) or not 0 <= port <= 65535:
+                raise ConfigError("not a UDP port", key_path=key, value=port, allowed="an integer 0..65535")
+        for key, low in (("speedup", 0.0), ("truth_rate_hz", 0.0), ("max_catch_up_s", 0.0)):
+            value = getattr(self, key)
+            if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= low:
+                raise ConfigError("out of range", key_path=key, value=value, allowed=f"a finite number > {low:g}")
+        object.__setattr__(self, "param_overrides", dict(self.param_overrides))
+
+
+def line_mission(count: int, vehicle: VehicleConfig, *, spacing_m: float = COUNT_SPACING_M,
+                 duration_s: float = 3600.0) -> MissionConfig:
+    """A mission of ``count`` vehicles on the floor along the x axis, ``spacing_m`` apart, centred on the origin.
+
+    Parameters
+    ----------
+    count : int
+        Number of vehicles, >= 1.
+    vehicle : VehicleConfig
+        Their airframe.
+    spacing_m : float
+        Distance between neighbours, m.
+    duration_s : float
+        The mission's time limit (the emulator runs until stopped anyway).
+
+    Returns
+    -------
+    MissionConfig
+    """
+    if not isinstance(count, int) or count < 1:
+        raise ConfigError("not a vehicle count", key_path="count", value=count, allowed="an integer >= 1")
+    xs = (np.arange(count) - (count - 1) / 2.0) * spacing_m
+    half = max(5.0, float(np.max(np.abs(xs))) + 5.0)
+    entries = tuple(VehicleEntry(id=k, start_m=(float(x), 0.0, 0.0), goal_m=(float(x), 0.0, 1.5), vehicle=vehicle)
+                    for k, x in enumerate(xs))
+    return MissionConfig(name=f"line{count}", duration_s=duration_s,
+                         arena=ArenaConfig(min_m=(-half, -half, 0.0), max_m=(half, half, 5.0)), vehicles=entries)
+
+
+def default_run_dir(mission: MissionConfig, root: str | os.PathLike[str] = "runs") -> Path:
+    """``runs/emulate-<mission>-<YYYYmmdd-HHMMSS>`` (``-2``, ``-3``, ... if it exists)."""
+    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in mission.name)
+    base = Path(root) / f"emulate-{safe}-{stamp}"
+    candidate, k = base, 1
+    while candidate.exists():
+        k += 1
+        candidate = base.with_name(f"{base.name}-{k}")
+    return candidate
+
+
+class Emulator:
+    """Every vehicle of a mission as a PX4-like MAVLink system in one real-time physics world.
+
+    Parameters
+    ----------
+    mission : MissionConfig
+        Vehicles (placed on the floor below their start positions, with their yaw), obstacles, ``plant_dt_s``.
+    config : EmulatorConfig
+        Ports, clock, sensors.
+    run_dir : str or Path
+        Run folder (created).
+
+    Raises
+    ------
+    EmulatorError
+        If a socket cannot be bound or the run folder cannot be written.
+
+    Notes
+    -----
+    Use :meth:`run` in the foreground (the CLI), or :meth:`start` / :meth:`stop` to run it in a background thread
+    (tests). :meth:`close` (called by :meth:`run` and :meth:`stop`) writes the ground truth and the summary.
+    """
+
+    def __init__(self, mission: MissionConfig, config: EmulatorConfig | None = None, *,
+                 run_dir: str | os.PathLike[str]) -> None:
+        self.mission = mission
+        self.config = config or EmulatorConfig()
+        self.run_dir = Path(run_dir)
+        try:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise EmulatorError(f"cannot create the run folder {self.run_dir}: {exc.strerror or exc}") from None
+        cfg = self.config
+        starts = np.array([e.start_m for e in mission.vehicles], dtype=float)
+        yaws = np.array([e.yaw_rad for e in mission.vehicles], dtype=float)
+        self.world = World(mission, initial_states=ground_states(starts, yaws, cfg.floor_z_m))
+        self.ground = GroundedWorld(self.world, cfg.floor_z_m)
+        self.safety = SafetyMonitor.from_pairs(self.world.pairs)
+        self.world.add_step_listener(self.safety.update)
+        self.epoch_us = unix_time_us()
+        self.selector = selectors.DefaultSelector()
+        self.vehicles: list[EmulatedVehicle] = []
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._closed = False
+        self._truth_rows: list[Array] = []
+        self._distance_rows: list[Array] = []
+        self._truth_every = max(1, round(1.0 / (cfg.truth_rate_hz * self.world.plant_dt_s)))
+        self.stats: dict[str, Any] = {"steps": 0, "slipped_s": 0.0, "slips": 0, "wall_s": 0.0, "world_s": 0.0,
+                                      "achieved_rate_hz": 0.0, "real_time_factor": 0.0, "max_lag_s": 0.0}
+        try:
+            for k, entry in enumerate(mission.vehicles):
+                self.vehicles.append(self._make_vehicle(k, entry))
+        except (MavlinkError, ParameterError) as exc:
+            self._close_sockets()
+            raise EmulatorError(str(exc)) from None
+        self.ready = threading.Event()
+
+    # ------------------------------------------------------------------ construction
+    def _make_vehicle(self, k: int, entry: VehicleEntry) -> EmulatedVehicle:
+        cfg = self.config
+        vehicle = entry.vehicle
+        hover = min(0.8, max(0.1, hover_collective(vehicle.mass_kg, vehicle.motor_thrust_max_n)))
+        params = ParameterStore(default_param_specs(system_id=k + 1, thrust_model_factor=vehicle.thrust_model_factor,
+                                                    hover_thrust=hover, require_vision=cfg.require_vision,
+                                                    legacy_actuator=cfg.legacy_actuator))
+        for name, value in cfg.param_overrides.items():
+            params.set(name, value)
+        state = self.ground.states[k]
+        autopilot = Autopilot(vehicle, params, home_enu_m=state[0:3].copy(), home_yaw_rad=entry.yaw_rad,
+                              plant_dt_s=self.world.plant_dt_s)
+        autopilot.state = state.copy()
+        name = self.world.vehicle_names[k]
+
+        def tlog(kind: str) -> TlogWriter | None:
+            return TlogWriter(self.run_dir / f"vehicle{k}_{kind}.tlog") if cfg.tlogs else None
+
+        def local(base: int) -> int:
+            return base + k if base else 0
+
+        api = Link("api", UdpEndpoint(cfg.host, local(cfg.api_local_base_port)),
+                   (cfg.host, cfg.api_remote_base_port + k), dict(API_LINK_RATES_HZ), tlog("api"))
+        gcs = Link("gcs", UdpEndpoint(cfg.host, local(cfg.gcs_local_base_port)), (cfg.host, cfg.gcs_remote_port),
+                   dict(GCS_LINK_RATES_HZ), tlog("gcs"))
+        rng = np.random.default_rng([cfg.seed, k])
+        mocap = None
+        if cfg.mocap_base_port and cfg.mocap.rate_hz > 0:
+            mocap = MocapPublisher(cfg.mocap, UdpEndpoint(cfg.host, 0), (cfg.host, cfg.mocap_base_port + k),
+                                   epoch_us=self.epoch_us, rng=np.random.default_rng([cfg.seed, k, 1]),
+                                   tlog=tlog("mocap"))
+        vehicle_obj = EmulatedVehicle(k, name, autopilot, params, [api, gcs], mocap=mocap, origin=cfg.origin,
+                                      imu_noise=cfg.imu_noise, rng=rng)
+        vehicle_obj.state = state.copy()
+        for link in (api, gcs):
+            self.selector.register(link.endpoint.sock, selectors.EVENT_READ, (vehicle_obj, link))
+        if mocap is not None:
+            self.selector.register(mocap.endpoint.sock, selectors.EVENT_READ, None)
+        log.info("%s: MAVLink system %d, API link %s:%d -> %s:%d, GCS link %s:%d -> %s:%d", name,
+                 vehicle_obj.system_id, *api.endpoint.address, *api.remote, *gcs.endpoint.address, *gcs.remote)
+        return vehicle_obj
+
+    def ports(self) -> list[dict[str, Any]]:
+        """Per vehicle: system id and the local and remote addresses of its links and mocap stream."""
+        out = []
+        for v in self.vehicles:
+            entry: dict[str, Any] = {"vehicle": v.name, "system_id": v.system_id}
+            for link in v.links:
+                entry[f"{link.name}_local"] = list(link.endpoint.address)
+                entry[f"{link.name}_remote"] = list(link.remote)
+            if v.mocap is not None:
+                entry["mocap_destination"] = list(v.mocap.destination)
+            out.append(entry)
+        return out
+
+    # ------------------------------------------------------------------ loop
+    def run(self, duration_s: float | None = None) -> dict[str, Any]:
+        """Run in the calling thread until :meth:`stop`, Ctrl-C or ``duration_s`` world seconds; then close.
+
+        Returns
+        -------
+        dict
+            The contents of ``summary.json``.
+        """
+        try:
+            self._loop(duration_s)
+        finally:
+            summary = self.close()
+        return summary
+
+    def start(self, duration_s: float | None = None) -> None:
+        """Run the loop in a background thread (returns once the loop has started)."""
+        self._thread = threading.Thread(target=self._loop, args=(duration_s,), name="flightstack-emulator",
+                                        daemon=True)
+        self._thread.start()
+        self.ready.wait(5.0)
+
+    def stop(self) -> dict[str, Any]:
+        """Stop the loop, join its thread and close (write the run folder); returns the summary."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(10.0)
+        return self.close()
+
+    def _loop(self, duration_s: float | None) -> None:
+        wall0 = time.perf_counter()
+        t0 = self.world.time_s
+        self._tick_vehicles()
+        self.ready.set()
+        try:
+            self._run_steps(duration_s, wall0, t0)
+        finally:
+            self._finish_stats(wall0, t0)
+
+    def _run_steps(self, duration_s: float | None, wall0: float, t0: float) -> None:
+        cfg = self.config
+        world = self.world
+        dt = world.plant_dt_s
+        max_steps = max(1, int(cfg.max_catch_up_s / dt))
+        offset = 0.0  # wall seconds given up after falling behind
+        next_report = wall0 + _REPORT_EVERY_S
+        steps_at_report, world_at_report, wall_at_report = 0, t0, wall0
+        while not self._stop.is_set():
+            if duration_s is not None and world.time_s - t0 >= duration_s - 1e-9:
+                break
+            now = time.perf_counter()
+            target = t0 + (now - wall0 - offset) * cfg.speedup
+            due = math.floor((target - world.time_s) / dt + 1e-9)
+            if due > max_steps:
+                skipped = due - max_steps
+                offset += skipped * dt / cfg.speedup
+                self.stats["slips"] += 1
+                self.stats["slipped_s"] += skipped * dt
+                due = max_steps
+            self.stats["max_lag_s"] = max(self.stats["max_lag_s"], max(0.0, due - 1) * dt)
+            for _ in range(max(0, due)):
+                self._physics_step()
+            self._poll(0.0)
+            now = time.perf_counter()
+            wait = (world.time_s + dt - t0) / cfg.speedup + wall0 + offset - now
+            if wait > 0:
+                self._poll(wait)
+            if now >= next_report:
+                rate = (self.stats["steps"] - steps_at_report) / (now - wall_at_report)
+                rtf = (world.time_s - world_at_report) / (now - wall_at_report)
+                log.info("physics %.0f Hz (target %.0f Hz), real-time factor %.3f (speedup %g), slips %d",
+                         rate, cfg.speedup / dt, rtf, cfg.speedup, self.stats["slips"])
+                steps_at_report, world_at_report, wall_at_report = self.stats["steps"], world.time_s, now
+                next_report = now + _REPORT_EVERY_S
+
+    def _finish_stats(self, wall0: float, t0: float) -> None:
+        world = self.world
+        wall = time.perf_counter() - wall0
+        self.stats["wall_s"] = wall
+        self.stats["world_s"] = world.time_s - t0
+        self.stats["achieved_rate_hz"] = self.stats["steps"] / wall if wall > 0 else 0.0
+        self.stats["real_time_factor"] = self.stats["world_s"] / wall if wall > 0 else 0.0
+        log.info("emulator stopped: %d steps in %.2f s wall, physics %.0f Hz, real-time factor %.3f, slipped %.3f s",
+                 self.stats["steps"], wall, self.stats["achieved_rate_hz"], self.stats["real_time_factor"],
+                 self.stats["slipped_s"])
+
+    def _physics_step(self) -> None:
+        world = self.world
+        ground = self.ground
+        t = world.time_s
+        states = ground.states
+        for i, v in enumerate(self.vehicles):
+            world.set_vehicle_command(i, v.autopilot.step(t, states[i], bool(ground.on_ground[i])))
+        ground.step()
+        self.stats["steps"] += 1
+        if self.stats["steps"] % self._truth_every == 0:
+            self._record_truth()
+        self._tick_vehicles()
+
+    def _tick_vehicles(self) -> None:
+        t = self.world.time_s
+        for i, v in enumerate(self.vehicles):
+            v.tick(t, self.ground.states[i], self.ground.acc_enu_m_s2[i])
+
+    def _poll(self, timeout_s: float) -> None:
+        try:
+            events = self.selector.select(timeout_s)
+        except (OSError, ValueError):  # closed during shutdown
+            return
+        t = self.world.time_s
+        for key, _ in events:
+            owner = key.data
+            if owner is None:  # a mocap socket: nothing is expected on it, drain and drop
+                sock = key.fileobj
+                try:
+                    while sock.recv(65535):  # type: ignore[union-attr]
+                        pass
+                except OSError:
+                    pass
+                continue
+            vehicle, link = owner
+            for data, addr in link.endpoint.receive():
+                vehicle.handle_datagram(link, data, addr, t)
+
+    # ------------------------------------------------------------------ ground truth
+    def _record_truth(self) -> None:
+        world = self.world
+        states = self.ground.states
+        thrusts = world.motor_thrusts()
+        flags = np.array([[v.autopilot.armed, v.autopilot.mode[0], v.autopilot.mode[1], v.autopilot.landed]
+                          for v in self.vehicles], dtype=float)
+        row = np.concatenate([[world.time_s], np.hstack([states, thrusts, flags]).reshape(-1),
+                              world.obstacle_positions().reshape(-1)])
+        self._truth_rows.append(row)
+        self._distance_rows.append(np.concatenate([[world.time_s], world.pair_distances()]))
+
+    def _close_sockets(self) -> None:
+        for v in self.vehicles:
+            v.close()
+        self.selector.close()
+
+    def close(self) -> dict[str, Any]:
+        """Close every socket and log, write ``ground_truth.csv``, ``distances.csv`` and ``summary.json``."""
+        if self._closed:
+            return self._summary
+        self._closed = True
+        self._record_truth()
+        self._close_sockets()
+        self._write_truth()
+        self._summary = self.summary()
+        with (self.run_dir / "summary.json").open("w") as stream:
+            json.dump(self._summary, stream, indent=2, allow_nan=False, default=_json_default)
+            stream.write("\n")
+        return self._summary
+
+    def _write_truth(self) -> None:
+        axes = ("x", "y", "z")
+        header = ["t_s"]
+        for name in self.world.vehicle_names:
+            header += [f"{name}_pos_{a}_m" for a in axes] + [f"{name}_vel_{a}_m_s" for a in axes]
+            header += [f"{name}_q_{c}" for c in "wxyz"] + [f"{name}_omega_{a}_rad_s" for a in axes]
+            header += [f"{name}_thrust_{m}_n" for m in range(4)]
+            header += [f"{name}_armed", f"{name}_main_mode", f"{name}_sub_mode", f"{name}_landed"]
+        for name in self.world.obstacle_names:
+            header += [f"{name}_pos_{a}_m" for a in axes]
+        with (self.run_dir / "ground_truth.csv").open("w", newline="") as stream:
+            writer = csv.writer(stream)
+            writer.writerow(header)
+            writer.writerows([format(v, ".9g") for v in row] for row in self._truth_rows)
+        with (self.run_dir / "distances.csv").open("w", newline="") as stream:
+            writer = csv.writer(stream)
+            writer.writerow(["t_s", *[f"{name}_m" for name in self.world.pairs.names]])
+            writer.writerows([format(v, ".9g") for v in row] for row in self._distance_rows)
+
+    def summary(self) -> dict[str, Any]:
+        """Ground-truth safety results, loop statistics and per-vehicle counters (JSON-ready)."""
+        safety = self.safety
+        margin = safety.min_margin_m
+        return {
+            "mission": self.mission.name,
+            "vehicles": len(self.vehicles),
+            "world_time_s": self.world.time_s,
+            "violations": safety.violations,
+            "collisions": safety.collisions,
+            "min_margin_m": margin if math.isfinite(margin) else None,
+            "pairs": safety.pair_summary(),
+            "events": [e.as_dict() for e in safety.events[:100]],
+            "hard_landings": [asdict(i) for i in self.ground.impacts],
+            "loop": dict(self.stats),
+            "mocap_epoch_us": self.epoch_us,
+            "ports": self.ports(),
+            "vehicle_counters": {v.name: {**dict(v.counters), "tx_api": v.links[0].sent, "tx_gcs": v.links[1].sent,
+                                          "vision_fused": v.autopilot.vision.fused,
+                                          "vision_rejected": dict(v.autopilot.vision.rejected)}
+                                 for v in self.vehicles},
+            "config": {"speedup": self.config.speedup, "require_vision": self.config.require_vision,
+                       "legacy_actuator": self.config.legacy_actuator, "seed": self.config.seed,
+                       "mocap": asdict(self.config.mocap)},
+        }
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, (np.integer,)):
+        return int(value)
+    if isinstance(value, (np.floating,)):
+        return float(value) if math.isfinite(value) else None
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    return str(value)

@@ -1,0 +1,705 @@
+"""One emulated PX4 vehicle on MAVLink: its links, the messages it answers and the telemetry it streams.
+
+An :class:`EmulatedVehicle` owns two MAVLink links like a PX4 SITL instance (system id ``k + 1``, component 1):
+
+- the API/offboard link (``onboard`` mode rates), sending to ``host:14540+k`` by default;
+- the ground-station link (``normal`` mode rates), sending to ``host:14550``.
+
+Each link talks first (heartbeats to its configured remote), answers every request to the address it came from and
+keeps streaming to the addresses it has heard from in the last few seconds. Incoming packets are decoded one
+datagram at a time by the adapter; malformed, truncated and unknown packets are counted and dropped, and an
+exception in any handler is counted and logged, never raised into the emulator loop. Both directions are written
+to one ``.tlog`` per link.
+
+The flight logic lives in :class:`~flightstack.emulator.autopilot.Autopilot`; this module only translates
+between MAVLink (NED/FRD) and it (ENU/FLU) through :mod:`flightstack.frames`.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from flightstack import frames
+from flightstack.comms.mavlink import (
+    PARAM_TYPE_FLOAT,
+    PARAM_TYPE_INT32,
+    MavlinkCodec,
+    TlogWriter,
+    UdpEndpoint,
+    mav,
+    param_from_wire,
+    param_id_text,
+    param_to_wire,
+    px4_custom_mode,
+    px4_mode_parts,
+)
+from flightstack.emulator import telemetry
+from flightstack.emulator.autopilot import (
+    KIND_ACTUATOR,
+    KIND_ATTITUDE,
+    KIND_BODY_RATE,
+    KIND_POSITION,
+    KIND_VELOCITY,
+    MODE_OFFBOARD,
+    RESULT_ACCEPTED,
+    RESULT_DENIED,
+    RESULT_UNSUPPORTED,
+    Autopilot,
+    Setpoint,
+)
+from flightstack.emulator.mocap import MocapPublisher
+from flightstack.emulator.params import ParameterError, ParameterStore
+from flightstack.emulator.telemetry import ImuNoise
+
+Array = NDArray[np.float64]
+
+log = logging.getLogger(__name__)
+
+#: Streams of a PX4 ``onboard`` link (what a companion computer sees), Hz.
+API_LINK_RATES_HZ: dict[str, float] = {
+    "HEARTBEAT": 1.0, "SYS_STATUS": 5.0, "EXTENDED_SYS_STATE": 5.0, "ATTITUDE": 100.0, "ATTITUDE_QUATERNION": 50.0,
+    "LOCAL_POSITION_NED": 30.0, "ODOMETRY": 30.0, "HIGHRES_IMU": 50.0, "HOME_POSITION": 0.5, "TIMESYNC": 10.0,
+}
+#: Streams of a PX4 SITL ground-station link, Hz.
+GCS_LINK_RATES_HZ: dict[str, float] = {
+    "HEARTBEAT": 1.0, "SYS_STATUS": 1.0, "EXTENDED_SYS_STATE": 1.0, "ATTITUDE": 50.0, "ATTITUDE_QUATERNION": 10.0,
+    "LOCAL_POSITION_NED": 50.0, "ODOMETRY": 0.0, "HIGHRES_IMU": 0.0, "HOME_POSITION": 0.5, "TIMESYNC": 0.0,
+}
+#: Message names that can be streamed or requested once, by message id.
+STREAM_IDS: dict[int, str] = {getattr(mav, f"MAVLINK_MSG_ID_{name}"): name for name in API_LINK_RATES_HZ}
+
+PEER_TIMEOUT_S = 5.0  # stop streaming to an address not heard from for this long (the configured remote stays)
+_QUAD_TYPES = frozenset({mav.MAV_TYPE_QUADROTOR, mav.MAV_TYPE_HEXAROTOR, mav.MAV_TYPE_OCTOROTOR,
+                         mav.MAV_TYPE_TRICOPTER, mav.MAV_TYPE_HELICOPTER, mav.MAV_TYPE_COAXIAL})
+_INT32_NAN_BITS = 0x7FF80000
+_SENSORS_ALWAYS = (mav.MAV_SYS_STATUS_SENSOR_3D_GYRO | mav.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+                   | mav.MAV_SYS_STATUS_SENSOR_3D_MAG | mav.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+                   | mav.MAV_SYS_STATUS_AHRS | mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS)
+_CAPABILITIES = (mav.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | mav.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+                 | mav.MAV_PROTOCOL_CAPABILITY_MISSION_INT | mav.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                 | mav.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+                 | mav.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+                 | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED | mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2)
+_FLIGHT_SW_VERSION = 1 << 24 | 15 << 16 | 0 << 8 | 255  # reports PX4 v1.15.0 (official)
+
+
+@dataclass(frozen=True)
+class GlobalOrigin:
+    """Where the local frame's origin is on Earth (for HOME_POSITION), PX4 SITL's default home.
+
+    Attributes
+    ----------
+    lat_deg, lon_deg, alt_amsl_m : float
+    """
+
+    lat_deg: float = 47.397742
+    lon_deg: float = 8.545594
+    alt_amsl_m: float = 488.0
+
+
+@dataclass
+class Link:
+    """One MAVLink link of a vehicle: a socket, its configured remote, the peers heard and the stream schedule.
+
+    Attributes
+    ----------
+    name : str
+        ``'api'`` or ``'gcs'``.
+    endpoint : UdpEndpoint
+    remote : tuple of (str, int)
+        Where it talks first.
+    intervals_s : dict
+        Current interval of each stream (``inf`` = off).
+    tlog : TlogWriter or None
+    """
+
+    name: str
+    endpoint: UdpEndpoint
+    remote: tuple[str, int]
+    default_rates_hz: dict[str, float]
+    tlog: TlogWriter | None = None
+    peers: dict[tuple[str, int], float] = field(default_factory=dict)
+    intervals_s: dict[str, float] = field(default_factory=dict)
+    next_due_s: dict[str, float] = field(default_factory=dict)
+    sent: int = 0
+
+    def __post_init__(self) -> None:
+        for name, rate in self.default_rates_hz.items():
+            self.set_rate(name, rate, 0.0)
+
+    def set_rate(self, name: str, rate_hz: float, now_s: float) -> None:
+        """Stream ``name`` at ``rate_hz`` (0: off)."""
+        self.intervals_s[name] = 1.0 / rate_hz if rate_hz > 0.0 else math.inf
+        self.next_due_s[name] = now_s
+
+    def destinations(self, now_s: float) -> list[tuple[str, int]]:
+        """The configured remote and every peer heard from recently."""
+        out = [self.remote]
+        for addr, heard in list(self.peers.items()):
+            if now_s - heard > PEER_TIMEOUT_S:
+                del self.peers[addr]
+            elif addr != self.remote:
+                out.append(addr)
+        return out
+
+
+class EmulatedVehicle:
+    """One PX4-like vehicle: MAVLink links in front of an :class:`Autopilot`.
+
+    Parameters
+    ----------
+    index : int
+        Position in the mission (``k``; system id ``k + 1`` unless ``MAV_SYS_ID`` says otherwise).
+    name : str
+        Vehicle name (``'v<id>'``), for logs.
+    autopilot : Autopilot
+    params : ParameterStore
+    links : list of Link
+        Its MAVLink links.
+    mocap : MocapPublisher or None
+        Its mocap stream.
+    origin : GlobalOrigin
+    imu_noise : ImuNoise
+    rng : numpy.random.Generator
+        Sensor noise source.
+    """
+
+    def __init__(self, index: int, name: str, autopilot: Autopilot, params: ParameterStore, links: list[Link], *,
+                 mocap: MocapPublisher | None, origin: GlobalOrigin, imu_noise: ImuNoise,
+                 rng: np.random.Generator) -> None:
+        self.index = index
+        self.name = name
+        self.autopilot = autopilot
+        self.params = params
+        self.links = links
+        self.mocap = mocap
+        self.origin = origin
+        self.imu_noise = imu_noise
+        self.rng = rng
+        self.system_id = int(params["MAV_SYS_ID"])
+        self.component_id = int(params["MAV_COMP_ID"])
+        self.codec = MavlinkCodec(self.system_id, self.component_id)
+        self.counters: Counter[str] = Counter()
+        self.state = np.zeros(13)
+        self.state[6] = 1.0
+        self.acc_enu_m_s2 = np.zeros(3)
+        self.now_s = 0.0
+        self._hb_version = -1
+        self._warned: set[str] = set()
+        self._handlers = {
+            "HEARTBEAT": self._on_heartbeat,
+            "COMMAND_LONG": self._on_command,
+            "COMMAND_INT": self._on_command,
+            "SET_MODE": self._on_set_mode,
+            "SET_ATTITUDE_TARGET": self._on_set_attitude_target,
+            "SET_POSITION_TARGET_LOCAL_NED": self._on_set_position_target,
+            "SET_ACTUATOR_CONTROL_TARGET": self._on_set_actuator_target,
+            "PARAM_REQUEST_LIST": self._on_param_request_list,
+            "PARAM_REQUEST_READ": self._on_param_request_read,
+            "PARAM_SET": self._on_param_set,
+            "TIMESYNC": self._on_timesync,
+            "PING": self._on_ping,
+            "MISSION_REQUEST_LIST": self._on_mission_request_list,
+            "VISION_POSITION_ESTIMATE": self._on_vision_position_estimate,
+            "ODOMETRY": self._on_odometry,
+            "ATT_POS_MOCAP": self._on_att_pos_mocap,
+        }
+
+    # ------------------------------------------------------------------ receive
+    def handle_datagram(self, link: Link, data: bytes, addr: tuple[str, int], now_s: float) -> None:
+        """Decode one datagram that arrived on ``link`` from ``addr`` and act on every message in it."""
+        self.now_s = now_s
+        if link.tlog is not None:
+            link.tlog.write(data)
+        result = self.codec.decode(data)
+        self.counters["rx_datagrams"] += 1
+        self.counters["rx_bad"] += result.bad
+        self.counters["rx_unknown"] += result.unknown
+        self.counters["rx_truncated"] += result.truncated
+        if result.messages:
+            link.peers[addr] = now_s
+        for msg in result.messages:
+            self.counters["rx_messages"] += 1
+            handler = self._handlers.get(msg.get_type())
+            if handler is None:
+                self.counters["rx_unhandled"] += 1
+                continue
+            try:
+                handler(link, addr, msg)
+            except Exception as exc:  # nothing a client sends may stop the loop
+                self.counters["handler_errors"] += 1
+                self._warn_once(f"handler:{msg.get_type()}", f"{self.name}: error handling {msg.get_type()}: {exc!r}")
+
+    def _for_me(self, msg: Any, *, allow_broadcast_system: bool) -> bool:
+        target_system = getattr(msg, "target_system", 0)
+        target_component = getattr(msg, "target_component", 0)
+        system_ok = target_system == self.system_id or (allow_broadcast_system and target_system == 0)
+        if not system_ok or target_component not in (0, self.component_id):
+            self.counters["rx_not_for_me"] += 1
+            return False
+        return True
+
+    def _warn_once(self, key: str, text: str) -> None:
+        if key not in self._warned:
+            self._warned.add(key)
+            log.warning(text)
+
+    def _on_heartbeat(self, link: Link, addr: tuple[str, int], msg: Any) -> None:
+        self.counters[f"heartbeats_{link.name}"] += 1
+
+    # ------------------------------------------------------------------ commands
+    def _on_command(self, link: Link, addr: tuple[str, int], msg: Any) -> None:
+        command = int(msg.command)
+        broadcast_ok = command in (mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, mav.MAV_CMD_REQUEST_PROTOCOL_VERSION)
+        if not self._for_me(msg, allow_broadcast_system=broadcast_ok):
+            return
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        if src == (self.system_id, self.component_id):
+            return
+        if msg.get_type() == "COMMAND_INT":
+            if msg.x == _INT32_NAN_BITS or msg.y == _INT32_NAN_BITS:
+                self._ack(link, addr, src, command, RESULT_DENIED)
+                return
+            params = [msg.param1, msg.param2, msg.param3, msg.param4, msg.x * 1e-7, msg.y * 1e-7, msg.z]
+        else:
+            params = [msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7]
+            if any(math.isfinite(p) and abs(p) >= 2.147e9 for p in params[4:6]):
+                self._ack(link, addr, src, command, RESULT_DENIED)
+                return
+        self.counters["commands"] += 1
+        result = self._run_command(link, addr, command, [float(p) for p in params])
+        self._ack(link, addr, src, command, result)
+
+    def _run_command(self, link: Link, addr: tuple[str, int], command: int, p: list[float]) -> int:
+        ap = self.autopilot
+        now = self.now_s
+        if command == mav.MAV_CMD_COMPONENT_ARM_DISARM:
+            return ap.arm_disarm(p[0], p[1], now)
+        if command == mav.MAV_CMD_DO_SET_MODE:
+            if not math.isfinite(p[0]) or not int(p[0]) & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+                return RESULT_DENIED
+            main = int(p[1]) if math.isfinite(p[1]) else 0
+            sub = int(p[2]) if math.isfinite(p[2]) else 0
+            return ap.request_mode(main, sub, now)
+        if command == mav.MAV_CMD_NAV_TAKEOFF:
+            return ap.takeoff(p[6], self.origin.alt_amsl_m, now)
+        if command == mav.MAV_CMD_NAV_LAND:
+            return ap.land(now)
+        if command == mav.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            return ap.return_to_launch(now)
+        if command == mav.MAV_CMD_NAV_LOITER_UNLIM:
+            return ap.request_mode(4, 3, now)
+        if command == mav.MAV_CMD_DO_FLIGHTTERMINATION:
+            return ap.terminate(now) if math.isfinite(p[0]) and p[0] > 0.5 else RESULT_ACCEPTED
+        if command == mav.MAV_CMD_REQUEST_MESSAGE:
+            return self._request_message(link, addr, p[0])
+        if command == mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            self._send_to(link, addr, self._autopilot_version())
+            return RESULT_ACCEPTED
+        if command == mav.MAV_CMD_REQUEST_PROTOCOL_VERSION:
+            return RESULT_UNSUPPORTED
+        if command == mav.MAV_CMD_GET_HOME_POSITION:
+            self._send_to(link, addr, self._home_position())
+            return RESULT_ACCEPTED
+        if command == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
+            return self._set_message_interval(link, p[0], p[1])
+        self.counters["commands_unsupported"] += 1
+        return RESULT_UNSUPPORTED
+
+    def _request_message(self, link: Link, addr: tuple[str, int], msg_id_f: float) -> int:
+        if not math.isfinite(msg_id_f):
+            return RESULT_DENIED
+        msg_id = int(msg_id_f)
+        if msg_id == mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            msg = self._autopilot_version()
+        elif msg_id in STREAM_IDS and STREAM_IDS[msg_id] != "TIMESYNC":
+            msg = self._build(STREAM_IDS[msg_id])
+        else:
+            return RESULT_DENIED
+        if msg is None:
+            return RESULT_DENIED
+        self._send_to(link, addr, msg)
+        return RESULT_ACCEPTED
+
+    def _set_message_interval(self, link: Link, msg_id_f: float, interval_us: float) -> int:
+        if not (math.isfinite(msg_id_f) and math.isfinite(interval_us)) or int(msg_id_f) not in STREAM_IDS:
+            return RESULT_DENIED
+        name = STREAM_IDS[int(msg_id_f)]
+        if interval_us < -0.5:
+            link.set_rate(name, 0.0, self.now_s)
+        elif interval_us < 0.5:
+            link.set_rate(name, link.default_rates_hz.get(name, 0.0), self.now_s)
+        else:
+            link.set_rate(name, min(1e6 / interval_us, 1000.0), self.now_s)
+        return RESULT_ACCEPTED
+
+    def _ack(self, link: Link, addr: tuple[str, int], src: tuple[int, int], command: int, result: int) -> None:
+        self._send_to(link, addr, self.codec.mav.command_ack_encode(command, result, 0, 0, src[0], src[1]))
+
+    def _on_set_mode(self, link: Link, addr: tuple[str, int], msg: Any) -> None:
+        if msg.target_system != self.system_id:
+            self.counters["rx_not_for_me"] += 1
+            return
+        if not msg.base_mode & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            result = RESULT_DENIED
+        else:
+            main, sub = px4_mode_parts(msg.custom_mode)
+            result = self.autopilot.request_mode(main, sub, self.now_s)
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        self._ack(link, addr, src, mav.MAV_CMD_DO_SET_MODE, result)
+
+    # ------------------------------------------------------------------ setpoints
+    def _on_set_attitude_target(self, link: Link, addr: tuple[str, int], msg: Any) -> None:
+        if not self._for_me(msg, allow_broadcast_system=True):
+            return
+        mask = int(msg.type_mask)
+        use_attitude = not mask & 128
+        use_rates = not mask & 1 and not mask & 2
+        if not (use_attitude or use_rates):
+            self.counters["setpoints_empty"] += 1
+            return
+        thrust = 0.0
+        if not mask & 64 and int(self.params["MAV_TYPE"]) in _QUAD_TYPES:
+            thrust = float(msg.thrust)
+        yaw_rate = 0.0 if mask & 4 else float(msg.body_yaw_rate)
+        rates = np.array([msg.body_roll_rate, msg.body_pitch_rate, yaw_rate], dtype=float)
+        if not math.isfinite(thrust):
+            self.counters["setpoints_invalid"] += 1
+            return
+        thrust = min(max(thrust, 0.0), 1.0)
+        if use_attitude:
+            q = np.array(msg.q, dtype=float)
+            norm = float(np.linalg.norm(q)) if np.all(np.isfinite(q)) else 0.0
+            if norm < 0.5 or not math.isfinite(rates[2]):
+                self.counters["setpoints_invalid"] += 1
+                return
+            sp = Setpoint(KIND_ATTITUDE, self.now_s, rates_frd=np.array([0.0, 0.0, rates[2]]), thrust=thrust,
+                          q_enu_flu=frames.quat_ned_frd_to_enu_flu(q / norm))
+        else:
+            if not np.all(np.isfinite(rates)):
+                self.counters["setpoints_invalid"] += 1
+                return
+            sp = Setpoint(KIND_BODY_RATE, self.now_s, rates_frd=rates, thrust=thrust)
+        self.counters["setpoints"] += 1
+        self.autopilot.set_setpoint(sp)
+
+    def _on_set_position_target(self, link: Link, addr: tuple[str, int], msg: Any) -> None:
+        if not self._for_me(msg, allow_broadcast_system=True):
+            return
+        mask = int(msg.type_mask)
+        frame = int(msg.coordinate_frame)
+        if frame not in (mav.MAV_FRAME_LOCAL_NED, mav.MAV_FRAME_BODY_NED) or mask & 512:
+            self.counters["setpoints_rejected_frame"] += 1
+            self._warn_once(f"frame{frame}", f"{self.name}: SET_POSITION_TARGET_LOCAL_NED frame {frame} / mask "
+                                             f"{mask} rejected (PX4 takes LOCAL_NED and BODY_NED, no FORCE_SET)")
+            return
+        use_pos = not mask & 0b111 and frame == mav.MAV_FRAME_LOCAL_NED
+        use_vel = not mask & 0b111000
+        use_acc = not mask & 0b111000000
+        pos = np.array([msg.x, msg.y, msg.z], dtype=float)
+        vel = np.array([msg.vx, msg.vy, msg.vz], dtype=float)
+        acc = np.array([msg.afx, msg.afy, msg.afz], dtype=float)
+        used = [v for v, ok in ((pos, use_pos), (vel, use_vel), (acc, use_acc)) if ok]
+        if not used:
+            self.counters["setpoints_empty"] += 1
+            return
+        if not all(np.all(np.isfinite(v)) for v in used):
+            self.counters["setpoints_invalid"] += 1
+            return
+        if frame == mav.MAV_FRAME_BODY_NED:
+            yaw_ned = float(telemetry.attitude_ned_frd(self.state)[1][2])
+            c, s = math.cos(yaw_ned), math.sin(yaw_ned)
+            vel = np.array([c * vel[0] - s * vel[1], s * vel[0] + c * vel[1], vel[2]])
+            q_ned = frames.quat_enu_flu_to_ned_frd(self.state[6:10])
+            acc = frames.quat_to_rotmat(q_ned) @ acc
+        yaw = None if mask & 1024 or not math.isfinite(msg.yaw) else float(frames.yaw_enu_to_ned(msg.yaw))
+        yaw_rate = None if mask & 2048 or not math.isfinite(msg.yaw_rate) else -float(msg.yaw_rate)
+        sp = Setpoint(KIND_POSITION if use_pos else KIND_VELOCITY, self.now_s,
+                      pos_enu_m=frames.ned_to_enu(pos) if use_pos else None,
+                      vel_enu_m_s=frames.ned_to_enu(vel) if use_vel else None,
+                      acc_enu_m_s2=frames.ned_to_enu(acc) if use_acc else None,
+                      yaw_enu_rad=yaw, yaw_rate_enu_rad_s=yaw_rate)
+        self.counters["setpoints"] += 1
+        self.autopilot.set_setpoint(sp)
+
+    def _on_set_actuator_target(self, link: Link, addr: tuple[str, int], msg: Any) -> None:
+        if self.params["EMU_LEGACY_ACT"] < 0.5:
+            self.counters["actuator_targets_ignored"] += 1
+            self._warn_once("actuator", f"{self.name}: SET_ACTUATOR_CONTROL_TARGET ignored, as PX4 >= v1.14 does "
+                                        "(set EMU_LEGACY_ACT = 1 to emulate older PX4)")
+            return
+        if not self._for_me(msg, allow_broadcast_system=True) or msg.group_mlx != 0:
+            return
+        controls = np.array(msg.controls[0:4], dtype=float)
+        self.counters["setpoints"] += 1
+        self.autopilot.set_setpoint(Setpoint(KIND_ACTUATOR, self.now_s,
+                                             rel_thrust=np.clip(np.nan_to_num(controls), 0.0, 1.0)))
+
+    # ------------------------------------------------------------------ vision
+    def _on_vision_position_estimate(self, link: Link, addr: tuple[str, int], msg: Any) -> None:
+        self.counters["vision_messages"] += 1
+        pos = np.array([msg.x, msg.y, msg.z], dtype=float)
+        cov0 = float(msg.covariance[0]) if msg.covariance else math.nan
+        std = math.sqrt(cov0) if math.isfinite(cov0) and cov0 > 0 else None
+        self.autopilot.vision_sample(self.now_s, pos, float(msg.yaw), std)
+
+    def _on_odometry(self, link: Link, addr: tuple[str, int], msg: Any) -> None:
+        self.counters["vision_messages"] += 1
+        status = self.autopilot.vision
+        est = int(msg.estimator_type)
+        if est == mav.MAV_ESTIMATOR_TYPE_MOCAP:
+            status.rejected["mocap_topic"] += 1  # vehicle_mocap_odometry: EKF2 does not subscribe to it
+            return
+        if est not in (mav.MAV_ESTIMATOR_TYPE_UNKNOWN, mav.MAV_ESTIMATOR_TYPE_NAIVE, mav.MAV_ESTIMATOR_TYPE_VISION,
+                       mav.MAV_ESTIMATOR_TYPE_VIO):
+            status.rejected["estimator_type"] += 1
+            self._warn_once(f"odom_est{est}", f"{self.name}: ODOMETRY: estimator_type {est} unsupported")
+            return
+        p = np.array([msg.x, msg.y, msg.z], dtype=float)
+        frame = int(msg.frame_id)
+        if frame in (mav.MAV_FRAME_LOCAL_NED, mav.MAV_FRAME_LOCAL_FRD):
+            pos_ned = p
+        elif frame == mav.MAV_FRAME_LOCAL_ENU:
+            pos_ned = frames.enu_to_ned(p)
+        elif frame == mav.MAV_FRAME_LOCAL_FLU:
+            pos_ned = frames.flu_to_frd(p)
+        else:
+            status.rejected["frame"] += 1
+            self._warn_once(f"odom_frame{frame}", f"{self.name}: ODOMETRY: frame_id {frame} unsupported")
+            return
+        q = np.array(msg.q, dtype=float)
+        yaw = None
+        if np.all(np.isfinite(q)) and np.linalg.norm(q) > 0.5:
+            yaw = float(frames.quat_to_euler(q / np.linalg.norm(q))[2])  # q is copied as given (body -> local)
+        cov0 = float(msg.pose_covariance[0]) if msg.pose_covariance else math.nan
+        use_cov = est != mav.MAV_ESTIMATOR_TYPE_NAIVE and math.isfinite(cov0) and cov0 > 0
+        self.autopilot.vision_sample(self.now_s, pos_ned, yaw, math.sqrt(cov0) if use_cov else None)
+
+    def _on_att_pos_mocap(self, link: Link, addr: tuple[str, int], msg: Any) -> None:
+        self.counters["vision_messages"] += 1
+        self.autopilot.vision.rejected["mocap_topic"] += 1  # vehicle_mocap_odometry: EKF2 ignores it
+
+    # ------------------------------------------------------------------ parameters
+    def _param_value(self, index: int) -> Any:
+        spec, value = self.params.value_at(index)
+        kind = PARAM_TYPE_INT32 if spec.kind == "int32" else PARAM_TYPE_FLOAT
+        return self.codec.mav.param_value_encode(spec.name.encode("ascii"), param_to_wire(value, kind), kind,
+                                                 len(self.params), index)
+
+    def _param_error(self, msg: Any, name: str, index: int, error: int) -> Any:
+        return self.codec.mav.param_error_encode(msg.get_srcSystem(), msg.get_srcComponent(), name.encode("ascii",
+                                                 errors="replace")[:16], index, error)
+
+    def _on_param_request_list(self, link: Link, addr: tuple[str, int], msg: Any) -> None:
+        if not self._for_me(msg, allow_broadcast_system=False):
+            return
+        for i in range(len(self.params)):
+            self._send_to(link, addr, self._param_value(i))
+
+    def _on_param_request_read(self, link: Link, addr: tuple[str, int], msg: Any) -> None:
+        if not self._for_me(msg, allow_broadcast_system=False):
+            return
+        name = param_id_text(msg.param_id)
+        index = int(msg.param_index)
+        if index < 0:
+            if name not in self.params:
+                self._send_to(link, addr, self._param_error(msg, name, index, mav.MAV_PARAM_ERROR_DOES_NOT_EXIST))
+                return
+            index = self.params.index(name)
+        elif index >= len(self.params):
+            self._send_to(link, addr, self._param_error(msg, name, index, mav.MAV_PARAM_ERROR_DOES_NOT_EXIST))
+            return
+        self._send_to(link, addr, self._param_value(index))
+
+    def _on_param_set(self, link: Link, addr: tuple[str, int], msg: Any) -> None:
+        if not self._for_me(msg, allow_broadcast_system=False):
+            return
+        name = param_id_text(msg.param_id)
+        if name not in self.params:
+            self._send_to(link, addr, self._param_error(msg, name, -1, mav.MAV_PARAM_ERROR_DOES_NOT_EXIST))
+            return
+        kind = PARAM_TYPE_INT32 if int(msg.param_type) == PARAM_TYPE_INT32 else PARAM_TYPE_FLOAT
+        value = param_from_wire(float(msg.param_value), kind)
+        try:
+            self.params.set(name, value)
+        except ParameterError as exc:
+            log.warning("%s: PARAM_SET refused: %s", self.name, exc)
+            self._send_to(link, addr, self._param_error(msg, name, self.params.index(name),
+                                                        mav.MAV_PARAM_ERROR_VALUE_OUT_OF_RANGE))
+            return
+        self.autopilot.params_changed()
+        log.info("%s: parameter %s = %g", self.name, name, self.params[name])
+        reply = self._param_value(self.params.index(name))
+        for other in self.links:
+            self._send_all(other, reply)
+        if addr not in link.destinations(self.now_s):
+            self._send_to(link, addr, reply)
+
+    # ------------------------------------------------------------------ small protocols
+    def _on_timesync(self, link: Link, addr: tuple[str, int], msg: Any) -> None:
+        if msg.tc1 == 0:
+            self._send_to(link, addr, self.codec.mav.timesync_encode(int(self.now_s * 1e9), int(msg.ts1)))
+
+    def _on_ping(self, link: Link, addr: tuple[str, int], msg: Any) -> None:
+        if msg.target_system == 0 and msg.target_component == 0:
+            self._send_to(link, addr, self.codec.mav.ping_encode(msg.time_usec, msg.seq, msg.get_srcSystem(),
+                                                                 msg.get_srcComponent()))
+
+    def _on_mission_request_list(self, link: Link, addr: tuple[str, int], msg: Any) -> None:
+        if self._for_me(msg, allow_broadcast_system=False):
+            self._send_to(link, addr, self.codec.mav.mission_count_encode(
+                msg.get_srcSystem(), msg.get_srcComponent(), 0, getattr(msg, "mission_type", 0)))
+
+    # ------------------------------------------------------------------ send
+    def _send_to(self, link: Link, addr: tuple[str, int], msg: Any) -> None:
+        packet = self.codec.encode(msg)
+        link.endpoint.send(packet, addr)
+        link.sent += 1
+        if link.tlog is not None:
+            link.tlog.write(packet)
+
+    def _send_all(self, link: Link, msg: Any) -> None:
+        packet = self.codec.encode(msg)
+        for addr in link.destinations(self.now_s):
+            link.endpoint.send(packet, addr)
+            link.sent += 1
+        if link.tlog is not None:
+            link.tlog.write(packet)
+
+    # ------------------------------------------------------------------ telemetry
+    def heartbeat(self) -> Any:
+        """The HEARTBEAT PX4 would send now."""
+        ap = self.autopilot
+        base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mav.MAV_MODE_FLAG_STABILIZE_ENABLED
+        if ap.mode[0] == 4:
+            base |= mav.MAV_MODE_FLAG_AUTO_ENABLED | mav.MAV_MODE_FLAG_GUIDED_ENABLED
+        if ap.armed:
+            base |= mav.MAV_MODE_FLAG_SAFETY_ARMED
+        if ap.terminated:
+            status = mav.MAV_STATE_FLIGHT_TERMINATION
+        elif not ap.armed:
+            status = mav.MAV_STATE_STANDBY
+        else:
+            status = mav.MAV_STATE_CRITICAL if ap.failsafe else mav.MAV_STATE_ACTIVE
+        return self.codec.mav.heartbeat_encode(int(self.params["MAV_TYPE"]), mav.MAV_AUTOPILOT_PX4, base,
+                                               px4_custom_mode(*ap.mode), status, 3)
+
+    def _sys_status(self) -> Any:
+        ap = self.autopilot
+        now = self.now_s
+        present = _SENSORS_ALWAYS
+        healthy = _SENSORS_ALWAYS
+        if not ap.require_vision:
+            present |= mav.MAV_SYS_STATUS_SENSOR_GPS
+            healthy |= mav.MAV_SYS_STATUS_SENSOR_GPS
+        if now - ap.vision.last_received_s < 1.0:
+            present |= mav.MAV_SYS_STATUS_SENSOR_VISION_POSITION
+            if now - ap.vision.last_fused_s <= self.params["EMU_EV_TOUT"]:
+                healthy |= mav.MAV_SYS_STATUS_SENSOR_VISION_POSITION
+        present |= mav.MAV_SYS_STATUS_PREARM_CHECK
+        if ap.armed or ap.can_arm(now)[0]:
+            healthy |= mav.MAV_SYS_STATUS_PREARM_CHECK
+        return self.codec.mav.sys_status_encode(present, present, healthy, 200, 16200, -1, 100, 0, 0, 0, 0, 0, 0)
+
+    def _home_position(self) -> Any:
+        ap = self.autopilot
+        p_ned = frames.enu_to_ned(ap.home_enu_m)
+        lat = self.origin.lat_deg + float(p_ned[0]) / 6378137.0 * 180.0 / math.pi
+        lon = self.origin.lon_deg + float(p_ned[1]) / (6378137.0 * math.cos(math.radians(self.origin.lat_deg))) \
+            * 180.0 / math.pi
+        alt = self.origin.alt_amsl_m - float(p_ned[2])
+        q = frames.quat_enu_flu_to_ned_frd(frames.quat_from_euler(0.0, 0.0, ap.home_yaw_rad))
+        return self.codec.mav.home_position_encode(int(lat * 1e7), int(lon * 1e7), int(alt * 1000), *map(float, p_ned),
+                                                   [float(c) for c in q], 0.0, 0.0, 0.0, int(self.now_s * 1e6))
+
+    def _autopilot_version(self) -> Any:
+        return self.codec.mav.autopilot_version_encode(
+            _CAPABILITIES, _FLIGHT_SW_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, self.system_id)
+
+    def _build(self, name: str) -> Any | None:
+        """The message ``name`` as of now, or ``None`` if PX4 would not send it (e.g. no position estimate)."""
+        t, state, codec = self.now_s, self.state, self.codec
+        if name == "HEARTBEAT":
+            return self.heartbeat()
+        if name == "SYS_STATUS":
+            return self._sys_status()
+        if name == "EXTENDED_SYS_STATE":
+            return codec.mav.extended_sys_state_encode(mav.MAV_VTOL_STATE_UNDEFINED, self.autopilot.landed_state())
+        if name == "ATTITUDE":
+            return telemetry.attitude_message(codec, t, state)
+        if name == "ATTITUDE_QUATERNION":
+            return telemetry.attitude_quaternion_message(codec, t, state)
+        if name == "HIGHRES_IMU":
+            alt = self.origin.alt_amsl_m + float(state[2])
+            return telemetry.highres_imu_message(codec, t, state, self.acc_enu_m_s2, alt, self.imu_noise, self.rng)
+        if name == "HOME_POSITION":
+            return self._home_position()
+        if name == "TIMESYNC":
+            return codec.mav.timesync_encode(0, int(t * 1e9))
+        if not self.autopilot.position_valid(t):
+            return None
+        if name == "LOCAL_POSITION_NED":
+            return telemetry.local_position_ned_message(codec, t, state)
+        if name == "ODOMETRY":
+            return telemetry.odometry_message(codec, t, state)
+        return None
+
+    def tick(self, now_s: float, state: Array, acc_enu_m_s2: Array) -> None:
+        """Send what is due at world time ``now_s``: an immediate heartbeat after a state change, the streams,
+        queued STATUSTEXTs and the mocap frames.
+
+        Parameters
+        ----------
+        now_s : float
+            World time, s.
+        state : ndarray, shape (13,)
+            True state (ENU/FLU).
+        acc_enu_m_s2 : ndarray, shape (3,)
+            True acceleration (ENU), for the accelerometer.
+        """
+        self.now_s = now_s
+        self.state = state
+        self.acc_enu_m_s2 = acc_enu_m_s2
+        ap = self.autopilot
+        if ap.version != self._hb_version:
+            self._hb_version = ap.version
+            hb = self.heartbeat()
+            for link in self.links:
+                self._send_all(link, hb)
+                link.next_due_s["HEARTBEAT"] = now_s + link.intervals_s["HEARTBEAT"]
+        while ap.messages:
+            severity, text = ap.messages.pop(0)
+            msg = self.codec.mav.statustext_encode(severity, text.encode("ascii", errors="replace"))
+            for link in self.links:
+                self._send_all(link, msg)
+        for link in self.links:
+            for name, due in link.next_due_s.items():
+                if now_s + 1e-9 >= due:
+                    interval = link.intervals_s[name]
+                    link.next_due_s[name] = max(due + interval, now_s) if math.isfinite(interval) else math.inf
+                    msg = self._build(name)
+                    if msg is not None:
+                        self._send_all(link, msg)
+        if self.mocap is not None:
+            self.mocap.tick(now_s, state)
+
+    def close(self) -> None:
+        """Close the sockets and the logs."""
+        for link in self.links:
+            link.endpoint.close()
+            if link.tlog is not None:
+                link.tlog.close()
+        if self.mocap is not None:
+            self.mocap.endpoint.close()
+            if self.mocap.tlog is not None:
+                self.mocap.tlog.close()
+
+
+__all__ = ["API_LINK_RATES_HZ", "GCS_LINK_RATES_HZ", "MODE_OFFBOARD", "EmulatedVehicle", "GlobalOrigin", "Link"]

@@ -1,0 +1,125 @@
+"""The emulated autopilot and its controllers without sockets: thrust curve, mixer, rate loop signs, takeoff,
+hold, land and auto-disarm on the floor, legacy actuator setpoints."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from flightstack import frames
+from flightstack.config import load_vehicle
+from flightstack.emulator.autopilot import (
+    KIND_ACTUATOR,
+    KIND_BODY_RATE,
+    MODE_HOLD,
+    MODE_LAND,
+    RESULT_ACCEPTED,
+    Autopilot,
+    Setpoint,
+)
+from flightstack.emulator.control import Mixer, MotorModel, output_from_rel_thrust, rel_thrust_from_output
+from flightstack.emulator.emulator import line_mission
+from flightstack.emulator.params import ParameterStore, default_param_specs, hover_collective
+from flightstack.emulator.physics import GroundedWorld, ground_states
+from flightstack.sim.world import World
+
+VEHICLE = load_vehicle(Path(__file__).resolve().parents[1] / "vehicles" / "voxl2_quad.yaml")
+
+
+class Rig:
+    """One autopilot flying one vehicle of a World with a floor, on simulated time."""
+
+    def __init__(self, **overrides: float) -> None:
+        self.world = World(line_mission(1, VEHICLE), initial_states=ground_states(np.zeros((1, 3)), [0.3], 0.0))
+        self.ground = GroundedWorld(self.world)
+        self.params = ParameterStore(default_param_specs(
+            system_id=1, thrust_model_factor=VEHICLE.thrust_model_factor,
+            hover_thrust=hover_collective(VEHICLE.mass_kg, VEHICLE.motor_thrust_max_n)))
+        for name, value in overrides.items():
+            self.params.set(name, value)
+        self.ap = Autopilot(VEHICLE, self.params, home_enu_m=np.zeros(3), home_yaw_rad=0.3, plant_dt_s=0.001)
+
+    @property
+    def t(self) -> float:
+        return self.world.time_s
+
+    @property
+    def state(self) -> np.ndarray:
+        return self.ground.states[0]
+
+    def run(self, seconds: float, keep_alive: Setpoint | None = None) -> None:
+        for _ in range(round(seconds / self.world.plant_dt_s)):
+            if keep_alive is not None:
+                keep_alive.t_s = self.t
+            self.world.set_vehicle_command(0, self.ap.step(self.t, self.state, bool(self.ground.on_ground[0])))
+            self.ground.step()
+
+
+def test_thrust_curve_and_its_inverse():
+    x = np.linspace(0.0, 1.0, 11)
+    for f in (0.0, 0.3, 1.0):
+        assert output_from_rel_thrust(rel_thrust_from_output(x, f), f) == pytest.approx(x, abs=1e-12)
+    assert rel_thrust_from_output(0.5, 0.3) == pytest.approx(0.3 * 0.25 + 0.7 * 0.5)
+    motors = MotorModel.for_vehicle(VEHICLE)
+    assert motors.thrust_n(np.full(4, 0.4), VEHICLE.thrust_model_factor) == pytest.approx(0.4 * 6.13)
+    # A wrong THR_MDL_FAC (0: linear assumed) on a curved propulsion gives less thrust at mid throttle.
+    assert np.all(motors.thrust_n(np.full(4, 0.4), 0.0) < 0.4 * 6.13 - 0.05)
+
+
+def test_mixer_directions_and_saturation():
+    mixer = Mixer(VEHICLE)
+    rel, saturated = mixer.allocate(0.5, [0.2, 0.0, 0.0])  # roll right (FRD +x): left motors (1, 2) up
+    assert rel[1] > 0.5 and rel[2] > 0.5 and rel[0] < 0.5 and rel[3] < 0.5 and not saturated
+    rel, _ = mixer.allocate(0.5, [0.0, 0.2, 0.0])  # pitch up (FRD +y): front motors (0, 2) up
+    assert rel[0] > 0.5 and rel[2] > 0.5
+    rel, _ = mixer.allocate(0.5, [0.0, 0.0, 0.2])  # yaw right (FRD +z, clockwise from above): CCW props (0, 1) up
+    assert rel[0] > 0.5 and rel[1] > 0.5
+    rel, saturated = mixer.allocate(0.95, [1.0, 0.0, 1.0])
+    assert saturated and np.all((rel >= 0.0) & (rel <= 1.0))
+    assert rel[1] - rel[0] > 0.5  # roll kept priority over yaw
+
+
+def test_body_rate_setpoints_are_frd():
+    rig = Rig()
+    assert rig.ap.arm_disarm(1.0, math.nan, rig.t) == RESULT_ACCEPTED
+    sp = Setpoint(KIND_BODY_RATE, rig.t, rates_frd=np.array([0.0, 0.0, 1.0]), thrust=0.5)
+    rig.ap.set_setpoint(sp)
+    assert rig.ap.request_mode(6, 0, rig.t) == RESULT_ACCEPTED
+    rig.run(0.6, keep_alive=sp)
+    assert rig.state[12] == pytest.approx(-1.0, abs=0.1)  # FRD yaw rate +1 = clockwise = FLU -1
+    sp.rates_frd = np.array([0.5, 0.0, 0.0])
+    rig.run(0.3, keep_alive=sp)
+    assert rig.state[10] == pytest.approx(0.5, abs=0.1)  # roll axes agree
+
+
+def test_takeoff_hold_land_and_auto_disarm():
+    rig = Rig(MIS_TAKEOFF_ALT=1.5)
+    rig.run(0.1)
+    assert rig.ap.landed and rig.state[2] == 0.0
+    assert rig.ap.arm_disarm(1.0, math.nan, rig.t) == RESULT_ACCEPTED
+    assert rig.ap.takeoff(math.nan, 488.0, rig.t) == RESULT_ACCEPTED
+    rig.run(3.0)
+    assert rig.ap.mode == MODE_HOLD and not rig.ap.landed
+    assert rig.state[2] == pytest.approx(1.5, abs=0.1)
+    rig.run(1.0)
+    assert np.linalg.norm(rig.state[3:6]) < 0.05
+    assert frames.quat_to_euler(rig.state[6:10])[2] == pytest.approx(0.3, abs=0.02)  # heading held
+    assert rig.ap.arm_disarm(0.0, math.nan, rig.t) != RESULT_ACCEPTED  # no disarm in the air without force
+    assert rig.ap.land(rig.t) == RESULT_ACCEPTED and rig.ap.mode == MODE_LAND
+    rig.run(4.5)
+    assert rig.ap.landed and rig.state[2] == 0.0
+    assert not rig.ap.armed  # COM_DISARM_LAND = 2 s after touch-down
+    assert rig.ground.impacts == []  # a soft landing
+
+
+def test_actuator_setpoints_drive_the_motors_directly():
+    rig = Rig(EMU_LEGACY_ACT=1)
+    rig.ap.arm_disarm(1.0, math.nan, rig.t)
+    sp = Setpoint(KIND_ACTUATOR, rig.t, rel_thrust=np.full(4, 0.55))
+    rig.ap.set_setpoint(sp)
+    assert rig.ap.request_mode(6, 0, rig.t) == RESULT_ACCEPTED
+    rig.run(1.0, keep_alive=sp)
+    assert rig.state[2] > 0.5  # 0.55 relative thrust per motor > hover (0.40)
