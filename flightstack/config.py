@@ -587,6 +587,10 @@ class ControllerConfig(_Validated):
         Number of ECBF constraint slots of the NMPC, 1..64.
     max_sqp_iterations : int
         SQP iterations per control step, 1..20.
+    ecbf_nodes : int
+        Shooting nodes 1..ecbf_nodes that carry the ECBF constraints (at most ``n_intervals - 1``). The default 3
+        (0.1-0.3 s ahead) keeps the barriers where the linearized QP predicts them well; see
+        :mod:`flightstack.control.nmpc`.
     ecbf : bool
         ``False`` removes the barrier constraints (tests use it to show that the barrier keeps vehicles apart).
     weights : WeightsConfig
@@ -608,6 +612,7 @@ class ControllerConfig(_Validated):
     detection_range_obstacle_spec: str = field(default='', metadata=_rule(_Text(empty_ok=True), yaml_key=False))
     max_constraints: int = field(default=30, metadata=_rule(_Number(integer=True, ge=1, le=64)))
     max_sqp_iterations: int = field(default=3, metadata=_rule(_Number(integer=True, ge=1, le=20)))
+    ecbf_nodes: int = field(default=3, metadata=_rule(_Number(integer=True, ge=1, le=1000)))
     ecbf: bool = field(default=True, metadata=_rule(_Flag()))
     weights: WeightsConfig = field(default_factory=WeightsConfig, metadata=_rule(_Section(WeightsConfig)))
 
@@ -622,6 +627,9 @@ class ControllerConfig(_Validated):
             raise ConfigError("horizon_s is not a whole number of dt_s steps", key_path="dt_s", value=self.dt_s,
                               allowed=f"a step that divides horizon_s = {self.horizon_s:g} s into an integer number "
                                       f"of intervals (horizon_s / dt_s = {ratio:.9g})")
+        if self.ecbf_nodes > round(ratio) - 1:
+            raise ConfigError("ecbf_nodes is beyond the horizon", key_path="ecbf_nodes", value=self.ecbf_nodes,
+                              allowed=f"1 .. n_intervals - 1 = {round(ratio) - 1} (the last node has no input)")
         if self.alpha2**2 < 4.0 * self.alpha1:
             raise ConfigError(
                 f"l^2 + alpha2 l + alpha1 has complex roots (alpha2^2 = {self.alpha2**2:g} < 4 alpha1 = "

@@ -64,7 +64,7 @@ Array = NDArray[np.float64]
 #: RK4 steps per shooting interval (one step over 0.1 s keeps rotations at 6 rad/s accurate to ~1e-3).
 RK4_SUBSTEPS = 1
 #: Bump when the generated functions change so cached compiled code is rebuilt.
-FORMULATION_VERSION = "condensed-ss-v7"
+FORMULATION_VERSION = "condensed-ss-v8"
 #: Slot parameters: other entity's position (3), velocity (3), required distance D (1).
 SLOT_PARAMS = 7
 #: Exact (L1) penalties of the slack variables, which are shared by the merit function so that the QP minimizes a
@@ -95,6 +95,8 @@ TRUST_MAX_N = 4.0
 TRUST_REGROWTH = 2.0
 #: Accept an SQP step when the merit falls by at least this fraction of the QP's predicted decrease.
 TRUST_ACCEPT = 0.1
+#: Relative excess of the exact ECBF violation over the QP's slacks that still counts as "as promised".
+PROMISE_SLACK = 0.1
 #: Stop iterating once an accepted step changes no thrust by more than this (N).
 STEP_TOLERANCE_N = 0.02
 #: How long a previous plan may be replayed after solver failures before braking takes over (s).
@@ -179,32 +181,52 @@ class ControlOutput:
 
 
 @dataclass
-class _Linearization:
-    """Everything one evaluation of the plan ``U`` gives the SQP (shapes for N intervals, K = N - 1 ECBF nodes).
+class _Context:
+    """What stays fixed during one control step: initial state, references (N, 13) and (N, 4), slots."""
 
-    ``X`` (N, 13) states at nodes 1..N; ``S`` (13 N, 4 N) sensitivities ``d x_{k+1, i} / d u_{j, l}`` at row
-    ``13 k + i``, column ``4 j + l``; ``cost`` and ``grad`` (4 N) of the tracking cost; ``rows`` (n_state, 4 N)
-    with ``lower``/``upper`` (n_state,): the linearized speed, tilt, body-rate and arena constraints
-    ``lower <= rows d <= upper``; ``state_penalty``: the merit's penalty of their exact violations;
-    ``G`` (K, n_active) and ``dG`` (K, n_active, 17): ECBF values (``G / alpha1``, m^2) and gradients in
-    ``(x_k, u_k)`` for the occupied slots.
-    """
+    x0: Array
+    x_ref: Array
+    u_ref: Array
+    slots: Array
+    n_active: int
 
+
+@dataclass
+class _Plan:
+    """A plan ``U`` (N, 4) rolled out: states ``X`` (N, 13) at nodes 1..N, its cost, the merit's penalty of the
+    state constraints along it, and ``G`` (K, n_active), the exact ``G / alpha1`` (m^2) at the K ECBF nodes."""
+
+    U: Array
     X: Array
-    S: Array
     cost: float
-    grad: Array
-    rows: Array
-    lower: Array
-    upper: Array
     state_penalty: float
     G: Array
-    dG: Array
 
     @property
     def ecbf_violation(self) -> float:
         """Sum over neighbours of the largest exact ECBF violation along the plan (m^2)."""
         return float(np.sum(np.max(np.maximum(0.0, -self.G), axis=0))) if self.G.size else 0.0
+
+    @property
+    def merit(self) -> float:
+        """Exact-penalty merit: cost + L1 penalties of the constraint violations."""
+        if not np.all(np.isfinite(self.X)):
+            return math.inf
+        return self.cost + self.state_penalty + ECBF_PENALTY * self.ecbf_violation
+
+
+@dataclass
+class _Linearization:
+    """The QP data around a plan: ``S`` (13 N, 4 N) with ``S[13 k + i, 4 j + l] = d x_{k+1, i} / d u_{j, l}``, the
+    cost gradient ``grad`` (4 N), the state-constraint rows (n_state, 4 N) with bounds (``lower <= rows d <=
+    upper``) and the ECBF gradients ``dG`` (K, n_active, 17) in ``(x_k, u_k)``."""
+
+    S: Array
+    grad: Array
+    rows: Array
+    lower: Array
+    upper: Array
+    dG: Array
 
 
 class EcbfNmpc:
@@ -234,7 +256,7 @@ class EcbfNmpc:
         self.n = controller.n_intervals
         self.dt = controller.dt_s
         self.m_slots = controller.max_constraints
-        self.ecbf_nodes = np.arange(1, min(self.n, 5 + 1))  # nodes that carry the ECBF (they have an input)
+        self.ecbf_nodes = np.arange(1, controller.ecbf_nodes + 1)  # nodes that carry the ECBF (they have an input)
         self.n_ecbf_nodes = len(self.ecbf_nodes)
         self.nu_total = 4 * self.n
         self._hover_n = quadrotor.hover_thrust_n(vehicle)
@@ -281,43 +303,56 @@ class EcbfNmpc:
             self._s_aug[kk, 13:17, 4 * node: 4 * node + 4] = np.eye(4)
         self._no_rows = np.zeros((k, 0))
         self._no_grad = np.zeros((k, 0, 17))
+        self._slack_cols: dict[int, Array] = {}
+        nu = self.nu_total
+        self._slack_diag = {na: (np.arange(nu, nu + na + 1), np.arange(nu, nu + na + 1))
+                            for na in range(self.m_slots + 1)}
+        self._cos_tilt = math.cos(self.vehicle.max_tilt_rad)
+        self._rate_max = self.vehicle.max_body_rate_rad_s
 
     def _build(self) -> None:
+        """Generate, compile (cached) and load the four C functions of the controller."""
         n, m, k = self.n, self.m_slots, self.n_ecbf_nodes
         vehicle_key = {name: getattr(self.vehicle, name) for name in (
             "mass_kg", "inertia_kg_m2", "arm_length_m", "yaw_torque_coefficient_m", "motor_thrust_min_n",
-            "motor_thrust_max_n", "max_body_rate_rad_s", "max_tilt_rad")}
+            "motor_thrust_max_n")}
         key = "|".join([
             FORMULATION_VERSION, repr(vehicle_key),
-            repr((n, self.dt, m, self.ecbf_nodes.tolist(), self.config.alpha1, self.config.alpha2,
-                  self.config.v_max_m_s, RK4_SUBSTEPS, ecbf.NORM_EPS, self._arena is not None)),
-            repr(self._q_nodes.tolist()), repr(self._r), _source_digest(),
+            repr((n, self.dt, m, self.ecbf_nodes.tolist(), self.config.alpha1, self.config.alpha2, RK4_SUBSTEPS,
+                  ecbf.NORM_EPS)),
+            _source_digest(),
         ])
-        ns = self._n_state_rows
-        self._dyn, info_dyn = build_function(
-            self._make_dynamics, key, "fs_nmpc_dyn",
-            [(13, 1), (4, n), (9, n), (2, 1), (6, 1)],
-            [(13, n), (13 * n, 4 * n), (1, 1), (4 * n, 1), (ns, 4 * n), (ns, 1), (ns, 1), (1, 1)],
-            compile_code=self._compile)
-        self._bar, info_bar = build_function(
-            self._make_barrier, key, "fs_nmpc_ecbf", [(13, n), (4, n), (SLOT_PARAMS, m)],
-            [(m * k, 1), (m * k, 17)], compile_code=self._compile)
+        shapes = {
+            "fs_nmpc_lin": ([(13, 1), (4, n), (9, n), (2, 1)],
+                            [(13, n), (13, 13 * n), (13, 4 * n), (13, n), (4, n), (8, n), (8, 13 * n)]),
+            "fs_nmpc_roll": ([(13, 1), (4, n)], [(13, n), (8, n)]),
+            "fs_nmpc_ecbf": ([(13, n), (4, n), (SLOT_PARAMS, m)], [(m * k, 1), (m * k, 17)]),
+            "fs_nmpc_ecbf_value": ([(13, n), (4, n), (SLOT_PARAMS, m)], [(m * k, 1)]),
+        }
+        makers = {"fs_nmpc_lin": lambda: self._make_rollout(True), "fs_nmpc_roll": lambda: self._make_rollout(False),
+                  "fs_nmpc_ecbf": lambda: self._make_barrier(True),
+                  "fs_nmpc_ecbf_value": lambda: self._make_barrier(False)}
+        infos = {}
+        for name, (ins, outs) in shapes.items():
+            fn, infos[name] = build_function(makers[name], key, name, ins, outs, compile_code=self._compile)
+            setattr(self, "_" + name.removeprefix("fs_nmpc_"), fn)
         self.build_info = {
-            "build_s": float(info_dyn["build_s"]) + float(info_bar["build_s"]),
-            "cached": bool(info_dyn["cached"] and info_bar["cached"]),
-            "backend": info_dyn["backend"],
+            "build_s": sum(float(i["build_s"]) for i in infos.values()),
+            "cached": all(bool(i["cached"]) for i in infos.values()),
+            "backend": infos["fs_nmpc_lin"]["backend"],
         }
         log.info("NMPC functions ready in %.2f s (cached=%s, %s)", self.build_info["build_s"],
                  self.build_info["cached"], self.build_info["backend"])
 
-    def _make_dynamics(self):
-        """``(x0, U, ref, yaw_half, arena) -> (X, S, cost, grad, rows, lower, upper, penalty)``.
+    def _make_rollout(self, linearize: bool):
+        """RK4 rollout of nodes 1..N from ``x0`` under ``U`` and the state-constraint quantities at each node.
 
-        ``ref`` (9, N) is the reference position, velocity and acceleration at nodes 1..N; the attitude and thrust
-        references follow from the acceleration by differential flatness. ``penalty`` is the merit's penalty of the
-        state constraints' exact violations along the rollout (the largest relative speed/tilt violation and the
-        largest hard violation, weighted). ``S`` comes from the recursion
-        ``S_{k+1} = A_k S_k + B_k E_k`` over each interval's Jacobians (dense products in the generated C).
+        With ``linearize``: ``(x0, U, ref, yaw_half) -> (X, A, B, x_ref, u_ref, c, c_jac)``, where ``A``/``B`` are
+        each interval's Jacobians (``A[:, 13 k: 13 k + 13] = d x_{k+1} / d x_k``), ``x_ref``/``u_ref`` the node
+        references (attitude and thrust from the reference acceleration by differential flatness; ``ref`` (9, N) is
+        the reference position, velocity and acceleration at nodes 1..N), ``c`` (8, N) the constrained quantities
+        ``[|v|^2, cos(tilt), omega (3), p (3)]`` and ``c_jac`` their Jacobians in the node state. Without:
+        ``(x0, U) -> (X, c)``, for the merit of trial steps.
         """
         import casadi as ca
 
@@ -332,81 +367,46 @@ class EcbfNmpc:
             k3 = f(x + 0.5 * h * k2, uk)
             k4 = f(x + h * k3, uk)
             x = x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-        step = ca.Function("rk4", [xk, uk], [x, ca.jacobian(x, xk), ca.jacobian(x, uk)])
-
-        # Per-node reference state and thrust, and the node's constraint rows, as small SX functions.
+        xs = ca.SX.sym("xs", 13)
+        v, qx, qy = xs[3:6], xs[7], xs[8]
+        c_of = ca.vertcat(ca.dot(v, v), 1.0 - 2.0 * (qx * qx + qy * qy), xs[10:13], xs[0:3])
+        c_fun = ca.Function("node_c", [xs], [c_of, ca.jacobian(c_of, xs)])
+        c_val, c_jac = c_fun(x)
+        if linearize:
+            step = ca.Function("rk4", [xk, uk], [x, ca.jacobian(x, xk), ca.jacobian(x, uk), c_val, c_jac])
+        else:
+            step = ca.Function("rk4", [xk, uk], [x, c_val])
+        x0 = ca.MX.sym("x0", 13)
+        U = ca.MX.sym("U", 4, self.n)
+        outs: dict[str, list] = {"X": [], "A": [], "B": [], "c": [], "cj": []}
+        x = x0
+        for k in range(self.n):
+            if linearize:
+                x, a, b, c, cj = step(x, U[:, k])
+                outs["A"].append(a)
+                outs["B"].append(b)
+                outs["cj"].append(cj)
+            else:
+                x, c = step(x, U[:, k])
+            outs["X"].append(x)
+            outs["c"].append(c)
+        X, C = ca.horzcat(*outs["X"]), ca.horzcat(*outs["c"])
+        if not linearize:
+            return ca.Function("fs_nmpc_roll", [x0, U], [X, C])
         refk = ca.SX.sym("refk", 9)
         yh = ca.SX.sym("yh", 2)
         q_ref, thrust_ref = flat_attitude(ca, refk[6], refk[7], refk[8], yh[0], yh[1], self.vehicle.mass_kg)
         x_ref = ca.vertcat(refk[0:6], *q_ref, 0, 0, 0)
         u_ref = ca.fmin(ca.fmax(thrust_ref / 4.0, self._umin), self._umax) * ca.DM.ones(4)
-        node_ref = ca.Function("node_ref", [refk, yh], [x_ref, u_ref])
-
-        v, qx, qy, omega = xk[3:6], xk[7], xk[8], xk[10:13]
-        speed = ca.dot(v, v)
-        cos_tilt = 1.0 - 2.0 * (qx * qx + qy * qy)
-        c_expr = ca.vertcat(speed, cos_tilt, omega, xk[0:3])
-        node_con = ca.Function("node_con", [xk], [c_expr, ca.jacobian(c_expr, xk)])
-
-        x0 = ca.MX.sym("x0", 13)
-        U = ca.MX.sym("U", 4, self.n)
+        node_ref = ca.Function("node_ref", [refk, yh], [x_ref, u_ref]).map(self.n)
         ref = ca.MX.sym("ref", 9, self.n)
         yaw_half = ca.MX.sym("yaw_half", 2)
-        arena = ca.MX.sym("arena", 6)
-        n = self.n
-        w = self.config.weights
-        q_diag = ca.DM(self._q_nodes[0])
-        v_max2 = self.config.v_max_m_s ** 2
-        cos_max = math.cos(self.vehicle.max_tilt_rad)
-        rate_max = self.vehicle.max_body_rate_rad_s
-        xs, blocks = [], []
-        cost = 0
-        grad = self._r * ca.vec(U)  # + the state part below, minus R u_ref
-        rows = {"speed": [], "tilt": [], "rate": [], "pos": []}
-        bounds = {"speed": [], "tilt": [], "rate": [], "pos": []}
-        viol_soft, viol_hard = [], []
-        x = x0
-        sens = None
-        for k in range(n):
-            x, a, b = step(x, U[:, k])
-            xs.append(x)
-            right = ca.MX(13, 4 * (n - k - 1))
-            if sens is None:
-                sens = ca.horzcat(ca.densify(b), right)
-            else:
-                sens = ca.horzcat(ca.mtimes(ca.densify(a), sens[:, : 4 * k]), ca.densify(b), right)
-            blocks.append(sens)
-            xr, ur = node_ref(ref[:, k], yaw_half)
-            qw = q_diag * (w.terminal_factor if k == n - 1 else 1.0)
-            err = x - xr
-            du = U[:, k] - ur
-            cost = cost + 0.5 * (ca.dot(qw * err, err) + self._r * ca.dot(du, du))
-            grad = grad + ca.mtimes(sens.T, qw * err)
-            grad[4 * k: 4 * k + 4] = grad[4 * k: 4 * k + 4] - self._r * ur
-            c_val, c_jac = node_con(x)
-            c_rows = ca.mtimes(c_jac, sens)
-            rows["speed"].append(c_rows[0, :])
-            bounds["speed"].append(ca.vertcat(-INF, v_max2 - c_val[0]))
-            rows["tilt"].append(c_rows[1, :])
-            bounds["tilt"].append(ca.vertcat(cos_max - c_val[1], INF))
-            rows["rate"].append(c_rows[2:5, :])
-            bounds["rate"].append(ca.horzcat(-rate_max - c_val[2:5], rate_max - c_val[2:5]).T)
-            rows["pos"].append(c_rows[5:8, :])
-            bounds["pos"].append(ca.horzcat(arena[0:3] - c_val[5:8], arena[3:6] - c_val[5:8]).T)
-            viol_soft += [(c_val[0] - v_max2) / v_max2, (cos_max - c_val[1]) / (1.0 - cos_max)]
-            viol_hard.append(ca.fabs(c_val[2:5]) - rate_max)
-            if self._arena is not None:
-                viol_hard += [arena[0:3] - c_val[5:8], c_val[5:8] - arena[3:6]]
-        groups = ["speed", "tilt", "rate"] + (["pos"] if self._arena is not None else [])
-        all_rows = ca.vertcat(*[ca.vertcat(*rows[g]) for g in groups])
-        all_bounds = ca.horzcat(*[ca.horzcat(*bounds[g]) for g in groups])  # (2, n_state)
-        penalty = LIMIT_PENALTY * ca.mmax(ca.vertcat(0, *viol_soft)) + HARD_PENALTY * ca.mmax(ca.vertcat(0, *viol_hard))
-        outputs = [ca.horzcat(*xs), ca.vertcat(*blocks), cost, grad, all_rows, all_bounds[0, :].T,
-                   all_bounds[1, :].T, penalty]
-        return ca.Function("fs_nmpc_dyn", [x0, U, ref, yaw_half, arena], [ca.densify(o) for o in outputs])
+        XR, UR = node_ref(ref, ca.repmat(yaw_half, 1, self.n))
+        outputs = [X, ca.horzcat(*outs["A"]), ca.horzcat(*outs["B"]), XR, UR, C, ca.horzcat(*outs["cj"])]
+        return ca.Function("fs_nmpc_lin", [x0, U, ref, yaw_half], [ca.densify(o) for o in outputs])
 
-    def _make_barrier(self):
-        """``(X, U, slots) -> (G, dG)``: ECBF of every slot at nodes 1..N-1 and its gradient in ``(x_k, u_k)``."""
+    def _make_barrier(self, with_gradient: bool):
+        """``(X, U, slots) -> G [, dG]``: ECBF of every slot at the ECBF nodes, and its gradient in ``(x_k, u_k)``."""
         import casadi as ca
 
         f = quadrotor.casadi_dynamics(self.vehicle)
@@ -418,7 +418,8 @@ class EcbfNmpc:
         p_other = prm[0:3] + prm[3:6] * tk
         g_expr = ecbf.ecbf_constraint(ca, p_other - xk[0:3], prm[3:6] - xk[3:6], acc, prm[6],
                                       self.config.alpha1, self.config.alpha2) / self.config.alpha1
-        g_fun = ca.Function("g_slot", [xk, uk, prm, tk], [g_expr, ca.jacobian(g_expr, ca.vertcat(xk, uk))])
+        outs = [g_expr, ca.jacobian(g_expr, ca.vertcat(xk, uk))] if with_gradient else [g_expr]
+        g_fun = ca.Function("g_slot", [xk, uk, prm, tk], outs)
         m, nodes = self.m_slots, self.ecbf_nodes
         X = ca.MX.sym("X", 13, self.n)
         U = ca.MX.sym("U", 4, self.n)
@@ -428,7 +429,10 @@ class EcbfNmpc:
         uk_all = ca.horzcat(*[ca.repmat(U[:, k], 1, m) for k in nodes])
         prm_all = ca.repmat(slots, 1, len(nodes))
         t_all = ca.DM(np.repeat(nodes * self.dt, m)).T
-        g_all, grad_all = g_fun.map(m * len(nodes))(xk_all, uk_all, prm_all, t_all)
+        res = g_fun.map(m * len(nodes))(xk_all, uk_all, prm_all, t_all)
+        if not with_gradient:
+            return ca.Function("fs_nmpc_ecbf_value", [X, U, slots], [ca.densify(res.T)])
+        g_all, grad_all = res
         grad = ca.reshape(grad_all, 17, m * len(nodes)).T
         return ca.Function("fs_nmpc_ecbf", [X, U, slots], [ca.densify(g_all.T), ca.densify(grad)])
 
@@ -526,110 +530,169 @@ class EcbfNmpc:
             return self._fallback_output(t_s, x0, start, f"exception: {exc}")
         if result is None:
             return self._fallback_output(t_s, x0, start, "QP failed")
-        u_plan, lin, iterations, relaxed = result
-        self._u_plan, self._t_plan, self._t_last_good = u_plan, t_s, t_s
+        plan, iterations, relaxed = result
+        self._u_plan, self._t_plan, self._t_last_good = plan.U, t_s, t_s
         min_h = math.inf
         if chosen:
             p_rel = slots[0:3, : len(chosen)].T - x0[0:3]
             min_h = float(np.min(np.sum(p_rel * p_rel, axis=1) - slots[6, : len(chosen)] ** 2))
-        max_violation = max(0.0, float(np.max(-lin.G, initial=0.0)))
+        max_violation = max(0.0, float(np.max(-plan.G, initial=0.0)))
         status = "relaxed" if (relaxed or max_violation > ECBF_TOLERANCE) else "ok"
         return ControlOutput(
-            thrusts_n=np.clip(u_plan[0], self._umin, self._umax),
-            predicted_states=np.vstack([x0, lin.X]),
+            thrusts_n=np.clip(plan.U[0], self._umin, self._umax),
+            predicted_states=np.vstack([x0, plan.X]),
             status=status,
             solve_ms=(time.perf_counter() - start) * 1e3,
             sqp_iterations=iterations,
             n_constraints=len(chosen),
             min_h_m2=min_h,
-            min_g=float(np.min(lin.G, initial=math.inf)),
+            min_g=float(np.min(plan.G, initial=math.inf)),
             max_violation=max_violation,
             neighbours=tuple(o.ident for o in chosen),
         )
 
     def _solve(self, t_s: float, x0: Array, ref: Array, slots: Array,
-               n_active: int) -> tuple[Array, _Linearization, int, bool] | None:
+               n_active: int) -> tuple[_Plan, int, bool] | None:
         """Trust-region SQP on the exact-penalty merit; ``None`` when the very first QP fails.
 
-        Returns the plan ``U`` (N, 4), its linearization, the iterations used and whether the last accepted QP had
-        to relax soft constraints.
+        Returns the applied plan, the iterations used and whether the last accepted QP needed an ECBF slack.
         """
-        n = self.n
+        n, nu = self.n, self.nu_total
         U = self._warm_start(t_s)
-        lin = self._evaluate(x0, U, ref, slots, n_active)
+        plan, lin, ctx = self._linearize(x0, U, ref, slots, n_active)
         if n_active == 0:
-            z = self._solve_qp(n_active, U, *self._qp(U, lin, n_active, math.inf))
+            z = self._solve_qp(n_active, U, *self._qp(plan, lin, ctx, math.inf))
             if z is None:
                 return None
             # Real-time iteration: one full step, states predicted by the linearization.
-            d = z[: self.nu_total]
-            U = np.clip(U + d.reshape(n, 4), self._umin, self._umax)
-            lin.X = lin.X + (lin.S @ d).reshape(n, 13)
-            return U, lin, 1, bool(z[-1] > SLACK_TOLERANCE)
-        merit = self._merit(lin)
+            d = z[:nu]
+            plan.U = np.clip(U + d.reshape(n, 4), self._umin, self._umax)
+            plan.X = plan.X + (lin.S @ d).reshape(n, 13)
+            return plan, 1, False
         iterations = 0
         relaxed = False
         # The radius found by the previous step is a good first guess; let it regrow so that one hard step does not
         # throttle every later one.
         self._trust_n = min(TRUST_MAX_N, TRUST_REGROWTH * self._trust_n)
         for it in range(1, self.config.max_sqp_iterations + 1):
-            qp = self._qp(U, lin, n_active, self._trust_n)
-            z = self._solve_qp(n_active, U, *qp)
+            if lin is None:
+                lin = self._linearize_at(plan, ctx)
+            qp = self._qp(plan, lin, ctx, self._trust_n)
+            z = self._solve_qp(n_active, plan.U, *qp)
             if z is None:
                 if it == 1:
                     return None
                 break
             iterations = it
-            d = z[: self.nu_total]
-            qp_relaxed = bool(np.max(z[self.nu_total:]) > SLACK_TOLERANCE)
-            predicted = merit - self._model_merit(lin, qp, z)
-            U_try = np.clip(U + d.reshape(n, 4), self._umin, self._umax)
-            lin_try = self._evaluate(x0, U_try, ref, slots, n_active)
-            merit_try = self._merit(lin_try)
-            ratio = (merit - merit_try) / predicted if predicted > 1e-9 else (1.0 if merit_try <= merit else -1.0)
+            d = z[:nu]
+            slack = z[nu: nu + n_active]
+            predicted = plan.merit - self._model_merit(plan, lin, qp, z)
+            trial = self._rollout(np.clip(plan.U + d.reshape(n, 4), self._umin, self._umax), ctx)
+            actual = plan.merit - trial.merit
+            ratio = actual / predicted if predicted > 1e-9 else (1.0 if actual >= 0.0 else -1.0)
             step_inf = float(np.max(np.abs(d)))
             if ratio < TRUST_ACCEPT:
                 self._trust_n = max(TRUST_MIN_N, 0.25 * min(self._trust_n, step_inf))
                 continue
             if ratio > 0.75 and step_inf >= 0.9 * self._trust_n:
                 self._trust_n = min(TRUST_MAX_N, 2.0 * self._trust_n)
-            U, lin, merit, relaxed = U_try, lin_try, merit_try, qp_relaxed
-            inside = step_inf < 0.9 * self._trust_n
-            if step_inf < STEP_TOLERANCE_N or (inside and float(np.max(-lin.G)) <= ECBF_TOLERANCE):
-                break  # converged, or inside the trust region with the exact nonlinear ECBF satisfied
-        return U, lin, iterations, relaxed
+            plan, lin, relaxed = trial, None, bool(np.max(slack) > SLACK_TOLERANCE)
+            # Stop once the exact ECBF violation along the new plan is no worse than the QP's slacks promised (zero
+            # when the barriers are feasible), with the step strictly inside the trust region; or at convergence.
+            trusted = plan.ecbf_violation <= float(np.sum(slack)) * (1.0 + PROMISE_SLACK) + ECBF_TOLERANCE
+            if step_inf < STEP_TOLERANCE_N or (trusted and step_inf < 0.9 * self._trust_n):
+                break
+        return plan, iterations, relaxed
 
-    def _evaluate(self, x0: Array, U: Array, ref: Array, slots: Array, n_active: int) -> _Linearization:
-        """Roll out ``U`` (N, 4) through the nonlinear model and linearize cost and constraints around it."""
-        arena = self._arena if self._arena is not None else np.zeros(6)
-        X, S, cost, grad, rows, lower, upper, penalty = self._dyn(x0, U.T, ref, self._yaw_half, arena)
+    def _rollout(self, U: Array, ctx: _Context) -> _Plan:
+        """Roll ``U`` (N, 4) out through the nonlinear model: states, cost, penalties, exact ECBF values."""
+        X, C = self._roll(ctx.x0, U.T)
         X = X.T.copy()
-        lin = _Linearization(
-            X=X, S=np.ascontiguousarray(S), cost=float(cost[0, 0]), grad=grad[:, 0].copy(), rows=rows.copy(),
-            lower=lower[:, 0].copy(), upper=upper[:, 0].copy(), state_penalty=float(penalty[0, 0]),
-            G=self._no_rows, dG=self._no_grad)
+        G = self._no_rows
+        if ctx.n_active:
+            G = self._ecbf_value(X.T, U.T, ctx.slots)[0].reshape(self.n_ecbf_nodes, self.m_slots)[:, :ctx.n_active]
+            G = G.copy()
+        return _Plan(U=U, X=X, cost=self._cost(U, X, ctx), state_penalty=self._state_penalty(C.T), G=G)
+
+    def _linearize(self, x0: Array, U: Array, ref: Array, slots: Array,
+                   n_active: int) -> tuple[_Plan, _Linearization, _Context]:
+        """First evaluation of a control step: the rollout, its references and linearization."""
+        X, A, B, XR, UR, C, CJ = self._lin(x0, U.T, ref, self._yaw_half)
+        ctx = _Context(x0=x0, x_ref=XR.T.copy(), u_ref=UR.T.copy(), slots=slots, n_active=n_active)
+        X = X.T.copy()
+        G, dG = self._no_rows, self._no_grad
         if n_active:
-            G, dG = self._bar(X.T, U.T, slots)
+            G, dG = self._ecbf(X.T, U.T, slots)
             k, m = self.n_ecbf_nodes, self.m_slots
-            lin.G = G.reshape(k, m)[:, :n_active].copy()
-            lin.dG = dG.reshape(k, m, 17)[:, :n_active, :].copy()
-        return lin
+            G = G.reshape(k, m)[:, :n_active].copy()
+            dG = dG.reshape(k, m, 17)[:, :n_active, :].copy()
+        plan = _Plan(U=U, X=X, cost=self._cost(U, X, ctx), state_penalty=self._state_penalty(C.T), G=G)
+        return plan, self._condense(plan, ctx, A, B, C.T, CJ, dG), ctx
 
-    def _merit(self, lin: _Linearization) -> float:
-        """Exact-penalty merit of a plan: nonlinear cost + L1 penalties of its constraint violations."""
-        if not np.all(np.isfinite(lin.X)):
-            return math.inf
-        return lin.cost + lin.state_penalty + ECBF_PENALTY * lin.ecbf_violation
+    def _linearize_at(self, plan: _Plan, ctx: _Context) -> _Linearization:
+        """Linearization around an accepted plan (later SQP iterations)."""
+        _, A, B, _, _, C, CJ = self._lin(ctx.x0, plan.U.T, np.zeros((9, self.n)), self._yaw_half)
+        dG = self._no_grad
+        if ctx.n_active:
+            _, dG = self._ecbf(plan.X.T, plan.U.T, ctx.slots)
+            dG = dG.reshape(self.n_ecbf_nodes, self.m_slots, 17)[:, :ctx.n_active, :].copy()
+        return self._condense(plan, ctx, A, B, C.T, CJ, dG)
 
-    def _model_merit(self, lin: _Linearization, qp: tuple[Array, Array, Array, Array, Array], z: Array) -> float:
+    def _condense(self, plan: _Plan, ctx: _Context, A: Array, B: Array, C: Array, CJ: Array,
+                  dG: Array) -> _Linearization:
+        """Sensitivities ``S_{k+1} = A_k S_k + B_k E_k``, cost gradient and state-constraint rows.
+
+        ``A`` (13, 13 N) and ``B`` (13, 4 N) hold each interval's Jacobians side by side, ``C`` (N, 8) the
+        constrained quantities ``[|v|^2, cos(tilt), omega, p]`` at each node and ``CJ`` (8, 13 N) their Jacobians.
+        """
+        n, nu = self.n, self.nu_total
+        A3 = A.reshape(13, 13, n, order="F")
+        B3 = B.reshape(13, 4, n, order="F")
+        S = np.zeros((n, 13, nu))
+        S[0, :, 0:4] = B3[:, :, 0]
+        for k in range(1, n):
+            S[k, :, : 4 * k] = A3[:, :, k] @ S[k - 1, :, : 4 * k]
+            S[k, :, 4 * k: 4 * k + 4] = B3[:, :, k]
+        S2 = S.reshape(13 * n, nu)
+        err = (self._q_nodes * (plan.X - ctx.x_ref)).reshape(-1)
+        grad = S2.T @ err + self._r * (plan.U - ctx.u_ref).reshape(-1)
+        R = np.matmul(CJ.reshape(8, 13, n, order="F").transpose(2, 0, 1), S)  # (N, 8, 4N)
+        groups = [R[:, 0, :], R[:, 1, :], R[:, 2:5, :].reshape(3 * n, nu)]
+        inf = np.full(n, INF)
+        lower = [-inf, self._cos_tilt - C[:, 1], (-self._rate_max - C[:, 2:5]).reshape(-1)]
+        upper = [self.config.v_max_m_s ** 2 - C[:, 0], inf, (self._rate_max - C[:, 2:5]).reshape(-1)]
+        if self._arena is not None:
+            groups.append(R[:, 5:8, :].reshape(3 * n, nu))
+            lower.append((self._arena[0:3] - C[:, 5:8]).reshape(-1))
+            upper.append((self._arena[3:6] - C[:, 5:8]).reshape(-1))
+        return _Linearization(S=S2, grad=grad, rows=np.concatenate(groups), lower=np.concatenate(lower),
+                              upper=np.concatenate(upper), dG=dG)
+
+    def _cost(self, U: Array, X: Array, ctx: _Context) -> float:
+        """Tracking cost ``0.5 (sum |x_k - x*_k|_Q^2 + R |u_k - u*_k|^2)`` of a plan."""
+        err = X - ctx.x_ref
+        du = U - ctx.u_ref
+        return 0.5 * float(np.sum(self._q_nodes * err * err) + self._r * np.sum(du * du))
+
+    def _state_penalty(self, C: Array) -> float:
+        """Merit penalty of the state constraints along a plan, from ``C`` (N, 8) (see :meth:`_condense`)."""
+        soft = max(0.0, float(np.max((C[:, 0] - self.config.v_max_m_s ** 2) / self.config.v_max_m_s ** 2)),
+                   float(np.max((self._cos_tilt - C[:, 1]) / (1.0 - self._cos_tilt))))
+        hard = max(0.0, float(np.max(np.abs(C[:, 2:5]) - self._rate_max)))
+        if self._arena is not None:
+            hard = max(hard, float(np.max(self._arena[0:3] - C[:, 5:8])), float(np.max(C[:, 5:8] - self._arena[3:6])))
+        return LIMIT_PENALTY * soft + HARD_PENALTY * hard
+
+    def _model_merit(self, plan: _Plan, lin: _Linearization, qp: tuple[Array, Array, Array, Array, Array],
+                     z: Array) -> float:
         """The merit the QP's linear-quadratic model predicts for its solution ``z = [d, slacks]``."""
         H, f, _, _, _ = qp
         nu = self.nu_total
         d = z[:nu]
-        cost = lin.cost + float(lin.grad @ d + 0.5 * d @ (H[:nu, :nu] @ d))
+        cost = plan.cost + float(lin.grad @ d + 0.5 * d @ (H[:nu, :nu] @ d))
         return cost + float(f[nu:] @ z[nu:])
 
-    def _qp(self, U: Array, lin: _Linearization, n_active: int,
+    def _qp(self, plan: _Plan, lin: _Linearization, ctx: _Context,
             trust_n: float) -> tuple[Array, Array, Array, Array, Array]:
         """The condensed QP in ``z = [d (4 N), s_ecbf (n_active), s_limits]``, ``d`` the thrust step.
 
@@ -637,13 +700,13 @@ class EcbfNmpc:
         their limits, sharing ``s_limits``; body rates (3 N) and arena (3 N, if any), hard and two-sided; the ECBF
         rows (K x n_active), each softened by its neighbour's slack.
         """
-        nu, n = self.nu_total, self.n
+        nu, n, n_active = self.nu_total, self.n, ctx.n_active
         nv = nu + n_active + 1
         J = lin.S * self._sqrt_q_col
         H = np.zeros((nv, nv))
         H[:nu, :nu] = J.T @ J
         H[self._diag] += self._r
-        H[nu:, nu:][np.diag_indices(n_active + 1)] = SLACK_QUADRATIC
+        H[self._slack_diag[n_active]] = SLACK_QUADRATIC
         f = np.empty(nv)
         f[:nu] = lin.grad
         f[nu: nu + n_active] = ECBF_PENALTY
@@ -664,12 +727,20 @@ class EcbfNmpc:
         if n_active:
             self._s_aug[:, :13, :] = lin.S.reshape(n, 13, nu)[self.ecbf_nodes - 1]
             A[ns:, :nu] = np.matmul(lin.dG, self._s_aug).reshape(-1, nu)
-            A[ns:, nu: nu + n_active] = np.tile(np.eye(n_active), (self.n_ecbf_nodes, 1))
-            lo[ns:] = -lin.G.reshape(-1)
+            A[ns:, nu: nu + n_active] = self._slack_columns(n_active)
+            lo[ns:] = -plan.G.reshape(-1)
             up[ns:] = INF
+        U = plan.U
         bl = np.concatenate([np.maximum(self._umin - U, -trust_n).reshape(-1), np.zeros(n_active + 1)])
         bu = np.concatenate([np.minimum(self._umax - U, trust_n).reshape(-1), np.full(n_active + 1, INF)])
         return H, f, A, np.concatenate([bu, up]), np.concatenate([bl, lo])
+
+    def _slack_columns(self, n_active: int) -> Array:
+        """The ECBF rows' slack columns: row ``kk * n_active + j`` uses slack ``j``, shape (K n_active, n_active)."""
+        cols = self._slack_cols.get(n_active)
+        if cols is None:
+            cols = self._slack_cols[n_active] = np.tile(np.eye(n_active), (self.n_ecbf_nodes, 1))
+        return cols
 
     def _solve_qp(self, n_active: int, U: Array, H: Array, f: Array, A: Array, bu: Array,
                   bl: Array) -> Array | None:

@@ -1,0 +1,187 @@
+"""The ECBF expressions and the NMPC: derivatives, detection filter, tracking, and never-raise fallbacks."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from flightstack.config import ControllerConfig, load_vehicle
+from flightstack.control import ecbf
+from flightstack.control.nmpc import PLAN_REUSE_S, EcbfNmpc, Other
+from flightstack.control.reference import MinimumJerkReference
+from flightstack.model import quadrotor
+from flightstack.model.quadrotor import QuadrotorPlant, hover_state, numpy_xdot
+
+VEHICLE = load_vehicle(Path(__file__).resolve().parents[1] / "vehicles" / "voxl2_quad.yaml")
+CONTROLLER = ControllerConfig(detection_range_quad_m=4.0, detection_range_obstacle_m=2.5)
+
+
+@pytest.fixture(scope="module")
+def nmpc() -> EcbfNmpc:
+    return EcbfNmpc(VEHICLE, CONTROLLER, arena_min_m=[-10, -10, 0], arena_max_m=[10, 10, 5])
+
+
+def _barrier_along_trajectory(p_i0, v_i0, thrusts, p_j0, v_j, t_s, dt=1e-4):
+    """Integrate the ego under constant thrusts (exact model) and return h(t) of the true relative position."""
+    state = hover_state(p_i0)
+    state[3:6] = v_i0
+    plant = QuadrotorPlant(replace(VEHICLE, motor_time_constant_s=0.0), state[None, :])
+    hs = []
+    for k in range(int(round(t_s / dt)) + 1):
+        p_rel = (p_j0 + v_j * k * dt) - plant.state[0, 0:3]
+        hs.append(p_rel @ p_rel)
+        plant.step(thrusts[None, :], dt)
+    return np.array(hs)
+
+
+def test_barrier_derivatives_match_finite_differences_head_on() -> None:
+    # Head-on: the relative velocity points along -p_rel, where the paper's conservative v~ is exact.
+    p_i, v_i = np.array([0.0, 0.0, 1.5]), np.array([0.8, 0.0, 0.0])
+    p_j, v_j = np.array([3.0, 0.0, 1.5]), np.array([-0.6, 0.0, 0.0])
+    hover = quadrotor.hover_thrust_n(VEHICLE)
+    thrusts = np.full(4, hover + 0.3)  # climbing: acceleration orthogonal to p_rel plus a vertical part
+    dt = 1e-4
+    hs = _barrier_along_trajectory(p_i, v_i, thrusts, p_j, v_j, 2 * dt, dt)
+    state = hover_state(p_i)
+    state[3:6] = v_i
+    acc = numpy_xdot(VEHICLE, state, thrusts)[3:6]
+    d = 0.8
+    t = ecbf.barrier_terms(np, p_j - p_i, v_j - v_i, acc, d, eps=0.0)
+    hdot_fd = (hs[2] - hs[0]) / (2 * dt)
+    hddot_fd = (hs[2] - 2 * hs[1] + hs[0]) / dt**2
+    assert float(t.h) == pytest.approx(float(np.sum((p_j - p_i) ** 2)) - d * d)
+    assert float(t.hdot) == pytest.approx((hs[2] - hs[0]) / (2 * dt), rel=1e-3, abs=1e-3)
+    assert float(t.hddot) == pytest.approx(hddot_fd, rel=1e-2, abs=1e-2)
+    g = ecbf.ecbf_constraint(np, p_j - p_i, v_j - v_i, acc, d, 36.0, 22.0, eps=0.0)
+    assert float(g) == pytest.approx(float(t.hddot + 22.0 * t.hdot + 36.0 * t.h))
+    assert hdot_fd < 0.0
+
+
+def test_conservative_velocity_never_underestimates_the_approach() -> None:
+    rng = np.random.default_rng(1)
+    for _ in range(200):
+        p_rel, v_rel = rng.normal(size=3) * 3, rng.normal(size=3)
+        t = ecbf.barrier_terms(np, p_rel, v_rel, np.zeros(3), 0.8, eps=0.0)
+        true_hdot = 2.0 * p_rel @ v_rel
+        assert float(t.hdot) <= true_hdot + 1e-12
+
+
+def test_ecbf_gradient_and_sensitivities_match_finite_differences(nmpc: EcbfNmpc) -> None:
+    rng = np.random.default_rng(0)
+    x0 = hover_state([0.0, 0.0, 1.5])
+    x0[3:6] = [0.7, 0.1, 0.0]
+    x0[10:13] = [0.2, -0.1, 0.05]
+    others = [Other(np.array([1.8, 0.3, 1.5]), np.array([-0.5, 0.0, 0.0]), 0.2, True, "q"),
+              Other(np.array([1.0, -0.9, 1.4]), np.zeros(3), 0.3, False, "o")]
+    slots, chosen = nmpc.slot_parameters(x0, others)
+    ref = MinimumJerkReference([0, 0, 1.5], [4, 0, 1.5], peak_speed_m_s=1.5, a_max_m_s2=2.0)
+    U = quadrotor.hover_thrust_n(VEHICLE) + 0.2 * rng.normal(size=(nmpc.n, 4))
+    plan, lin, ctx = nmpc._linearize(x0, U, nmpc._reference(0.3, ref), slots, len(chosen))
+    # Row layout of the QP: the ECBF rows come last; their gradient in U against finite differences of G.
+    qp = nmpc._qp(plan, lin, ctx, math.inf)
+    ecbf_rows = qp[2][nmpc._n_state_rows:, : nmpc.nu_total]
+    eps = 1e-6
+    for j in rng.choice(nmpc.nu_total, 8, replace=False):
+        Up = U.copy().reshape(-1)
+        Up[j] += eps
+        trial = nmpc._rollout(Up.reshape(nmpc.n, 4), ctx)
+        np.testing.assert_allclose((trial.G - plan.G).reshape(-1) / eps, ecbf_rows[:, j], rtol=1e-3, atol=1e-4)
+        np.testing.assert_allclose(((trial.X - plan.X) / eps).reshape(-1), lin.S[:, j], rtol=1e-3, atol=1e-4)
+        assert (trial.cost - plan.cost) / eps == pytest.approx(lin.grad[j], rel=1e-3, abs=1e-3)
+
+
+def test_detection_ranges_and_slot_order(nmpc: EcbfNmpc) -> None:
+    x0 = hover_state([0.0, 0.0, 1.5])
+    others = [Other(np.array([3.9, 0.0, 1.5]), np.zeros(3), 0.2, True, "quad-in"),
+              Other(np.array([4.1, 0.0, 1.5]), np.zeros(3), 0.2, True, "quad-out"),
+              Other(np.array([0.0, 2.4, 1.5]), np.zeros(3), 0.3, False, "obstacle-in"),
+              Other(np.array([0.0, -2.6, 1.5]), np.zeros(3), 0.3, False, "obstacle-out")]
+    slots, chosen = nmpc.slot_parameters(x0, others)
+    assert [o.ident for o in chosen] == ["obstacle-in", "quad-in"]  # closest margin first
+    assert slots[6, 0] == pytest.approx(CONTROLLER.safety_distance_obstacle_m + 0.2 + 0.3)
+    assert slots[6, 1] == pytest.approx(CONTROLLER.safety_distance_quad_m + 0.4)
+
+
+def test_ecbf_switch_removes_the_constraints() -> None:
+    off = EcbfNmpc(VEHICLE, replace(CONTROLLER, ecbf=False))
+    x0 = hover_state([0.0, 0.0, 1.5])
+    _, chosen = off.slot_parameters(x0, [Other(np.array([1.0, 0, 1.5]), np.zeros(3), 0.2, True, "q")])
+    assert chosen == []
+
+
+def test_hover_reference_gives_hover_thrust(nmpc: EcbfNmpc) -> None:
+    ref = MinimumJerkReference([1, 2, 1.5], [1, 2, 1.5], peak_speed_m_s=1.5, a_max_m_s2=2.0)
+    fresh = EcbfNmpc(VEHICLE, CONTROLLER)
+    out = fresh.step(0.0, hover_state([1, 2, 1.5]), ref)
+    assert out.status == "ok"
+    np.testing.assert_allclose(out.thrusts_n, quadrotor.hover_thrust_n(VEHICLE), atol=1e-3)
+    np.testing.assert_allclose(out.predicted_states[:, 0:3], [[1, 2, 1.5]] * (fresh.n + 1), atol=1e-3)
+
+
+def test_tracks_a_minimum_jerk_leg() -> None:
+    ref = MinimumJerkReference([0, 0, 1.5], [3, 1, 2.0], peak_speed_m_s=1.5, a_max_m_s2=2.0)
+    ctrl = EcbfNmpc(VEHICLE, CONTROLLER)
+    plant = QuadrotorPlant(VEHICLE, hover_state([0, 0, 1.5])[None, :])
+    worst = 0.0
+    for k in range(int((ref.end_time_s + 1.0) * 100)):
+        t = k * 0.01
+        out = ctrl.step(t, plant.state[0], ref)
+        for _ in range(10):
+            plant.step(out.thrusts_n[None, :], 1e-3)
+        worst = max(worst, float(np.linalg.norm(plant.state[0, 0:3] - ref.sample(t + 0.01)[0][0])))
+    assert worst < 0.1
+    np.testing.assert_allclose(plant.state[0, 0:3], [3, 1, 2.0], atol=0.02)
+
+
+def test_non_finite_state_brakes_without_raising(nmpc: EcbfNmpc) -> None:
+    ref = MinimumJerkReference([0, 0, 1.5], [0, 0, 1.5], peak_speed_m_s=1.5, a_max_m_s2=2.0)
+    state = hover_state([0, 0, 1.5])
+    state[4] = np.nan
+    out = nmpc.step(0.0, state, ref)
+    assert out.status == "braking"
+    assert np.all(np.isfinite(out.thrusts_n))
+    assert np.all((out.thrusts_n >= VEHICLE.motor_thrust_min_n) & (out.thrusts_n <= VEHICLE.motor_thrust_max_n))
+
+
+def test_qp_failure_replays_the_plan_then_brakes(monkeypatch: pytest.MonkeyPatch) -> None:
+    ctrl = EcbfNmpc(VEHICLE, CONTROLLER)
+    ref = MinimumJerkReference([0, 0, 1.5], [2, 0, 1.5], peak_speed_m_s=1.5, a_max_m_s2=2.0)
+    state = hover_state([0, 0, 1.5])
+    first = ctrl.step(0.0, state, ref)
+    assert first.status == "ok"
+    monkeypatch.setattr(ctrl, "_solve_qp", lambda *args, **kwargs: None)
+    assert ctrl.step(0.01, state, ref).status == "reused"
+    assert ctrl.step(0.02 + PLAN_REUSE_S, state, ref).status == "braking"
+
+
+def test_an_exception_inside_the_solver_never_reaches_the_loop(monkeypatch: pytest.MonkeyPatch) -> None:
+    ctrl = EcbfNmpc(VEHICLE, CONTROLLER)
+    ref = MinimumJerkReference([0, 0, 1.5], [2, 0, 1.5], peak_speed_m_s=1.5, a_max_m_s2=2.0)
+
+    def boom(*args: object, **kwargs: object) -> None:
+        raise FloatingPointError("injected")
+
+    monkeypatch.setattr(ctrl, "_solve", boom)
+    out = ctrl.step(0.0, hover_state([0, 0, 1.5]), ref)
+    assert out.status == "braking"
+    assert out.infeasible
+
+
+def test_barrier_stops_the_vehicle_before_a_static_obstacle() -> None:
+    """Flying straight at an obstacle, the ECBF keeps the safety distance (the reference goes through it)."""
+    ref = MinimumJerkReference([0, 0, 1.5], [6, 0, 1.5], peak_speed_m_s=1.5, a_max_m_s2=2.0)
+    obstacle = Other(np.array([3.0, 0.0, 1.5]), np.zeros(3), 0.3, False, "pillar")
+    ctrl = EcbfNmpc(VEHICLE, CONTROLLER, arena_min_m=[-5, -5, 0], arena_max_m=[10, 5, 4])
+    plant = QuadrotorPlant(VEHICLE, hover_state([0, 0, 1.5])[None, :])
+    required = CONTROLLER.safety_distance_obstacle_m + VEHICLE.radius_m + obstacle.radius_m
+    closest = math.inf
+    for k in range(800):
+        out = ctrl.step(k * 0.01, plant.state[0], ref, [obstacle])
+        for _ in range(10):
+            plant.step(out.thrusts_n[None, :], 1e-3)
+            closest = min(closest, float(np.linalg.norm(plant.state[0, 0:3] - obstacle.pos_enu_m)))
+    assert closest >= required
