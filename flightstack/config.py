@@ -586,11 +586,11 @@ class ControllerConfig(_Validated):
     max_constraints : int
         Number of ECBF constraint slots of the NMPC, 1..64.
     max_sqp_iterations : int
-        SQP iterations per control step, 1..20.
-    ecbf_nodes : int
-        Shooting nodes 1..ecbf_nodes that carry the ECBF constraints (at most ``n_intervals - 1``). The default 3
-        (0.1-0.3 s ahead) keeps the barriers where the linearized QP predicts them well; see
-        :mod:`flightstack.control.nmpc`.
+        Trust-region SQP iterations per control step, 1..20 (see :mod:`flightstack.control.nmpc`; the paper uses
+        acados' one-iteration SQP-RTI). The default 2 gives a rejected first step a second chance.
+    ecbf_nodes : int or None
+        Shooting nodes 1..ecbf_nodes that carry the ECBF constraints (at most ``n_intervals - 1``); ``None`` (the
+        default, as in the paper) puts them on every node that has an input.
     ecbf : bool
         ``False`` removes the barrier constraints (tests use it to show that the barrier keeps vehicles apart).
     weights : WeightsConfig
@@ -611,8 +611,8 @@ class ControllerConfig(_Validated):
     detection_range_quad_spec: str = field(default='', metadata=_rule(_Text(empty_ok=True), yaml_key=False))
     detection_range_obstacle_spec: str = field(default='', metadata=_rule(_Text(empty_ok=True), yaml_key=False))
     max_constraints: int = field(default=30, metadata=_rule(_Number(integer=True, ge=1, le=64)))
-    max_sqp_iterations: int = field(default=3, metadata=_rule(_Number(integer=True, ge=1, le=20)))
-    ecbf_nodes: int = field(default=3, metadata=_rule(_Number(integer=True, ge=1, le=1000)))
+    max_sqp_iterations: int = field(default=2, metadata=_rule(_Number(integer=True, ge=1, le=20)))
+    ecbf_nodes: int | None = field(default=None, metadata=_rule(_Number(integer=True, ge=1, le=1000, none_ok=True)))
     ecbf: bool = field(default=True, metadata=_rule(_Flag()))
     weights: WeightsConfig = field(default_factory=WeightsConfig, metadata=_rule(_Section(WeightsConfig)))
 
@@ -627,7 +627,7 @@ class ControllerConfig(_Validated):
             raise ConfigError("horizon_s is not a whole number of dt_s steps", key_path="dt_s", value=self.dt_s,
                               allowed=f"a step that divides horizon_s = {self.horizon_s:g} s into an integer number "
                                       f"of intervals (horizon_s / dt_s = {ratio:.9g})")
-        if self.ecbf_nodes > round(ratio) - 1:
+        if self.ecbf_nodes is not None and self.ecbf_nodes > round(ratio) - 1:
             raise ConfigError("ecbf_nodes is beyond the horizon", key_path="ecbf_nodes", value=self.ecbf_nodes,
                               allowed=f"1 .. n_intervals - 1 = {round(ratio) - 1} (the last node has no input)")
         if self.alpha2**2 < 4.0 * self.alpha1:
@@ -983,7 +983,7 @@ class MissionConfig(_Validated):
             motion = obstacle.motion
             if motion.kind == "constant_velocity":
                 speeds.append(float(np.linalg.norm(motion.velocity_m_s)))
-            for (t0, p0), (t1, p1) in zip(motion.waypoints, motion.waypoints[1:]):
+            for (t0, p0), (t1, p1) in zip(motion.waypoints, motion.waypoints[1:], strict=False):
                 speeds.append(float(np.linalg.norm(np.subtract(p1, p0))) / (t1 - t0))
         return max(speeds)
 

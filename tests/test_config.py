@@ -549,7 +549,7 @@ def test_defaults() -> None:
     assert controller.n_intervals == 10
     assert (controller.alpha1, controller.alpha2, controller.v_max_m_s, controller.a_max_m_s2) == (36, 22, 1.5, 2)
     assert controller.weights.position == (10.0, 10.0, 40.0) and controller.weights.attitude == (5.0,) * 4
-    assert controller.max_constraints == 30 and controller.max_sqp_iterations == 3 and controller.ecbf is True
+    assert controller.max_constraints == 30 and controller.max_sqp_iterations == 2 and controller.ecbf is True
 
 
 def test_code_construction_is_validated() -> None:

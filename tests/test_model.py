@@ -79,7 +79,7 @@ def test_casadi_and_numpy_dynamics_agree() -> None:
 def test_plant_motor_lag_is_first_order() -> None:
     plant = QuadrotorPlant(VEHICLE, hover_state([0, 0, 5])[None, :], thrusts_n=np.zeros((1, 4)))
     tau = VEHICLE.motor_time_constant_s
-    for _ in range(int(round(tau / 1e-3))):
+    for _ in range(round(tau / 1e-3)):
         plant.step(np.full((1, 4), 4.0), 1e-3)
     np.testing.assert_allclose(plant.thrusts_n, 4.0 * (1 - np.exp(-1.0)), rtol=1e-3)
 
@@ -103,7 +103,7 @@ def test_flat_attitude_points_thrust_along_the_acceleration(yaw: float) -> None:
     acc = np.array([[1.0, -0.5, 0.3], [0.0, 0.0, 0.0], [-2.0, 1.0, -1.0]])
     q, thrust = attitude_and_thrust(acc, yaw, VEHICLE.mass_kg)
     for qq, a, t in zip(q, acc, thrust, strict=True):
-        force = a + [0, 0, GRAVITY_M_S2]
+        force = a + np.array([0.0, 0.0, GRAVITY_M_S2])
         np.testing.assert_allclose(frames.quat_to_rotmat(qq)[:, 2] * t, VEHICLE.mass_kg * force, atol=1e-9)
         # Heading: the body x axis projected on the ground points along the yaw.
         x_axis = frames.quat_to_rotmat(qq)[:, 0]

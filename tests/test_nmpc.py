@@ -31,7 +31,7 @@ def _barrier_along_trajectory(p_i0, v_i0, thrusts, p_j0, v_j, t_s, dt=1e-4):
     state[3:6] = v_i0
     plant = QuadrotorPlant(replace(VEHICLE, motor_time_constant_s=0.0), state[None, :])
     hs = []
-    for k in range(int(round(t_s / dt)) + 1):
+    for k in range(round(t_s / dt) + 1):
         p_rel = (p_j0 + v_j * k * dt) - plant.state[0, 0:3]
         hs.append(p_rel @ p_rel)
         plant.step(thrusts[None, :], dt)

@@ -40,11 +40,13 @@ The acados OCP (same as ``flightstack.control.nmpc``; see its module docstring)
 - soft (``con_h_expr``, exact L1 penalty + ``SLACK_QUADRATIC`` quadratic term, both slack sides penalised, finite
   bounds): speed ``|v|^2 / v_max^2 <= 1`` and tilt ``(1 - 2 (qx^2 + qy^2) - cos(max_tilt)) / (1 - cos(max_tilt))
   >= 0`` at nodes 1..N with ``LIMIT_PENALTY`` (the relative scaling of ours); the ECBF ``G / alpha1 >= 0`` of each
-  of the M slots at nodes 1..N-1 with ``ECBF_PENALTY``;
+  of the M slots at the nodes ours uses, 1..``controller.ecbf_nodes`` (1..N-1 when it is ``None`` or absent),
+  with ``ECBF_PENALTY``;
 - parameters per stage: for each slot the position at t0, velocity, required distance and an in-use flag (unused
   slots are parked at x = 1e4 like ours and switched off), the node time ``t_k`` (the neighbour is at
-  ``p_j + v_j t_k``), a flag that switches stage 0's rows off (this acados has no ``con_h_expr_0``; node 0's
-  constraints depend on the fixed x0 only, or on u0 for the ECBF, which ours does not constrain), the reference
+  ``p_j + v_j t_k``), two flags that switch the speed/tilt rows off at stage 0 and the ECBF rows off outside
+  nodes 1..ecbf_nodes (this acados has no ``con_h_expr_0``; node 0's speed/tilt rows depend on the fixed x0 only,
+  its ECBF on u0, which ours does not constrain), the reference
   position/velocity/acceleration at the node and the acceleration at the next node, and the half-yaw cosine/sine;
 - SQP_RTI, Gauss-Newton, ``PARTIAL_CONDENSING_HPIPM`` (``--qp-solver`` also takes ``FULL_CONDENSING_HPIPM`` and
   ``FULL_CONDENSING_QPOASES``; this acados build has no DAQP), the notes' tuned "5b" settings: HPIPM mode SPEED, QP
@@ -55,8 +57,17 @@ Differences that remain (acados cannot express ours exactly):
   the largest violation; acados has one slack per row and node, so the same weights penalise the sum of the
   violations over the nodes (stronger, never weaker);
 - ours is a safeguarded trust-region SQP (up to ``max_sqp_iterations`` iterations with an exact nonlinear ECBF
-  check and a braking fallback); acados does one real-time iteration per step. When acados returns a non-finite
-  control the step uses ``flightstack.control.fallback.BrakingController`` (timed) and the solver is reset.
+  check and a braking fallback); acados does one real-time iteration per step. On a QP failure (status 4) acados
+  keeps its previous iterate and its u0 is applied (ours replays its previous plan, shifted); when acados returns a
+  non-finite control the step uses ``flightstack.control.fallback.BrakingController`` (timed) and the solver is
+  reset.
+
+What to expect (measured when this script was written): with the ECBF on nodes 1..N-1 and ours' penalties
+(``ECBF_PENALTY`` 1e5, ``LIMIT_PENALTY`` 1e4: 10-100 times the notes' prototype) HPIPM stops at the 20-iteration
+cap once barriers are active and the unglobalised RTI loop diverges (the table's "ac crashed" column); with the
+ECBF on nodes 1..3 only (``controller.ecbf_nodes: 3``) it stays stable but ends 0.1-0.2 m inside the safety
+distance. ``--qp-iter 50`` or the prototype's penalties (``--ecbf-penalty 1e3 --limit-penalty 1e3``, then no
+longer the same OCP) keep it flying. Compare margins, not only times.
 
 Usage (from the repository, with the project's interpreter)::
 
@@ -160,6 +171,10 @@ def run_acados(python: Path, args: argparse.Namespace, count: int, qp_solver: st
             cmd += ["--cond-n", str(args.cond_n)]
         if args.mission is not None:
             cmd += ["--mission", str(args.mission)]
+        if args.ecbf_penalty is not None:
+            cmd += ["--ecbf-penalty", repr(args.ecbf_penalty)]
+        if args.limit_penalty is not None:
+            cmd += ["--limit-penalty", repr(args.limit_penalty)]
         proc = subprocess.run(cmd, cwd=REPO, env=child_env(), capture_output=True, text=True)
         if out_file.exists():
             result = json.loads(out_file.read_text())
@@ -180,35 +195,43 @@ def _fmt(value: float | None, spec: str = ".3f") -> str:
 
 def format_table(report: dict) -> str:
     s = report["settings"]
+    pen = s["acados_penalties"] or "as nmpc.py"
     lines = [
         f"acados {s['acados_version']} SQP_RTI, HPIPM mode {s['hpipm_mode']}, QP tol {s['qp_tol']:g}, "
-        f"{s['qp_iter']} QP iterations; {s['steps']} timed steps per row ending at t = 6 s; "
-        f"OMP_NUM_THREADS=1; times in ms",
-        f"{'M':>3} {'acados QP':<24} | {'flightstack med/p95/max':>23} | {'acados med/p95/max':>23} | "
+        f"{s['qp_iter']} QP iterations, penalties {pen}; {s['steps']} timed steps per row, ending at t = 6 s; "
+        "OMP_NUM_THREADS=1; times in ms",
+        f"{'M':>3} {'acados QP solver':<24} | {'flightstack med/p95/max':>23} | {'acados med/p95/max':>23} | "
         f"{'ratio':>5} | {'margin fs':>9} {'margin ac':>9} | {'ac build s':>10} {'ac int med':>10} "
-        f"{'ac status≠0':>11} {'fs relaxed':>10}",
+        f"{'ac st!=0':>8} {'ac max|v|':>9} {'ac crashed':>10}",
     ]
     for row in report["rows"]:
         fs, ac = row["flightstack"], row["acados"]
-        fs_t = ("error" if "error" in fs else
-                f"{fs['median_ms']:.3f}/{fs['p95_ms']:.3f}/{fs['max_ms']:.3f}")
+        fs_t = "FAILED" if "error" in fs else f"{fs['median_ms']:.3f}/{fs['p95_ms']:.3f}/{fs['max_ms']:.3f}"
         head = f"{row['constraints']:>3} {row['qp_solver']:<24} | {fs_t:>23} | "
         if "error" in ac:
-            lines.append(head + f"{'FAILED':>23} |")
+            lines.append(head + f"{'FAILED':>23} | {'-':>5} | {_fmt(fs.get('min_margin_m')):>9} {'-':>9} |")
         else:
             ac_t = f"{ac['median_ms']:.3f}/{ac['p95_ms']:.3f}/{ac['max_ms']:.3f}"
-            ratio = _fmt(row["ratio"], ".2f")
             bad = sum(n for code, n in ac["status_counts"].items() if code != "0")
+            left = ac.get("left_arena_at_s")
+            crashed = "no" if left is None else f"t={left:.2f}s"
+            margin = _fmt(ac.get("min_margin_m")) + ("*" if left is not None and ac.get("min_margin_m") is not None
+                                                     else "")
             lines.append(
-                head + f"{ac_t:>23} | {ratio:>5} | {_fmt(fs.get('min_margin_m')):>9} "
-                f"{_fmt(ac.get('min_margin_m')):>9} | {ac['build_s']:>10.2f} {ac['internal_median_ms']:>10.3f} "
-                f"{bad:>11d} {fs.get('relaxed_steps', '-')!s:>10}")
+                head + f"{ac_t:>23} | {_fmt(row['ratio'], '.2f'):>5} | {_fmt(fs.get('min_margin_m')):>9} "
+                f"{margin:>9} | {ac['build_s']:>10.2f} {ac['internal_median_ms']:>10.3f} "
+                f"{bad:>8d} {ac['max_speed_m_s']:>9.2f} {crashed:>10}")
         for side, res in (("flightstack", fs), ("acados", ac)):
             if "error" in res:
                 lines.append(f"    {side} error: {res['error']}")
-    lines.append("ratio = acados median / flightstack median (< 1: acados faster); margin = min over the run of "
-                 "distance - required distance (m); 'ac int' = acados' own time_tot; 'ac status≠0' = timed steps "
-                 "whose acados status was not 0; 'fs relaxed' = flightstack steps not 'ok'.")
+    lines += [
+        "ratio = acados median / flightstack median (< 1: acados faster). margin = min over the run (t = 0..6 s) of "
+        "distance - required distance, m.",
+        "ac build = generate + compile; ac int = acados' own time_tot; ac st!=0 = timed steps whose acados status "
+        "was not 0 (4: QP failure, u0 of the previous solution applied); ac max|v| = largest plant speed (m/s, "
+        "v_max 1.5); ac crashed = time the plant left the arena box (e.g. through the floor); * = margin of a run "
+        "that crashed (measured until t = 6 s, after the crash too).",
+    ]
     return "\n".join(lines)
 
 
@@ -231,6 +254,7 @@ def outer_main(args: argparse.Namespace) -> int:
         "settings": {"steps": args.steps, "constraints": args.constraints, "qp_solvers": args.qp_solver,
                      "hpipm_mode": args.hpipm_mode, "qp_tol": args.qp_tol, "qp_iter": args.qp_iter,
                      "cond_n": args.cond_n, "acados_version": marker[-1] if marker else "?",
+                     "acados_penalties": penalty_overrides(args),
                      "flightstack_python": sys.executable, "omp_num_threads": 1},
         "rows": rows,
     }
@@ -271,7 +295,7 @@ def nmpc_constants() -> dict[str, float]:
         if isinstance(node, ast.Assign) and len(node.targets) == 1 and isinstance(node.targets[0], ast.Name):
             try:
                 values[node.targets[0].id] = ast.literal_eval(node.value)
-            except ValueError:
+            except (ValueError, TypeError, SyntaxError):
                 pass
     return values
 
@@ -280,7 +304,8 @@ class AcadosNmpc:
     """The ECBF-NMPC OCP of ``flightstack.control.nmpc`` as an acados SQP-RTI solver with ``m_slots`` ECBF slots."""
 
     def __init__(self, vehicle, controller, m_slots: int, arena_min_m, arena_max_m, build_dir: Path, *,
-                 qp_solver: str, hpipm_mode: str, qp_tol: float, qp_iter: int, cond_n: int | None) -> None:
+                 qp_solver: str, hpipm_mode: str, qp_tol: float, qp_iter: int, cond_n: int | None,
+                 penalties: dict[str, float] | None = None) -> None:
         import casadi as ca
         import numpy as np
         from acados.acados_template import AcadosModel, AcadosOcp, AcadosOcpSolver
@@ -289,7 +314,8 @@ class AcadosNmpc:
         from flightstack.model import quadrotor
         from flightstack.model.flatness import flat_attitude
 
-        c = nmpc_constants()
+        c = {**nmpc_constants(), **(penalties or {})}
+        self.penalties = c
         if c.get("RK4_SUBSTEPS", 1) != 1:
             raise RuntimeError(f"nmpc.RK4_SUBSTEPS = {c['RK4_SUBSTEPS']}; this script assumes 1 (ERK 1 step)")
         self.np = np
@@ -304,8 +330,9 @@ class AcadosNmpc:
         # ---- parameter layout (per stage)
         self.slot_size = 8  # p (3), v (3), D, in use
         i_t = 8 * m
-        i_on = i_t + 1
-        i_ref = i_on + 1  # pos, vel, acc at the node (9)
+        i_on = i_t + 1  # speed/tilt rows in use (stages 1..N-1; the terminal stage has its own rows)
+        i_ecbf = i_on + 1  # ECBF rows in use (stages 1..ecbf_nodes, like ours)
+        i_ref = i_ecbf + 1  # pos, vel, acc at the node (9)
         i_accn = i_ref + 9  # acc at the next node (3)
         i_yaw = i_accn + 3  # cos, sin of half the heading
         n_p = i_yaw + 2
@@ -349,7 +376,7 @@ class AcadosNmpc:
             p_other = s[0:3] + s[3:6] * t_k
             g = ecbf.ecbf_constraint(ca, p_other - x[0:3], s[3:6] - x[3:6], acc, s[6],
                                      controller.alpha1, controller.alpha2) / controller.alpha1
-            gate = on * s[7]
+            gate = p[i_ecbf] * s[7]
             h_rows.append(gate * g + (1.0 - gate))
         model.con_h_expr = ca.vertcat(*h_rows)
         model.con_h_expr_e = ca.vertcat(speed_rel, tilt_rel)
@@ -423,6 +450,9 @@ class AcadosNmpc:
         self.params = np.zeros((n + 1, n_p))
         self.params[:, i_t] = self.dt * np.arange(n + 1)
         self.params[1:n, i_on] = 1.0
+        last = getattr(controller, "ecbf_nodes", None)  # None (or a config without the field): nodes 1..N-1
+        self.ecbf_nodes = n - 1 if last is None else int(last)
+        self.params[1: self.ecbf_nodes + 1, i_ecbf] = 1.0
         self.params[:, i_yaw] = 1.0  # yaw 0 (the benchmark's heading): cos, sin of half the yaw
         self.params[:, i_yaw + 1] = 0.0
         self.yaw_half = np.array([1.0, 0.0])
@@ -494,6 +524,16 @@ class AcadosNmpc:
         return float(max(values))
 
 
+def penalty_overrides(args: argparse.Namespace) -> dict[str, float]:
+    """``--ecbf-penalty`` / ``--limit-penalty`` (default: nmpc.py's values, i.e. no override)."""
+    out = {}
+    if args.ecbf_penalty is not None:
+        out["ECBF_PENALTY"] = args.ecbf_penalty
+    if args.limit_penalty is not None:
+        out["LIMIT_PENALTY"] = args.limit_penalty
+    return out
+
+
 def run_acados_benchmark(args: argparse.Namespace) -> dict:
     """The closed loop of ``flightstack.control.bench.run_nmpc_benchmark``, controlled by :class:`AcadosNmpc`."""
     from dataclasses import replace
@@ -524,13 +564,13 @@ def run_acados_benchmark(args: argparse.Namespace) -> dict:
     build_dir = cache_dir() / "acados-bench" / f"m{count}-{args.qp_solver.lower()}"
     nmpc = AcadosNmpc(vehicle, controller, count, ARENA_MIN_M, ARENA_MAX_M, build_dir,
                       qp_solver=args.qp_solver, hpipm_mode=args.hpipm_mode, qp_tol=args.qp_tol,
-                      qp_iter=args.qp_iter, cond_n=args.cond_n)
+                      qp_iter=args.qp_iter, cond_n=args.cond_n, penalties=penalty_overrides(args))
     fallback = BrakingController(vehicle, controller)
     reference = MinimumJerkReference(START_M, GOAL_M, peak_speed_m_s=controller.v_max_m_s,
                                      a_max_m_s2=controller.a_max_m_s2)
     period = 1.0 / CONTROL_RATE_HZ
-    n_total = int(round(SCENE_DURATION_S * CONTROL_RATE_HZ))
-    first_timed = max(0, int(round(6.0 * CONTROL_RATE_HZ)) - args.steps)
+    n_total = round(SCENE_DURATION_S * CONTROL_RATE_HZ)
+    first_timed = max(0, round(6.0 * CONTROL_RATE_HZ) - args.steps)
     entities = squeeze_scene(count)
     plant = QuadrotorPlant(vehicle, hover_state(START_M)[None, :])
     nmpc.initialize(hover_state(START_M))
@@ -539,6 +579,8 @@ def run_acados_benchmark(args: argparse.Namespace) -> dict:
     status_all: dict[str, int] = {}
     relaxed = fallbacks = 0
     min_margin = math.inf
+    max_speed = 0.0
+    left_arena_at = None
     for k in range(min(n_total, first_timed + args.steps)):
         t = k * period
         others = [(e.position_at(t), e.vel_enu_m_s, e.radius_m, e.is_quadrotor) for e in entities]
@@ -563,7 +605,11 @@ def run_acados_benchmark(args: argparse.Namespace) -> dict:
             d_s = controller.safety_distance_quad_m if e.is_quadrotor else controller.safety_distance_obstacle_m
             gap = float(np.linalg.norm(e.position_at(t) - plant.state[0, :3])) - d_s - vehicle.radius_m - e.radius_m
             min_margin = min(min_margin, gap)
-        for _ in range(int(round(period / PLANT_DT_S))):
+        pos = plant.state[0, :3]
+        max_speed = max(max_speed, float(np.linalg.norm(plant.state[0, 3:6])))
+        if left_arena_at is None and (np.any(pos < ARENA_MIN_M) or np.any(pos > ARENA_MAX_M)):
+            left_arena_at = t
+        for _ in range(round(period / PLANT_DT_S)):
             plant.step(command[None, :], PLANT_DT_S)
     final = plant.state[0]
     return {
@@ -581,10 +627,14 @@ def run_acados_benchmark(args: argparse.Namespace) -> dict:
         "status_counts_whole_run": status_all,
         "relaxed_steps": relaxed,
         "fallback_steps": fallbacks,
+        "max_speed_m_s": max_speed,
+        "left_arena_at_s": left_arena_at,
         "final_position_m": [float(v) for v in final[:3]],
         "final_speed_m_s": float(np.linalg.norm(final[3:6])),
         "build_s": nmpc.build_s,
         "n_parameters": nmpc.n_p,
+        "ecbf_nodes": nmpc.ecbf_nodes,
+        "penalties": {key: nmpc.penalties[key] for key in ("ECBF_PENALTY", "LIMIT_PENALTY", "SLACK_QUADRATIC")},
     }
 
 
@@ -626,6 +676,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--qp-tol", type=float, default=1e-4, help="QP tolerance (all four)")
     parser.add_argument("--qp-iter", type=int, default=20, help="QP iteration cap")
     parser.add_argument("--cond-n", type=int, default=None, help="qp_solver_cond_N (default N)")
+    parser.add_argument("--ecbf-penalty", type=float, default=None,
+                        help="override nmpc.ECBF_PENALTY for acados (sensitivity study; default: the same as ours)")
+    parser.add_argument("--limit-penalty", type=float, default=None,
+                        help="override nmpc.LIMIT_PENALTY for acados (default: the same as ours)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--inner", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--result-file", default=None, help=argparse.SUPPRESS)

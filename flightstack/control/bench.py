@@ -123,8 +123,8 @@ def run_nmpc_benchmark(steps: int = 400, constraint_counts: tuple[int, ...] = (0
     reference = MinimumJerkReference(START_M, GOAL_M, peak_speed_m_s=controller.v_max_m_s,
                                      a_max_m_s2=controller.a_max_m_s2)
     period = 1.0 / CONTROL_RATE_HZ
-    n_total = int(round(SCENE_DURATION_S * CONTROL_RATE_HZ))
-    first_timed = max(0, int(round(6.0 * CONTROL_RATE_HZ)) - steps)
+    n_total = round(SCENE_DURATION_S * CONTROL_RATE_HZ)
+    first_timed = max(0, round(6.0 * CONTROL_RATE_HZ) - steps)
     results = []
     for count in constraint_counts:
         entities = squeeze_scene(count)
@@ -148,7 +148,7 @@ def run_nmpc_benchmark(steps: int = 400, constraint_counts: tuple[int, ...] = (0
                 d_s = controller.safety_distance_quad_m if e.is_quadrotor else controller.safety_distance_obstacle_m
                 gap = float(np.linalg.norm(e.position_at(t) - plant.state[0, :3])) - d_s - vehicle.radius_m - e.radius_m
                 min_margin = min(min_margin, gap)
-            for _ in range(int(round(period / PLANT_DT_S))):
+            for _ in range(round(period / PLANT_DT_S)):
                 plant.step(command[None, :], PLANT_DT_S)
         results.append({
             "constraints": count,

@@ -16,21 +16,28 @@ Optimal control problem (one vehicle, horizon ``N`` intervals of ``dt``; paper s
 Neighbours enter through a fixed number of constraint slots (``max_constraints``), so the compiled problem never
 changes: the C code evaluates every slot and only the rows of occupied slots are handed to the QP.
 
-Solution strategy (the speed/safety trade-off of ``shared/notes/nmpc_solver_notes.md``):
+Solution strategy (the speed/safety trade-off of ``shared/notes/nmpc_solver_notes.md``): a *trust-region real-time
+iteration*.
 
-1. Gauss-Newton SQP, warm-started from the previous solution shifted by the elapsed time; the condensed dense QP
-   (4 N variables) is solved by DAQP, a dual active-set solver, warm-started from the previous active set.
-2. Without neighbours in range this is a real-time iteration: one linearization, one QP, one full step.
-3. With neighbours in range every step is checked against the *exact nonlinear* ECBF: the new thrusts are rolled
-   out through the nonlinear model and ``G`` re-evaluated at every node. A quadrotor's position is a strongly
-   nonlinear function of its motor thrusts over one second (thrust differences act through the attitude), so a full
-   QP step can promise barrier satisfaction that the rollout does not deliver: this is what cost the one-iteration
-   RTI prototypes up to 0.7 m of the safety distance. Steps are therefore kept inside a trust region on the thrust
-   change and accepted only when an exact-penalty (L1) merit function falls by a fair share of what the QP
-   predicted; the radius adapts and carries over between control steps. Iterations stop as soon as a step inside
-   the region leaves the exact ECBF satisfied, and never exceed ``max_sqp_iterations``.
+1. Gauss-Newton SQP on the condensed problem, warm-started from the previous solution shifted by the elapsed time;
+   the dense QP (4 N thrust steps plus one slack per neighbour and one for the speed/tilt limits) is solved by
+   DAQP, a dual active-set solver, warm-started from the previous active set. Hard rows that cannot become active
+   within one step (body rates well below the limit, walls far away) are screened out.
+2. Without neighbours in range this is a plain real-time iteration: one linearization, one QP, one full step.
+3. With neighbours in range every step is checked against the *exact nonlinear* ECBF. A quadrotor's position is a
+   strongly nonlinear function of its motor thrusts over one second (thrust differences act through the attitude),
+   so a full QP step can promise barrier satisfaction that the rollout does not deliver; this is what cost the
+   one-iteration RTI prototypes up to 0.7 m of the safety distance. Each step is therefore confined to a trust
+   region on the thrust change and applied only if the exact-penalty (L1) merit of the rolled-out plan falls by a
+   fair share of what the QP predicted; a rejected step keeps the previous plan (shifted) and shrinks the region,
+   which carries over to the next control step. Because the QP minimizes a model of that same merit (an Sl1QP method),
+   steps are accepted whenever the linearization is trustworthy. By default a control step runs one such iteration
+   when its result keeps the promises of the QP and a second one otherwise (``max_sqp_iterations = 2``).
 4. A QP failure or a non-finite state never raises: the previous plan (shifted) is reused while it is fresh, and
    after that a braking controller takes over; the step is reported as infeasible.
+
+Measured with ``flightstack bench nmpc`` (the notes' squeeze scene): see the closing notes of the core issue and
+``tools/bench_acados.py`` for the side-by-side comparison.
 """
 
 from __future__ import annotations
@@ -64,7 +71,7 @@ Array = NDArray[np.float64]
 #: RK4 steps per shooting interval (one step over 0.1 s keeps rotations at 6 rad/s accurate to ~1e-3).
 RK4_SUBSTEPS = 1
 #: Bump when the generated functions change so cached compiled code is rebuilt.
-FORMULATION_VERSION = "condensed-ss-v8"
+FORMULATION_VERSION = "condensed-ss-v10"
 #: Slot parameters: other entity's position (3), velocity (3), required distance D (1).
 SLOT_PARAMS = 7
 #: Exact (L1) penalties of the slack variables, which are shared by the merit function so that the QP minimizes a
@@ -87,18 +94,20 @@ INF = 1e30
 #: DAQP exit flag of an infeasible problem, and iteration cap.
 DAQP_EXIT_INFEASIBLE = -1
 QP_ITERATION_LIMIT = 1000
+#: Hard rows screened out of the QP: body rates below this fraction of the limit, arena walls farther than this.
+SCREEN_FRACTION = 0.5
+SCREEN_DISTANCE_M = 1.5
+#: DAQP warm-start flags of an active constraint and of an active lower bound.
+DAQP_ACTIVE = 1
+DAQP_LOWER = 2
 #: Trust region on the thrust change of one SQP iteration (N): initial, smallest, largest.
 TRUST_INIT_N = 1.0
 TRUST_MIN_N = 0.05
 TRUST_MAX_N = 4.0
-#: Factor by which the trust radius regrows at the start of each control step.
-TRUST_REGROWTH = 2.0
 #: Accept an SQP step when the merit falls by at least this fraction of the QP's predicted decrease.
 TRUST_ACCEPT = 0.1
 #: Relative excess of the exact ECBF violation over the QP's slacks that still counts as "as promised".
-PROMISE_SLACK = 0.1
-#: Stop iterating once an accepted step changes no thrust by more than this (N).
-STEP_TOLERANCE_N = 0.02
+PROMISE_SLACK = 0.5
 #: How long a previous plan may be replayed after solver failures before braking takes over (s).
 PLAN_REUSE_S = 0.1
 
@@ -256,7 +265,8 @@ class EcbfNmpc:
         self.n = controller.n_intervals
         self.dt = controller.dt_s
         self.m_slots = controller.max_constraints
-        self.ecbf_nodes = np.arange(1, controller.ecbf_nodes + 1)  # nodes that carry the ECBF (they have an input)
+        last = self.n - 1 if controller.ecbf_nodes is None else controller.ecbf_nodes
+        self.ecbf_nodes = np.arange(1, last + 1)  # nodes that carry the ECBF (they have an input)
         self.n_ecbf_nodes = len(self.ecbf_nodes)
         self.nu_total = 4 * self.n
         self._hover_n = quadrotor.hover_thrust_n(vehicle)
@@ -268,6 +278,7 @@ class EcbfNmpc:
             self._arena = np.concatenate([np.asarray(arena_min_m, dtype=float) + keep,
                                           np.asarray(arena_max_m, dtype=float) - keep])
         self._n_state_rows = 5 * self.n + (3 * self.n if self._arena is not None else 0)
+        self._arena_param = self._arena if self._arena is not None else np.zeros(6)
         self._yaw_half = np.array([math.cos(self.yaw_rad / 2.0), math.sin(self.yaw_rad / 2.0)])
         self._compile = compile_code
         self._layout()
@@ -277,7 +288,7 @@ class EcbfNmpc:
         self._t_plan: float | None = None
         self._t_last_good: float = -math.inf
         self._trust_n = TRUST_INIT_N
-        self._qp_models: dict[int, daqp.Model] = {}
+        self._active_set: dict[int, Array] = {}
 
     # ------------------------------------------------------------------ build
     def _layout(self) -> None:
@@ -304,6 +315,12 @@ class EcbfNmpc:
         self._no_rows = np.zeros((k, 0))
         self._no_grad = np.zeros((k, 0, 17))
         self._slack_cols: dict[int, Array] = {}
+        node_rows = 8 * np.arange(n)[:, None]
+        order = [node_rows[:, 0], node_rows[:, 0] + 1, (node_rows + np.arange(2, 5)).reshape(-1)]
+        if self._arena is not None:
+            order.append((node_rows + np.arange(5, 8)).reshape(-1))
+        self._row_order = np.concatenate(order)
+        self._ref = np.zeros((9, n))
         nu = self.nu_total
         self._slack_diag = {na: (np.arange(nu, nu + na + 1), np.arange(nu, nu + na + 1))
                             for na in range(self.m_slots + 1)}
@@ -315,17 +332,17 @@ class EcbfNmpc:
         n, m, k = self.n, self.m_slots, self.n_ecbf_nodes
         vehicle_key = {name: getattr(self.vehicle, name) for name in (
             "mass_kg", "inertia_kg_m2", "arm_length_m", "yaw_torque_coefficient_m", "motor_thrust_min_n",
-            "motor_thrust_max_n")}
+            "motor_thrust_max_n", "max_body_rate_rad_s", "max_tilt_rad")}
         key = "|".join([
             FORMULATION_VERSION, repr(vehicle_key),
-            repr((n, self.dt, m, self.ecbf_nodes.tolist(), self.config.alpha1, self.config.alpha2, RK4_SUBSTEPS,
-                  ecbf.NORM_EPS)),
-            _source_digest(),
+            repr((n, self.dt, m, self.ecbf_nodes.tolist(), self.config.alpha1, self.config.alpha2,
+                  self.config.v_max_m_s, RK4_SUBSTEPS, ecbf.NORM_EPS, self._arena is not None)),
+            repr(self._q_nodes.tolist()), repr(self._r), _source_digest(),
         ])
         shapes = {
             "fs_nmpc_lin": ([(13, 1), (4, n), (9, n), (2, 1)],
-                            [(13, n), (13, 13 * n), (13, 4 * n), (13, n), (4, n), (8, n), (8, 13 * n)]),
-            "fs_nmpc_roll": ([(13, 1), (4, n)], [(13, n), (8, n)]),
+                            [(13, n), (13 * n, 4 * n), (4 * n, 1), (8 * n, 4 * n), (13, n), (4, n), (8, n)]),
+            "fs_nmpc_roll": ([(13, 1), (4, n), (13, n), (4, n), (6, 1)], [(13, n), (1, 1), (1, 1)]),
             "fs_nmpc_ecbf": ([(13, n), (4, n), (SLOT_PARAMS, m)], [(m * k, 1), (m * k, 17)]),
             "fs_nmpc_ecbf_value": ([(13, n), (4, n), (SLOT_PARAMS, m)], [(m * k, 1)]),
         }
@@ -347,11 +364,13 @@ class EcbfNmpc:
     def _make_rollout(self, linearize: bool):
         """RK4 rollout of nodes 1..N from ``x0`` under ``U`` and the state-constraint quantities at each node.
 
-        With ``linearize``: ``(x0, U, ref, yaw_half) -> (X, A, B, x_ref, u_ref, c, c_jac)``, where ``A``/``B`` are
-        each interval's Jacobians (``A[:, 13 k: 13 k + 13] = d x_{k+1} / d x_k``), ``x_ref``/``u_ref`` the node
-        references (attitude and thrust from the reference acceleration by differential flatness; ``ref`` (9, N) is
-        the reference position, velocity and acceleration at nodes 1..N), ``c`` (8, N) the constrained quantities
-        ``[|v|^2, cos(tilt), omega (3), p (3)]`` and ``c_jac`` their Jacobians in the node state. Without:
+        With ``linearize``: ``(x0, U, ref, yaw_half) -> (X, S, grad, rows, x_ref, u_ref, c)``: the condensed
+        sensitivities ``S`` (13 N, 4 N), ``S[13 k + i, 4 j + l] = d x_{k+1, i} / d u_{j, l}`` (recursion
+        ``S_{k+1} = A_k S_k + B_k E_k`` over each interval's Jacobians), the tracking cost's gradient (4 N), the rows
+        ``d c_k / d U`` (8 N, 4 N, node-major) of the constrained quantities ``c_k = [|v|^2, cos(tilt), omega (3),
+        p (3)]`` whose values are ``c`` (8, N), and the node references ``x_ref``/``u_ref`` (attitude and thrust
+        from the reference acceleration by differential flatness; ``ref`` (9, N) is the reference position,
+        velocity and acceleration at nodes 1..N). Without:
         ``(x0, U) -> (X, c)``, for the merit of trial steps.
         """
         import casadi as ca
@@ -392,7 +411,19 @@ class EcbfNmpc:
             outs["c"].append(c)
         X, C = ca.horzcat(*outs["X"]), ca.horzcat(*outs["c"])
         if not linearize:
-            return ca.Function("fs_nmpc_roll", [x0, U], [X, C])
+            x_ref = ca.MX.sym("x_ref", 13, self.n)
+            u_ref = ca.MX.sym("u_ref", 4, self.n)
+            arena = ca.MX.sym("arena", 6)
+            err, du = X - x_ref, U - u_ref
+            cost = 0.5 * (ca.sum1(ca.sum2(ca.DM(self._q_nodes.T) * err * err)) + self._r * ca.sum1(ca.sum2(du * du)))
+            v2, cos_max, rate_max = self.config.v_max_m_s ** 2, self._cos_tilt, self._rate_max
+            soft = ca.mmax(ca.vertcat(0, ca.vec((C[0, :] - v2) / v2), ca.vec((cos_max - C[1, :]) / (1.0 - cos_max))))
+            hard = [ca.vec(ca.fabs(C[2:5, :]) - rate_max)]
+            if self._arena is not None:
+                hard += [ca.vec(ca.repmat(arena[0:3], 1, self.n) - C[5:8, :]),
+                         ca.vec(C[5:8, :] - ca.repmat(arena[3:6], 1, self.n))]
+            penalty = LIMIT_PENALTY * soft + HARD_PENALTY * ca.mmax(ca.vertcat(0, *hard))
+            return ca.Function("fs_nmpc_roll", [x0, U, x_ref, u_ref, arena], [X, cost, penalty])
         refk = ca.SX.sym("refk", 9)
         yh = ca.SX.sym("yh", 2)
         q_ref, thrust_ref = flat_attitude(ca, refk[6], refk[7], refk[8], yh[0], yh[1], self.vehicle.mass_kg)
@@ -402,7 +433,22 @@ class EcbfNmpc:
         ref = ca.MX.sym("ref", 9, self.n)
         yaw_half = ca.MX.sym("yaw_half", 2)
         XR, UR = node_ref(ref, ca.repmat(yaw_half, 1, self.n))
-        outputs = [X, ca.horzcat(*outs["A"]), ca.horzcat(*outs["B"]), XR, UR, C, ca.horzcat(*outs["cj"])]
+        # Condensing: S_{k+1} = A_k S_k + B_k E_k, node by node, with the cost gradient and constraint rows.
+        n = self.n
+        grad = self._r * (ca.vec(U) - ca.vec(UR))
+        blocks, rows = [], []
+        sens = None
+        for k in range(n):
+            a, b = ca.densify(outs["A"][k]), ca.densify(outs["B"][k])
+            right = ca.MX(13, 4 * (n - k - 1))
+            if sens is None:
+                sens = ca.horzcat(b, right)
+            else:
+                sens = ca.horzcat(ca.mtimes(a, sens[:, : 4 * k]), b, right)
+            blocks.append(sens)
+            rows.append(ca.mtimes(ca.densify(outs["cj"][k]), sens))
+            grad = grad + ca.mtimes(sens.T, ca.DM(self._q_nodes[k]) * (outs["X"][k] - XR[:, k]))
+        outputs = [X, ca.vertcat(*blocks), grad, ca.vertcat(*rows), XR, UR, C]
         return ca.Function("fs_nmpc_lin", [x0, U, ref, yaw_half], [ca.densify(o) for o in outputs])
 
     def _make_barrier(self, with_gradient: bool):
@@ -559,6 +605,7 @@ class EcbfNmpc:
         """
         n, nu = self.n, self.nu_total
         U = self._warm_start(t_s)
+        self._ref = ref
         plan, lin, ctx = self._linearize(x0, U, ref, slots, n_active)
         if n_active == 0:
             z = self._solve_qp(n_active, U, *self._qp(plan, lin, ctx, math.inf))
@@ -571,9 +618,7 @@ class EcbfNmpc:
             return plan, 1, False
         iterations = 0
         relaxed = False
-        # The radius found by the previous step is a good first guess; let it regrow so that one hard step does not
-        # throttle every later one.
-        self._trust_n = min(TRUST_MAX_N, TRUST_REGROWTH * self._trust_n)
+        # The trust radius carries over from the previous control step: it is the last one the model earned.
         for it in range(1, self.config.max_sqp_iterations + 1):
             if lin is None:
                 lin = self._linearize_at(plan, ctx)
@@ -598,26 +643,25 @@ class EcbfNmpc:
                 self._trust_n = min(TRUST_MAX_N, 2.0 * self._trust_n)
             plan, lin, relaxed = trial, None, bool(np.max(slack) > SLACK_TOLERANCE)
             # Stop once the exact ECBF violation along the new plan is no worse than the QP's slacks promised (zero
-            # when the barriers are feasible), with the step strictly inside the trust region; or at convergence.
-            trusted = plan.ecbf_violation <= float(np.sum(slack)) * (1.0 + PROMISE_SLACK) + ECBF_TOLERANCE
-            if step_inf < STEP_TOLERANCE_N or (trusted and step_inf < 0.9 * self._trust_n):
+            # when the barriers are feasible): the linearization held. Otherwise iterate from the new plan.
+            if plan.ecbf_violation <= float(np.sum(slack)) * (1.0 + PROMISE_SLACK) + ECBF_TOLERANCE:
                 break
         return plan, iterations, relaxed
 
     def _rollout(self, U: Array, ctx: _Context) -> _Plan:
         """Roll ``U`` (N, 4) out through the nonlinear model: states, cost, penalties, exact ECBF values."""
-        X, C = self._roll(ctx.x0, U.T)
+        X, cost, penalty = self._roll(ctx.x0, U.T, ctx.x_ref.T, ctx.u_ref.T, self._arena_param)
         X = X.T.copy()
         G = self._no_rows
         if ctx.n_active:
             G = self._ecbf_value(X.T, U.T, ctx.slots)[0].reshape(self.n_ecbf_nodes, self.m_slots)[:, :ctx.n_active]
             G = G.copy()
-        return _Plan(U=U, X=X, cost=self._cost(U, X, ctx), state_penalty=self._state_penalty(C.T), G=G)
+        return _Plan(U=U, X=X, cost=float(cost[0, 0]), state_penalty=float(penalty[0, 0]), G=G)
 
     def _linearize(self, x0: Array, U: Array, ref: Array, slots: Array,
                    n_active: int) -> tuple[_Plan, _Linearization, _Context]:
         """First evaluation of a control step: the rollout, its references and linearization."""
-        X, A, B, XR, UR, C, CJ = self._lin(x0, U.T, ref, self._yaw_half)
+        X, S, grad, rows, XR, UR, C = self._lin(x0, U.T, ref, self._yaw_half)
         ctx = _Context(x0=x0, x_ref=XR.T.copy(), u_ref=UR.T.copy(), slots=slots, n_active=n_active)
         X = X.T.copy()
         G, dG = self._no_rows, self._no_grad
@@ -626,62 +670,33 @@ class EcbfNmpc:
             k, m = self.n_ecbf_nodes, self.m_slots
             G = G.reshape(k, m)[:, :n_active].copy()
             dG = dG.reshape(k, m, 17)[:, :n_active, :].copy()
-        plan = _Plan(U=U, X=X, cost=self._cost(U, X, ctx), state_penalty=self._state_penalty(C.T), G=G)
-        return plan, self._condense(plan, ctx, A, B, C.T, CJ, dG), ctx
+        _, cost, penalty = self._roll(x0, U.T, XR, UR, self._arena_param)
+        plan = _Plan(U=U, X=X, cost=float(cost[0, 0]), state_penalty=float(penalty[0, 0]), G=G)
+        return plan, self._state_rows(S, grad, rows, C.T, dG), ctx
 
     def _linearize_at(self, plan: _Plan, ctx: _Context) -> _Linearization:
         """Linearization around an accepted plan (later SQP iterations)."""
-        _, A, B, _, _, C, CJ = self._lin(ctx.x0, plan.U.T, np.zeros((9, self.n)), self._yaw_half)
+        _, S, grad, rows, _, _, C = self._lin(ctx.x0, plan.U.T, self._ref, self._yaw_half)
         dG = self._no_grad
         if ctx.n_active:
             _, dG = self._ecbf(plan.X.T, plan.U.T, ctx.slots)
             dG = dG.reshape(self.n_ecbf_nodes, self.m_slots, 17)[:, :ctx.n_active, :].copy()
-        return self._condense(plan, ctx, A, B, C.T, CJ, dG)
+        return self._state_rows(S, grad, rows, C.T, dG)
 
-    def _condense(self, plan: _Plan, ctx: _Context, A: Array, B: Array, C: Array, CJ: Array,
-                  dG: Array) -> _Linearization:
-        """Sensitivities ``S_{k+1} = A_k S_k + B_k E_k``, cost gradient and state-constraint rows.
+    def _state_rows(self, S: Array, grad: Array, rows: Array, C: Array, dG: Array) -> _Linearization:
+        """Order the constraint rows by group (speed, tilt, body rates, arena) and attach their bounds.
 
-        ``A`` (13, 13 N) and ``B`` (13, 4 N) hold each interval's Jacobians side by side, ``C`` (N, 8) the
-        constrained quantities ``[|v|^2, cos(tilt), omega, p]`` at each node and ``CJ`` (8, 13 N) their Jacobians.
+        ``rows`` (8 N, 4 N) is node-major ``d c_k / d U``, ``C`` (N, 8) the values ``c_k``.
         """
-        n, nu = self.n, self.nu_total
-        A3 = A.reshape(13, 13, n, order="F")
-        B3 = B.reshape(13, 4, n, order="F")
-        S = np.zeros((n, 13, nu))
-        S[0, :, 0:4] = B3[:, :, 0]
-        for k in range(1, n):
-            S[k, :, : 4 * k] = A3[:, :, k] @ S[k - 1, :, : 4 * k]
-            S[k, :, 4 * k: 4 * k + 4] = B3[:, :, k]
-        S2 = S.reshape(13 * n, nu)
-        err = (self._q_nodes * (plan.X - ctx.x_ref)).reshape(-1)
-        grad = S2.T @ err + self._r * (plan.U - ctx.u_ref).reshape(-1)
-        R = np.matmul(CJ.reshape(8, 13, n, order="F").transpose(2, 0, 1), S)  # (N, 8, 4N)
-        groups = [R[:, 0, :], R[:, 1, :], R[:, 2:5, :].reshape(3 * n, nu)]
+        n = self.n
         inf = np.full(n, INF)
         lower = [-inf, self._cos_tilt - C[:, 1], (-self._rate_max - C[:, 2:5]).reshape(-1)]
         upper = [self.config.v_max_m_s ** 2 - C[:, 0], inf, (self._rate_max - C[:, 2:5]).reshape(-1)]
         if self._arena is not None:
-            groups.append(R[:, 5:8, :].reshape(3 * n, nu))
             lower.append((self._arena[0:3] - C[:, 5:8]).reshape(-1))
             upper.append((self._arena[3:6] - C[:, 5:8]).reshape(-1))
-        return _Linearization(S=S2, grad=grad, rows=np.concatenate(groups), lower=np.concatenate(lower),
-                              upper=np.concatenate(upper), dG=dG)
-
-    def _cost(self, U: Array, X: Array, ctx: _Context) -> float:
-        """Tracking cost ``0.5 (sum |x_k - x*_k|_Q^2 + R |u_k - u*_k|^2)`` of a plan."""
-        err = X - ctx.x_ref
-        du = U - ctx.u_ref
-        return 0.5 * float(np.sum(self._q_nodes * err * err) + self._r * np.sum(du * du))
-
-    def _state_penalty(self, C: Array) -> float:
-        """Merit penalty of the state constraints along a plan, from ``C`` (N, 8) (see :meth:`_condense`)."""
-        soft = max(0.0, float(np.max((C[:, 0] - self.config.v_max_m_s ** 2) / self.config.v_max_m_s ** 2)),
-                   float(np.max((self._cos_tilt - C[:, 1]) / (1.0 - self._cos_tilt))))
-        hard = max(0.0, float(np.max(np.abs(C[:, 2:5]) - self._rate_max)))
-        if self._arena is not None:
-            hard = max(hard, float(np.max(self._arena[0:3] - C[:, 5:8])), float(np.max(C[:, 5:8] - self._arena[3:6])))
-        return LIMIT_PENALTY * soft + HARD_PENALTY * hard
+        return _Linearization(S=np.array(S), grad=grad[:, 0].copy(), rows=rows[self._row_order],
+                              lower=np.concatenate(lower), upper=np.concatenate(upper), dG=dG)
 
     def _model_merit(self, plan: _Plan, lin: _Linearization, qp: tuple[Array, Array, Array, Array, Array],
                      z: Array) -> float:
@@ -746,34 +761,58 @@ class EcbfNmpc:
                   bl: Array) -> Array | None:
         """Solve with DAQP; returns ``z`` or ``None`` (logged) on failure.
 
-        One DAQP workspace is kept per number of occupied slots (the QP's layout), so every solve is warm-started
-        from the previous active set of the same layout. If the hard rows cannot be met inside the trust region,
-        the QP is solved once more with the whole thrust range.
+        Hard rows far from their bounds (body rates below ``SCREEN_FRACTION`` of the limit, the arena more than
+        ``SCREEN_DISTANCE_M`` away) cannot become active within one step and are left out of the QP; the others are
+        solved warm-started from the previous active set of the same layout (``n_active``). If the hard rows cannot
+        be met inside the trust region, the QP is solved once more with the whole thrust range.
         """
-        model = self._qp_models.get(n_active)
-        if model is None:
-            model = daqp.Model()
-            model.settings = {"iter_limit": QP_ITERATION_LIMIT}
-            if model.setup(H, f, A, bu, bl)[0] < 0:
-                log.warning("DAQP setup failed")
-                return None
-            self._qp_models[n_active] = model
-        else:
-            model.update(H=H, f=f, A=A, bupper=bu, blower=bl)
-        z, _, exitflag, _ = model.solve()
+        nb = H.shape[0]
+        rows = self._screen_rows(bl[nb:], bu[nb:])
+        keep = np.concatenate([np.arange(nb), nb + rows])
+        A_k, bu_k, bl_k = A[rows], bu[keep], bl[keep]
+        sense = np.zeros(len(keep), dtype=np.int32)
+        prev = self._active_set.get(n_active)
+        if prev is not None:
+            lam = prev[keep]
+            sense[lam != 0.0] = DAQP_ACTIVE
+            sense[lam < 0.0] |= DAQP_LOWER
+        z, _, exitflag, info = daqp.solve(H, f, A_k, bu_k, bl_k, sense, iter_limit=QP_ITERATION_LIMIT)
         if exitflag == DAQP_EXIT_INFEASIBLE:
             nu = self.nu_total
-            bu, bl = bu.copy(), bl.copy()
-            bu[:nu] = (self._umax - U).reshape(-1)
-            bl[:nu] = (self._umin - U).reshape(-1)
+            bu_k[:nu] = (self._umax - U).reshape(-1)
+            bl_k[:nu] = (self._umin - U).reshape(-1)
             log.info("hard constraints unreachable within the trust region: solving over the whole thrust range")
-            model.update(bupper=bu, blower=bl)
-            z, _, exitflag, _ = model.solve()
+            z, _, exitflag, info = daqp.solve(H, f, A_k, bu_k, bl_k, np.zeros_like(sense),
+                                              iter_limit=QP_ITERATION_LIMIT)
+        if exitflag == DAQP_EXIT_INFEASIBLE:
+            # Body rates or the arena cannot be restored within one horizon (the state is already outside):
+            # drop those rows for this step; their exact violation still weighs in the merit.
+            soft = np.flatnonzero((rows < 2 * self.n) | (rows >= self._n_state_rows))
+            keep = np.concatenate([np.arange(nb), nb + rows[soft]])
+            log.warning("hard state constraints infeasible: solving this step without body-rate and arena rows")
+            z, _, exitflag, info = daqp.solve(H, f, A_k[soft], bu_k[keep], bl_k[keep],
+                                              np.zeros(len(keep), dtype=np.int32), iter_limit=QP_ITERATION_LIMIT)
         if exitflag < 1 or not np.all(np.isfinite(z)):
-            del self._qp_models[n_active]  # start the next solve of this layout from scratch
+            self._active_set.pop(n_active, None)  # start the next solve of this layout from scratch
             log.warning("QP solver failed (DAQP exit flag %d)", exitflag)
             return None
+        full = np.zeros(len(bu))
+        full[keep] = info["lam"]
+        self._active_set[n_active] = full
         return np.array(z)
+
+    def _screen_rows(self, lower: Array, upper: Array) -> Array:
+        """Indices of the constraint rows to hand to the QP (see :meth:`_solve_qp`)."""
+        n, ns = self.n, self._n_state_rows
+        keep = np.ones(len(lower), dtype=bool)
+        rate = slice(2 * n, 5 * n)
+        # Rate rows: lower = -max - omega, upper = max - omega; far from both when |omega| is small.
+        margin = np.minimum(upper[rate], -lower[rate])
+        keep[rate] = margin < (1.0 - SCREEN_FRACTION) * self._rate_max
+        if ns > 5 * n:
+            arena = slice(5 * n, ns)
+            keep[arena] = np.minimum(upper[arena], -lower[arena]) < SCREEN_DISTANCE_M
+        return np.flatnonzero(keep)
 
     # ------------------------------------------------------------------ fallback
     def _fallback_output(self, t_s: float, x0: Array, start: float, why: str) -> ControlOutput:
