@@ -54,6 +54,7 @@ import yaml
 from numpy.typing import NDArray
 
 __all__ = [
+    "DEADLOCK_MODES",
     "MAX_FILE_BYTES",
     "MOTION_KINDS",
     "REFERENCE_KINDS",
@@ -80,6 +81,8 @@ MAX_FILE_BYTES = 1 << 20
 MOTION_KINDS = ("static", "constant_velocity", "waypoints")
 #: Allowed ``reference.kind`` values.
 REFERENCE_KINDS = ("minimum_jerk",)
+#: Allowed ``controller.deadlock`` values (see :mod:`flightstack.control.deadlock`).
+DEADLOCK_MODES = ("right_hand", "off")
 
 _GRAVITY_M_S2 = 9.81  # the same value as flightstack.model.quadrotor (which imports this module)
 _RATIO_TOLERANCE = 1e-9  # how close horizon/dt and control period/plant step must be to an integer
@@ -593,6 +596,10 @@ class ControllerConfig(_Validated):
         default, as in the paper) puts them on every node that has an input.
     ecbf : bool
         ``False`` removes the barrier constraints (tests use it to show that the barrier keeps vehicles apart).
+    deadlock : str
+        ``'off'`` (default): the paper's controller as published; ``'right_hand'``: each vehicle shifts its own
+        reference to the right of entities in its way, to break head-on stand-offs without communication
+        (:mod:`flightstack.control.deadlock`; under evaluation).
     weights : WeightsConfig
         Cost weights.
     """
@@ -614,6 +621,7 @@ class ControllerConfig(_Validated):
     max_sqp_iterations: int = field(default=2, metadata=_rule(_Number(integer=True, ge=1, le=20)))
     ecbf_nodes: int | None = field(default=None, metadata=_rule(_Number(integer=True, ge=1, le=1000, none_ok=True)))
     ecbf: bool = field(default=True, metadata=_rule(_Flag()))
+    deadlock: str = field(default="off", metadata=_rule(_Text(DEADLOCK_MODES)))
     weights: WeightsConfig = field(default_factory=WeightsConfig, metadata=_rule(_Section(WeightsConfig)))
 
     @property

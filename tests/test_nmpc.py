@@ -185,3 +185,37 @@ def test_barrier_stops_the_vehicle_before_a_static_obstacle() -> None:
             plant.step(out.thrusts_n[None, :], 1e-3)
             closest = min(closest, float(np.linalg.norm(plant.state[0, 0:3] - obstacle.pos_enu_m)))
     assert closest >= required
+
+
+def test_braking_controller_stops_a_fast_vehicle_and_holds_height() -> None:
+    from flightstack.control.fallback import BrakingController
+
+    brake = BrakingController(VEHICLE, CONTROLLER)
+    state = hover_state([0.0, 0.0, 3.0])
+    state[3:6] = [3.0, -1.0, -2.0]
+    plant = QuadrotorPlant(VEHICLE, state[None, :])
+    for _ in range(300):  # 3 s at 100 Hz
+        u = brake.thrusts(plant.state[0])
+        for _ in range(10):
+            plant.step(u[None, :], 1e-3)
+    assert np.linalg.norm(plant.state[0, 3:6]) < 0.1
+    assert plant.state[0, 2] > 1.5  # the fall was stopped within 1.5 m
+
+
+def test_right_hand_detour_keeps_right_and_passes_behind_crossers() -> None:
+    from flightstack.control.deadlock import DETOUR_M, right_hand_offset
+
+    # Head-on along +x: shift to the right of the heading, i.e. -y in ENU, full strength when close.
+    shift = right_hand_offset(np.zeros(3), np.array([1.0, 0, 0]), np.array([[0.8, 0.0, 0.0]]), np.array([0.8]))
+    np.testing.assert_allclose(shift, [0.0, -DETOUR_M, 0.0], atol=1e-12)
+    # The other vehicle, flying -x, shifts to +y: they pass each other.
+    other = right_hand_offset(np.array([1.0, 0, 0]), np.array([-1.0, 0, 0]), np.zeros((1, 3)), np.array([0.8]))
+    assert other[1] > 0.0
+    # Behind the ego or far away: nothing.
+    assert np.allclose(right_hand_offset(np.zeros(3), np.array([1.0, 0, 0]), np.array([[-1.0, 0, 0]]),
+                                         np.array([0.8])), 0.0)
+    assert np.allclose(right_hand_offset(np.zeros(3), np.array([1.0, 0, 0]), np.array([[5.0, 0, 0]]),
+                                         np.array([0.8])), 0.0)
+    # A crosser coming from the right (ahead, -y): the detour points backwards, behind its path.
+    cross = right_hand_offset(np.zeros(3), np.array([1.0, 0, 0]), np.array([[1.0, -1.0, 0.0]]), np.array([0.8]))
+    assert cross[0] < 0.0 and cross[1] < 0.0

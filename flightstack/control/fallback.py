@@ -1,7 +1,8 @@
 """Braking fallback: a geometric attitude controller that stops the vehicle when the NMPC cannot be trusted.
 
 It needs nothing but the state estimate and the vehicle parameters, so it also covers a failed or non-finite
-solve. It commands a deceleration ``a = -k_v v`` (limited to ``a_max``) while holding altitude and heading, turns
+solve. It commands a deceleration ``a = -k_v v`` (horizontal part limited to ``BRAKING_FRACTION_G`` of g, vertical
+part to the same, so that stopping a fall always has priority over stopping sideways) while holding heading, turns
 that into an attitude and collective thrust by differential flatness, and tracks the attitude with the SO(3)
 controller of Lee et al. (2010), mixed into motor thrusts by the inverse allocation.
 """
@@ -15,12 +16,15 @@ from numpy.typing import NDArray
 
 from flightstack import frames
 from flightstack.model.flatness import attitude_and_thrust
-from flightstack.model.quadrotor import allocation_matrix
+from flightstack.model.quadrotor import GRAVITY_M_S2, allocation_matrix
 
 if TYPE_CHECKING:
     from flightstack.config import ControllerConfig, VehicleConfig
 
 Array = NDArray[np.float64]
+
+#: Largest braking deceleration, horizontal and vertical separately, as a fraction of g.
+BRAKING_FRACTION_G = 0.5
 
 
 class BrakingController:
@@ -30,7 +34,7 @@ class BrakingController:
     ----------
     vehicle : VehicleConfig
     controller : ControllerConfig
-        Supplies ``a_max_m_s2``, the deceleration limit.
+        The controller settings (kept for the interface; the braking limit is ``BRAKING_FRACTION_G``).
     k_vel_1_s, k_att_1_s2, k_rate_1_s : float
         Velocity gain (1/s) and attitude/rate gains (normalized by inertia).
     """
@@ -38,7 +42,7 @@ class BrakingController:
     def __init__(self, vehicle: VehicleConfig, controller: ControllerConfig, *, k_vel_1_s: float = 1.5,
                  k_att_1_s2: float = 150.0, k_rate_1_s: float = 25.0) -> None:
         self.vehicle = vehicle
-        self.a_max = controller.a_max_m_s2
+        self.a_max = BRAKING_FRACTION_G * GRAVITY_M_S2
         self.k_vel = k_vel_1_s
         self.k_att = k_att_1_s2
         self.k_rate = k_rate_1_s
@@ -53,9 +57,10 @@ class BrakingController:
         q = q / np.linalg.norm(q) if np.linalg.norm(q) > 1e-6 else np.array([1.0, 0, 0, 0])
         omega = x[10:13]
         acc = -self.k_vel * v
-        norm = np.linalg.norm(acc)
-        if norm > self.a_max:
-            acc *= self.a_max / norm
+        horizontal = np.linalg.norm(acc[0:2])
+        if horizontal > self.a_max:
+            acc[0:2] *= self.a_max / horizontal
+        acc[2] = np.clip(acc[2], -self.a_max, self.a_max)
         yaw = float(frames.quat_to_euler(q)[2])
         q_des, thrust = attitude_and_thrust(acc[None, :], yaw, self.vehicle.mass_kg)
         rot = frames.quat_to_rotmat(q)

@@ -7,9 +7,10 @@ Optimal control problem (one vehicle, horizon ``N`` intervals of ``dt``; paper s
   (single shooting, so the QP has only 4 N primal variables plus slacks);
 - cost: ``sum_k |x_k - x*_k|_Q^2 + |u_k - u*_k|_R^2`` with a terminal weight, ``x*`` from the minimum-jerk reference
   (position, velocity, the flat attitude of the reference acceleration) and ``u*`` its flat thrust;
-- constraints: motor thrusts, body rates and the arena (floor, walls, ceiling) are hard; the speed limit
-  ``|v_k| <= v_max`` and the tilt limit share one slack; one ECBF ``G_jk >= 0`` per detected neighbour ``j`` at the
-  nodes ``k = 1 .. N-1``, with the conservative relative velocity and constant-velocity neighbours
+- constraints: motor thrusts, tilt, body rates and the arena (floor, walls, ceiling) are hard (the flight envelope
+  in which the model holds); the speed limit ``|v_k| <= v_max`` has one slack; one ECBF ``G_jk >= 0`` per
+  detected neighbour ``j`` at the nodes ``k = 1 .. N-1``, with the conservative relative velocity and
+  constant-velocity neighbours
   (:mod:`flightstack.control.ecbf`), softened by one slack per neighbour. The slacks carry exact L1 penalties: the
   solution equals the hard-constrained one whenever that is feasible.
 
@@ -57,6 +58,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from flightstack.control import ecbf
 from flightstack.control.codegen import build_function
+from flightstack.control.deadlock import right_hand_offset
 from flightstack.control.fallback import BrakingController
 from flightstack.model import quadrotor
 from flightstack.model.flatness import flat_attitude
@@ -71,13 +73,13 @@ Array = NDArray[np.float64]
 #: RK4 steps per shooting interval (one step over 0.1 s keeps rotations at 6 rad/s accurate to ~1e-3).
 RK4_SUBSTEPS = 1
 #: Bump when the generated functions change so cached compiled code is rebuilt.
-FORMULATION_VERSION = "condensed-ss-v10"
+FORMULATION_VERSION = "condensed-ss-v11"
 #: Slot parameters: other entity's position (3), velocity (3), required distance D (1).
 SLOT_PARAMS = 7
 #: Exact (L1) penalties of the slack variables, which are shared by the merit function so that the QP minimizes a
 #: model of the merit (an Sl1QP method): per m^2 of ECBF violation (G / alpha1, one slack per neighbour), per unit
-#: of the relative speed/tilt violation (one slack shared by both), and per unit of an exact violation of the hard
-#: constraints (body rate in rad/s, arena in m) along a nonlinear rollout.
+#: of relative speed violation, and per unit of an exact violation of the hard constraints (tilt in cosine, body
+#: rate in rad/s, arena in m) along a nonlinear rollout.
 ECBF_PENALTY = 1e5
 LIMIT_PENALTY = 1e4
 HARD_PENALTY = 1e6
@@ -302,11 +304,6 @@ class EcbfNmpc:
         self._r = float(w.thrust)
         self._diag = np.diag_indices(self.nu_total)
         n, k = self.n, self.n_ecbf_nodes
-        # Speed and tilt rows are made relative to their limits so that they can share one slack.
-        self._limit_scale = np.concatenate([
-            np.full(n, 1.0 / self.config.v_max_m_s ** 2),
-            np.full(n, 1.0 / (1.0 - math.cos(self.vehicle.max_tilt_rad))),
-        ])
         # ECBF row of node k and slot j: d G / dU = dG/dx_k S_k + dG/du_k E_k, computed as one batched product
         # with the augmented sensitivity [S_k; E_k] (17 x 4N) whose E_k part never changes.
         self._s_aug = np.zeros((k, 17, self.nu_total))
@@ -417,8 +414,8 @@ class EcbfNmpc:
             err, du = X - x_ref, U - u_ref
             cost = 0.5 * (ca.sum1(ca.sum2(ca.DM(self._q_nodes.T) * err * err)) + self._r * ca.sum1(ca.sum2(du * du)))
             v2, cos_max, rate_max = self.config.v_max_m_s ** 2, self._cos_tilt, self._rate_max
-            soft = ca.mmax(ca.vertcat(0, ca.vec((C[0, :] - v2) / v2), ca.vec((cos_max - C[1, :]) / (1.0 - cos_max))))
-            hard = [ca.vec(ca.fabs(C[2:5, :]) - rate_max)]
+            soft = ca.mmax(ca.vertcat(0, ca.vec((C[0, :] - v2) / v2)))
+            hard = [ca.vec(cos_max - C[1, :]), ca.vec(ca.fabs(C[2:5, :]) - rate_max)]
             if self._arena is not None:
                 hard += [ca.vec(ca.repmat(arena[0:3], 1, self.n) - C[5:8, :]),
                          ca.vec(C[5:8, :] - ca.repmat(arena[3:6], 1, self.n))]
@@ -570,6 +567,10 @@ class EcbfNmpc:
         try:
             ref = self._reference(t_s, reference)
             slots, chosen = self.slot_parameters(x0, others)
+            if chosen and self.config.deadlock == "right_hand":
+                n_c = len(chosen)
+                ref[0:3, :] += right_hand_offset(x0[0:3], ref[0:3, -1] - x0[0:3], slots[0:3, :n_c].T,
+                                                 slots[6, :n_c])[:, None]
             result = self._solve(t_s, x0, ref, slots, len(chosen))
         except Exception as exc:
             log.exception("NMPC step failed: %s", exc)
@@ -709,11 +710,11 @@ class EcbfNmpc:
 
     def _qp(self, plan: _Plan, lin: _Linearization, ctx: _Context,
             trust_n: float) -> tuple[Array, Array, Array, Array, Array]:
-        """The condensed QP in ``z = [d (4 N), s_ecbf (n_active), s_limits]``, ``d`` the thrust step.
+        """The condensed QP in ``z = [d (4 N), s_ecbf (n_active), s_speed]``, ``d`` the thrust step.
 
-        ``min 0.5 z'Hz + f'z`` subject to ``bl <= [z; A z] <= bu``. Rows: speed (N) and tilt (N), relative to
-        their limits, sharing ``s_limits``; body rates (3 N) and arena (3 N, if any), hard and two-sided; the ECBF
-        rows (K x n_active), each softened by its neighbour's slack.
+        ``min 0.5 z'Hz + f'z`` subject to ``bl <= [z; A z] <= bu``. Rows: speed (N), relative to the limit, softened
+        by ``s_speed``; tilt (N), body rates (3 N) and arena (3 N, if any), hard; the ECBF rows (K x n_active),
+        each softened by its neighbour's slack.
         """
         nu, n, n_active = self.nu_total, self.n, ctx.n_active
         nv = nu + n_active + 1
@@ -730,15 +731,14 @@ class EcbfNmpc:
         A = np.zeros((ns + self.n_ecbf_nodes * n_active, nv))
         lo = np.empty(A.shape[0])
         up = np.empty(A.shape[0])
-        scale = self._limit_scale
-        A[: 2 * n, :nu] = lin.rows[: 2 * n] * scale[:, None]
-        lo[: 2 * n] = lin.lower[: 2 * n] * scale
-        up[: 2 * n] = lin.upper[: 2 * n] * scale
+        scale = 1.0 / self.config.v_max_m_s ** 2  # the speed rows, relative to the limit
+        A[:n, :nu] = lin.rows[:n] * scale
+        lo[:n] = lin.lower[:n] * scale
+        up[:n] = lin.upper[:n] * scale
         A[:n, -1] = -1.0  # speed: row - s <= upper
-        A[n: 2 * n, -1] = 1.0  # tilt: row + s >= lower
-        A[2 * n: ns, :nu] = lin.rows[2 * n:]
-        lo[2 * n: ns] = lin.lower[2 * n:]
-        up[2 * n: ns] = lin.upper[2 * n:]
+        A[n:ns, :nu] = lin.rows[n:]
+        lo[n:ns] = lin.lower[n:]
+        up[n:ns] = lin.upper[n:]
         if n_active:
             self._s_aug[:, :13, :] = lin.S.reshape(n, 13, nu)[self.ecbf_nodes - 1]
             A[ns:, :nu] = np.matmul(lin.dG, self._s_aug).reshape(-1, nu)
@@ -761,10 +761,11 @@ class EcbfNmpc:
                   bl: Array) -> Array | None:
         """Solve with DAQP; returns ``z`` or ``None`` (logged) on failure.
 
-        Hard rows far from their bounds (body rates below ``SCREEN_FRACTION`` of the limit, the arena more than
-        ``SCREEN_DISTANCE_M`` away) cannot become active within one step and are left out of the QP; the others are
-        solved warm-started from the previous active set of the same layout (``n_active``). If the hard rows cannot
-        be met inside the trust region, the QP is solved once more with the whole thrust range.
+        Hard rows far from their bounds (tilt below half the limit, body rates below ``SCREEN_FRACTION`` of the
+        limit, the arena more than ``SCREEN_DISTANCE_M`` away) cannot become active within one step and are left
+        out of the QP; the rest is solved warm-started from the previous active set of the same layout
+        (``n_active``). If the hard rows cannot be met inside the trust region, the QP is solved once more with the
+        whole thrust range, then without the tilt and body-rate rows, then without the arena rows.
         """
         nb = H.shape[0]
         rows = self._screen_rows(bl[nb:], bu[nb:])
@@ -784,14 +785,18 @@ class EcbfNmpc:
             log.info("hard constraints unreachable within the trust region: solving over the whole thrust range")
             z, _, exitflag, info = daqp.solve(H, f, A_k, bu_k, bl_k, np.zeros_like(sense),
                                               iter_limit=QP_ITERATION_LIMIT)
-        if exitflag == DAQP_EXIT_INFEASIBLE:
-            # Body rates or the arena cannot be restored within one horizon (the state is already outside):
-            # drop those rows for this step; their exact violation still weighs in the merit.
-            soft = np.flatnonzero((rows < 2 * self.n) | (rows >= self._n_state_rows))
-            keep = np.concatenate([np.arange(nb), nb + rows[soft]])
-            log.warning("hard state constraints infeasible: solving this step without body-rate and arena rows")
-            z, _, exitflag, info = daqp.solve(H, f, A_k[soft], bu_k[keep], bl_k[keep],
-                                              np.zeros(len(keep), dtype=np.int32), iter_limit=QP_ITERATION_LIMIT)
+        n, ns = self.n, self._n_state_rows
+        for (first, last), label in (((n, 5 * n), "tilt and body-rate"), ((n, ns), "tilt, body-rate and arena")):
+            if exitflag != DAQP_EXIT_INFEASIBLE:
+                break
+            # The state is already outside these limits and cannot be brought back within one horizon: solve this
+            # step without their rows (their exact violation still weighs in the merit).
+            kept = np.flatnonzero((rows < first) | (rows >= last))
+            sub = np.concatenate([np.arange(nb), nb + kept])
+            log.warning("hard state constraints infeasible: solving this step without the %s rows", label)
+            z, _, exitflag, info = daqp.solve(H, f, A_k[kept], bu_k[sub], bl_k[sub], np.zeros(len(sub), dtype=np.int32),
+                                              iter_limit=QP_ITERATION_LIMIT)
+            keep = np.concatenate([np.arange(nb), nb + rows[kept]])
         if exitflag < 1 or not np.all(np.isfinite(z)):
             self._active_set.pop(n_active, None)  # start the next solve of this layout from scratch
             log.warning("QP solver failed (DAQP exit flag %d)", exitflag)
@@ -805,6 +810,8 @@ class EcbfNmpc:
         """Indices of the constraint rows to hand to the QP (see :meth:`_solve_qp`)."""
         n, ns = self.n, self._n_state_rows
         keep = np.ones(len(lower), dtype=bool)
+        # Tilt rows: lower = cos(max_tilt) - cos(tilt); far when the tilt is below half the limit.
+        keep[n: 2 * n] = lower[n: 2 * n] > self._cos_tilt - math.cos(0.5 * self.vehicle.max_tilt_rad)
         rate = slice(2 * n, 5 * n)
         # Rate rows: lower = -max - omega, upper = max - omega; far from both when |omega| is small.
         margin = np.minimum(upper[rate], -lower[rate])

@@ -99,23 +99,7 @@ class GroundedWorld:
                 states[i, 3:6] = 0.0
                 states[i, 6:10] = level_keep_yaw(states[i, 6:10])
                 states[i, 10:13] = 0.0
-            _write_vehicle_states(world, states, below)
+            world.set_vehicle_states(states, below)
         self.acc_enu_m_s2 = (states[:, 3:6] - previous_vel) / world.plant_dt_s
         self.states = states
         self.on_ground = below
-
-
-def _write_vehicle_states(world: World, states: Array, which: NDArray[np.bool_]) -> None:
-    """Put the contact-corrected states back into the world's plants.
-
-    ``World`` has no public state setter yet (asked for: ``World.set_vehicle_states``); until it has, this writes
-    into its batched plants, whose layout (``(plant, mission indices)`` pairs) is documented in ``World``.
-    """
-    setter = getattr(world, "set_vehicle_states", None)
-    if setter is not None:
-        setter(states)
-        return
-    for plant, indices in world._plants:  # private: see the docstring
-        mask = which[indices]
-        if np.any(mask):
-            plant.state[mask] = states[indices[mask]]

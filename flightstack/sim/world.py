@@ -240,6 +240,23 @@ class World:
             out[indices] = plant.state
         return out
 
+    def set_vehicle_states(self, states: ArrayLike, which: ArrayLike | None = None) -> None:
+        """Overwrite rigid-body states, e.g. for the emulator's ground contact.
+
+        Parameters
+        ----------
+        states : array_like, shape (n, 13)
+            New states in mission order (rows not selected by ``which`` are ignored).
+        which : array_like of bool, shape (n,), optional
+            Vehicles to overwrite (default all).
+        """
+        new = np.asarray(states, dtype=float).reshape(self.n_vehicles, STATE_SIZE)
+        mask = np.ones(self.n_vehicles, dtype=bool) if which is None else np.asarray(which, dtype=bool)
+        for plant, indices in self._plants:
+            sel = mask[indices]
+            if np.any(sel):
+                plant.state[sel] = new[indices[sel]]
+
     def motor_thrusts(self) -> Array:
         """Thrusts the motors produce now (after the motor lag), N, shape (n, 4)."""
         out = np.empty((self.n_vehicles, INPUT_SIZE))
