@@ -110,6 +110,10 @@ TRUST_MAX_N = 4.0
 TRUST_ACCEPT = 0.1
 #: Relative excess of the exact ECBF violation over the QP's slacks that still counts as "as promised".
 PROMISE_SLACK = 0.5
+#: The braking fallback takes over while the tilt exceeds the vehicle's limit by this factor, or the body rates
+#: their limit by ``RECOVERY_RATE_FACTOR``.
+RECOVERY_TILT_FACTOR = 1.3
+RECOVERY_RATE_FACTOR = 1.5
 #: How long a previous plan may be replayed after solver failures before braking takes over (s).
 PLAN_REUSE_S = 0.1
 
@@ -322,6 +326,7 @@ class EcbfNmpc:
         self._slack_diag = {na: (np.arange(nu, nu + na + 1), np.arange(nu, nu + na + 1))
                             for na in range(self.m_slots + 1)}
         self._cos_tilt = math.cos(self.vehicle.max_tilt_rad)
+        self._cos_recover = math.cos(min(math.pi, RECOVERY_TILT_FACTOR * self.vehicle.max_tilt_rad))
         self._rate_max = self.vehicle.max_body_rate_rad_s
 
     def _build(self) -> None:
@@ -561,6 +566,12 @@ class EcbfNmpc:
             log.error("invalid state estimate %s: braking fallback", x0)
             return self._fallback_output(t_s, x0, start, "invalid state")
         x0[6:10] /= np.linalg.norm(x0[6:10])
+        cos_tilt = 1.0 - 2.0 * (x0[7] ** 2 + x0[8] ** 2)
+        if cos_tilt < self._cos_recover or np.max(np.abs(x0[10:13])) > RECOVERY_RATE_FACTOR * self._rate_max:
+            # Outside the flight envelope the model's linearization cannot be trusted: the attitude controller of
+            # the braking fallback brings the vehicle back first.
+            self._u_plan = None
+            return self._fallback_output(t_s, x0, start, "outside the flight envelope (tilt or body rate)")
         # q and -q are the same rotation: use the one in the reference's hemisphere (yaw-only reference).
         if x0[6] * self._yaw_half[0] + x0[9] * self._yaw_half[1] < 0.0:
             x0[6:10] = -x0[6:10]
