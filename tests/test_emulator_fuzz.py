@@ -96,7 +96,8 @@ DATAGRAMS = st.one_of(st.binary(min_size=0, max_size=300), mutated_packet(), hos
                       st.lists(mutated_packet(), min_size=2, max_size=5).map(b"".join))
 
 
-def _ack_for(sock: socket.socket, command: int, timeout_s: float) -> int | None:
+def _first_message(sock: socket.socket, wanted, timeout_s: float):
+    """The first received MAVLink message for which ``wanted(msg)`` holds, or None after ``timeout_s``."""
     codec = MavlinkCodec(245, 190)
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -105,22 +106,18 @@ def _ack_for(sock: socket.socket, command: int, timeout_s: float) -> int | None:
         except (TimeoutError, BlockingIOError):
             continue
         for msg in codec.decode(data).messages:
-            if msg.get_type() == "COMMAND_ACK" and msg.command == command:
-                return int(msg.result)
+            if wanted(msg):
+                return msg
     return None
 
 
+def _ack_for(sock: socket.socket, command: int, timeout_s: float) -> int | None:
+    msg = _first_message(sock, lambda m: m.get_type() == "COMMAND_ACK" and m.command == command, timeout_s)
+    return None if msg is None else int(msg.result)
+
+
 def _heartbeat_within(sock: socket.socket, timeout_s: float) -> bool:
-    codec = MavlinkCodec(245, 190)
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        try:
-            data = sock.recv(65535)
-        except (TimeoutError, BlockingIOError):
-            continue
-        if any(msg.get_type() == "HEARTBEAT" for msg in codec.decode(data).messages):
-            return True
-    return False
+    return _first_message(sock, lambda m: m.get_type() == "HEARTBEAT", timeout_s) is not None
 
 
 @pytest.mark.slow

@@ -90,6 +90,15 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+
+
+def cache_dir() -> Path:
+    """The package's cache folder (``flightstack.control.codegen.cache_dir``), from either virtual environment."""
+    if str(REPO) not in sys.path:
+        sys.path.insert(0, str(REPO))
+    from flightstack.control.codegen import cache_dir as package_cache_dir
+
+    return package_cache_dir()
 ACADOS_REQUIREMENTS = ["comma-deps-acados", "numpy", "pyyaml"]
 VENV_MARKER = ".flightstack-acados-ready"
 QP_SOLVERS = ("PARTIAL_CONDENSING_HPIPM", "FULL_CONDENSING_HPIPM", "FULL_CONDENSING_QPOASES")
@@ -100,15 +109,6 @@ ECBF_UPPER = 1e4
 PARK_M = 1e4
 #: Slack size counted as "constraint relaxed" (the same tolerance as nmpc.SLACK_TOLERANCE).
 SLACK_TOLERANCE = 1e-6
-
-
-def cache_dir() -> Path:
-    """The same folder as ``flightstack.control.codegen.cache_dir``."""
-    env = os.environ.get("FLIGHTSTACK_CACHE_DIR")
-    if env:
-        return Path(env)
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "flightstack"
 
 
 def venv_python(venv: Path) -> Path:

@@ -49,14 +49,19 @@ class BrakingController:
         self._inertia = np.asarray(vehicle.inertia_kg_m2, dtype=float)
         self._alloc_inv = np.linalg.inv(allocation_matrix(vehicle))
 
-    def thrusts(self, state: Array) -> Array:
-        """Motor thrusts (N), shape (4,), that brake the vehicle in state ``state`` (13,)."""
+    def thrusts(self, state: Array, floor_z_m: float | None = None) -> Array:
+        """Motor thrusts (N), shape (4,), that brake the vehicle in state ``state`` (13,).
+
+        Below ``floor_z_m`` (ENU z, m) it also climbs back to it.
+        """
         x = np.nan_to_num(np.asarray(state, dtype=float))
         v = x[3:6]
         q = x[6:10]
         q = q / np.linalg.norm(q) if np.linalg.norm(q) > 1e-6 else np.array([1.0, 0, 0, 0])
         omega = x[10:13]
         acc = -self.k_vel * v
+        if floor_z_m is not None and x[2] < floor_z_m:
+            acc[2] += self.k_vel * self.k_vel * (floor_z_m - x[2])
         horizontal = np.linalg.norm(acc[0:2])
         if horizontal > self.a_max:
             acc[0:2] *= self.a_max / horizontal

@@ -21,21 +21,24 @@ Solution strategy (the speed/safety trade-off of ``shared/notes/nmpc_solver_note
 iteration*.
 
 1. Gauss-Newton SQP on the condensed problem, warm-started from the previous solution shifted by the elapsed time;
-   the dense QP (4 N thrust steps plus one slack per neighbour and one for the speed/tilt limits) is solved by
-   DAQP, a dual active-set solver, warm-started from the previous active set. Hard rows that cannot become active
-   within one step (body rates well below the limit, walls far away) are screened out.
+   the dense QP (4 N thrust steps plus one slack per neighbour and one for the speed limit) is solved by DAQP, a
+   dual active-set solver, warm-started from the previous active set. Hard rows that cannot become active within
+   one step (tilt and body rates well below their limits, walls far away) are screened out.
 2. Without neighbours in range this is a plain real-time iteration: one linearization, one QP, one full step.
-3. With neighbours in range every step is checked against the *exact nonlinear* ECBF. A quadrotor's position is a
+   With neighbours in range every step is checked against the *exact nonlinear* ECBF. A quadrotor's position is a
    strongly nonlinear function of its motor thrusts over one second (thrust differences act through the attitude),
    so a full QP step can promise barrier satisfaction that the rollout does not deliver; this is what cost the
    one-iteration RTI prototypes up to 0.7 m of the safety distance. Each step is therefore confined to a trust
    region on the thrust change and applied only if the exact-penalty (L1) merit of the rolled-out plan falls by a
-   fair share of what the QP predicted; a rejected step keeps the previous plan (shifted) and shrinks the region,
-   which carries over to the next control step. Because the QP minimizes a model of that same merit (an Sl1QP method),
-   steps are accepted whenever the linearization is trustworthy. By default a control step runs one such iteration
-   when its result keeps the promises of the QP and a second one otherwise (``max_sqp_iterations = 2``).
+   fair share of what the QP predicted; a rejected step keeps the previous plan (shifted) and shrinks the
+   region, which carries over to the next control step. Because the QP minimizes a model of that same merit (an
+   Sl1QP method), steps are accepted whenever the linearization is trustworthy. By default a control step runs one
+   such iteration when its result keeps the promises of the QP and a second one otherwise
+   (``max_sqp_iterations = 2``).
+3. Outside the flight envelope (tilt or body rates well beyond their limits) the linearization is not trusted:
+   the braking controller's attitude loop takes over until the vehicle is back inside.
 4. A QP failure or a non-finite state never raises: the previous plan (shifted) is reused while it is fresh, and
-   after that a braking controller takes over; the step is reported as infeasible.
+   after that the braking controller takes over; the step is reported as infeasible.
 
 Measured with ``flightstack bench nmpc`` (the notes' squeeze scene): see the closing notes of the core issue and
 ``tools/bench_acados.py`` for the side-by-side comparison.
@@ -114,6 +117,8 @@ PROMISE_SLACK = 0.5
 #: their limit by ``RECOVERY_RATE_FACTOR``.
 RECOVERY_TILT_FACTOR = 1.3
 RECOVERY_RATE_FACTOR = 1.5
+#: Repeated warnings of one kind are logged at most this often (s).
+LOG_INTERVAL_S = 1.0
 #: How long a previous plan may be replayed after solver failures before braking takes over (s).
 PLAN_REUSE_S = 0.1
 
@@ -295,6 +300,7 @@ class EcbfNmpc:
         self._t_last_good: float = -math.inf
         self._trust_n = TRUST_INIT_N
         self._active_set: dict[int, Array] = {}
+        self._log_state: dict[str, tuple[float, int]] = {}
 
     # ------------------------------------------------------------------ build
     def _layout(self) -> None:
@@ -485,6 +491,21 @@ class EcbfNmpc:
         return ca.Function("fs_nmpc_ecbf", [X, U, slots], [ca.densify(g_all.T), ca.densify(grad)])
 
     # ------------------------------------------------------------------ helpers
+    def _log(self, level: int, key: str, msg: str, *args: object, exc_info: bool = False) -> None:
+        """Log at most once per ``LOG_INTERVAL_S`` and kind of event; say how many were held back meanwhile.
+
+        A controller in trouble at 100 Hz would otherwise drown the log (and the loop) in identical lines.
+        """
+        now = time.monotonic()
+        last, held = self._log_state.get(key, (-math.inf, 0))
+        if now - last < LOG_INTERVAL_S:
+            self._log_state[key] = (last, held + 1)
+            return
+        if held:
+            msg += f" ({held} more since the last report)"
+        log.log(level, msg, *args, exc_info=exc_info)
+        self._log_state[key] = (now, 0)
+
     def slot_parameters(self, ego_state: Array, others: Sequence[Other]) -> tuple[Array, list[Other]]:
         """Pick the entities inside the detection ranges and fill the constraint slots.
 
@@ -513,7 +534,8 @@ class EcbfNmpc:
                 candidates.append((dist - required, o, required))
         candidates.sort(key=lambda c: c[0])
         if len(candidates) > self.m_slots:
-            log.warning("%d entities in range, only the %d closest enter the NMPC", len(candidates), self.m_slots)
+            self._log(logging.WARNING, "slots", "%d entities in range, only the %d closest enter the NMPC",
+                      len(candidates), self.m_slots)
             candidates = candidates[: self.m_slots]
         slots = np.zeros((SLOT_PARAMS, self.m_slots))
         slots[0, :] = 1e4  # parked far away
@@ -563,15 +585,17 @@ class EcbfNmpc:
         start = time.perf_counter()
         x0 = np.array(state, dtype=float).reshape(13)
         if not np.all(np.isfinite(x0)) or np.linalg.norm(x0[6:10]) < 1e-6:
-            log.error("invalid state estimate %s: braking fallback", x0)
+            self._log(logging.ERROR, "state", "invalid state estimate %s: braking fallback", x0)
             return self._fallback_output(t_s, x0, start, "invalid state")
         x0[6:10] /= np.linalg.norm(x0[6:10])
         cos_tilt = 1.0 - 2.0 * (x0[7] ** 2 + x0[8] ** 2)
-        if cos_tilt < self._cos_recover or np.max(np.abs(x0[10:13])) > RECOVERY_RATE_FACTOR * self._rate_max:
+        below_floor = self._arena is not None and x0[2] < self._arena[2] - ARENA_MARGIN_M
+        if cos_tilt < self._cos_recover or np.max(np.abs(x0[10:13])) > RECOVERY_RATE_FACTOR * self._rate_max \
+                or below_floor:
             # Outside the flight envelope the model's linearization cannot be trusted: the attitude controller of
-            # the braking fallback brings the vehicle back first.
+            # the braking fallback brings the vehicle back first (and climbs back above the floor margin).
             self._u_plan = None
-            return self._fallback_output(t_s, x0, start, "outside the flight envelope (tilt or body rate)")
+            return self._fallback_output(t_s, x0, start, "outside the flight envelope (tilt, body rate or floor)")
         # q and -q are the same rotation: use the one in the reference's hemisphere (yaw-only reference).
         if x0[6] * self._yaw_half[0] + x0[9] * self._yaw_half[1] < 0.0:
             x0[6:10] = -x0[6:10]
@@ -584,7 +608,7 @@ class EcbfNmpc:
                                                  slots[6, :n_c])[:, None]
             result = self._solve(t_s, x0, ref, slots, len(chosen))
         except Exception as exc:
-            log.exception("NMPC step failed: %s", exc)
+            self._log(logging.ERROR, "exception", "NMPC step failed: %s", exc, exc_info=True)
             return self._fallback_output(t_s, x0, start, f"exception: {exc}")
         if result is None:
             return self._fallback_output(t_s, x0, start, "QP failed")
@@ -623,7 +647,7 @@ class EcbfNmpc:
             z = self._solve_qp(n_active, U, *self._qp(plan, lin, ctx, math.inf))
             if z is None:
                 return None
-            # Real-time iteration: one full step, states predicted by the linearization.
+            # Nothing to avoid: a plain real-time iteration, one full step, states predicted by the linearization.
             d = z[:nu]
             plan.U = np.clip(U + d.reshape(n, 4), self._umin, self._umax)
             plan.X = plan.X + (lin.S @ d).reshape(n, 13)
@@ -653,7 +677,7 @@ class EcbfNmpc:
                 continue
             if ratio > 0.75 and step_inf >= 0.9 * self._trust_n:
                 self._trust_n = min(TRUST_MAX_N, 2.0 * self._trust_n)
-            plan, lin, relaxed = trial, None, bool(np.max(slack) > SLACK_TOLERANCE)
+            plan, lin, relaxed = trial, None, bool(np.max(slack, initial=0.0) > SLACK_TOLERANCE)
             # Stop once the exact ECBF violation along the new plan is no worse than the QP's slacks promised (zero
             # when the barriers are feasible): the linearization held. Otherwise iterate from the new plan.
             if plan.ecbf_violation <= float(np.sum(slack)) * (1.0 + PROMISE_SLACK) + ECBF_TOLERANCE:
@@ -793,7 +817,8 @@ class EcbfNmpc:
             nu = self.nu_total
             bu_k[:nu] = (self._umax - U).reshape(-1)
             bl_k[:nu] = (self._umin - U).reshape(-1)
-            log.info("hard constraints unreachable within the trust region: solving over the whole thrust range")
+            self._log(logging.INFO, "trust", "hard constraints unreachable within the trust region: solving over the "
+                      "whole thrust range")
             z, _, exitflag, info = daqp.solve(H, f, A_k, bu_k, bl_k, np.zeros_like(sense),
                                               iter_limit=QP_ITERATION_LIMIT)
         n, ns = self.n, self._n_state_rows
@@ -804,13 +829,14 @@ class EcbfNmpc:
             # step without their rows (their exact violation still weighs in the merit).
             kept = np.flatnonzero((rows < first) | (rows >= last))
             sub = np.concatenate([np.arange(nb), nb + kept])
-            log.warning("hard state constraints infeasible: solving this step without the %s rows", label)
+            self._log(logging.WARNING, "hard", "hard state constraints infeasible: solving this step without the %s "
+                      "rows", label)
             z, _, exitflag, info = daqp.solve(H, f, A_k[kept], bu_k[sub], bl_k[sub], np.zeros(len(sub), dtype=np.int32),
                                               iter_limit=QP_ITERATION_LIMIT)
             keep = np.concatenate([np.arange(nb), nb + rows[kept]])
         if exitflag < 1 or not np.all(np.isfinite(z)):
             self._active_set.pop(n_active, None)  # start the next solve of this layout from scratch
-            log.warning("QP solver failed (DAQP exit flag %d)", exitflag)
+            self._log(logging.WARNING, "qp", "QP solver failed (DAQP exit flag %d)", exitflag)
             return None
         full = np.zeros(len(bu))
         full[keep] = info["lam"]
@@ -841,10 +867,10 @@ class EcbfNmpc:
             status = "reused"
             thrusts = u[0]
         else:
-            thrusts = self._fallback.thrusts(x0)
+            thrusts = self._fallback.thrusts(x0, floor_z_m=None if self._arena is None else float(self._arena[2]))
             status = "braking"
             u = np.tile(thrusts, (self.n, 1))
-        log.warning("NMPC fallback (%s): %s", status, why)
+        self._log(logging.WARNING, "fallback", "NMPC fallback (%s): %s", status, why)
         self._u_plan, self._t_plan = u, t_s
         return ControlOutput(
             thrusts_n=np.clip(np.nan_to_num(thrusts, nan=self._hover_n), self._umin, self._umax),

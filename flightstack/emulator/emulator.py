@@ -16,7 +16,6 @@ counters, ports).
 from __future__ import annotations
 
 import csv
-import datetime as _dt
 import json
 import logging
 import math
@@ -46,6 +45,7 @@ from flightstack.emulator.params import ParameterError, ParameterStore, default_
 from flightstack.emulator.physics import GroundedWorld, ground_states
 from flightstack.emulator.telemetry import ImuNoise
 from flightstack.emulator.vehicle import API_LINK_RATES_HZ, GCS_LINK_RATES_HZ, EmulatedVehicle, GlobalOrigin, Link
+from flightstack.sim import run as sim_run
 from flightstack.sim.metrics import SafetyMonitor
 from flightstack.sim.world import World
 
@@ -169,14 +169,7 @@ def line_mission(count: int, vehicle: VehicleConfig, *, spacing_m: float = COUNT
 
 def default_run_dir(mission: MissionConfig, root: str | os.PathLike[str] = "runs") -> Path:
     """``runs/emulate-<mission>-<YYYYmmdd-HHMMSS>`` (``-2``, ``-3``, ... if it exists)."""
-    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-    safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in mission.name)
-    base = Path(root) / f"emulate-{safe}-{stamp}"
-    candidate, k = base, 1
-    while candidate.exists():
-        k += 1
-        candidate = base.with_name(f"{base.name}-{k}")
-    return candidate
+    return sim_run.default_run_dir(mission, root=root, kind="emulate")
 
 
 class Emulator:

@@ -167,14 +167,16 @@ def make_controller(entry: VehicleEntry, mission: MissionConfig) -> EcbfNmpc:
 
 
 def default_run_dir(mission: MissionConfig, *, root: str | os.PathLike[str] = "runs",
-                    now: _dt.datetime | None = None) -> Path:
-    """``runs/sim-<mission name>-<YYYYmmdd-HHMMSS>`` (relative to the working directory), not yet existing.
+                    now: _dt.datetime | None = None, kind: str = "sim") -> Path:
+    """``runs/<kind>-<mission name>-<YYYYmmdd-HHMMSS>`` (relative to the working directory), not yet existing.
 
     Parameters
     ----------
     mission : MissionConfig
     root : str or Path
         Parent folder.
+    kind : str
+        What made the run (``sim``, ``emulate``, ...).
     now : datetime, optional
         Time stamp; default the local time now.
 
@@ -185,7 +187,7 @@ def default_run_dir(mission: MissionConfig, *, root: str | os.PathLike[str] = "r
     """
     stamp = (now or _dt.datetime.now()).strftime("%Y%m%d-%H%M%S")
     safe_name = "".join(c if c.isalnum() or c in "-_." else "_" for c in mission.name)
-    base = Path(root) / f"sim-{safe_name}-{stamp}"
+    base = Path(root) / f"{kind}-{safe_name}-{stamp}"
     candidate, k = base, 1
     while candidate.exists():
         k += 1
