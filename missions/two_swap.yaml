@@ -2,7 +2,7 @@
 # (section IV-C, Fig. "rd_analysis"). They fly 6 m along x at z = 1.5 m with a 0.1 m lateral offset, so that the
 # symmetric head-on deadlock is broken and the barrier has to steer them around each other.
 name: two_swap
-duration_s: 20
+duration_s: 30
 vehicle_file: ../vehicles/voxl2_quad.yaml
 arena: {min_m: [-5, -5, 0], max_m: [5, 5, 4]}
 goal_tolerance_m: 0.3

@@ -200,6 +200,16 @@ class ControlOutput:
         return self.status != "ok"
 
 
+def ecbf_node_weights(n_nodes: int) -> Array:
+    """How much of a neighbour's slack relaxes its ECBF at each node: ``k / K`` for node ``k`` of ``K``, shape (K,).
+
+    One slack per neighbour is shared by its nodes (a small QP); weighting it by node keeps a violation that is
+    unavoidable late in the horizon (a neighbour predicted to keep coming) from relaxing the near-term nodes, which
+    decide the command, for free.
+    """
+    return np.arange(1, n_nodes + 1) / n_nodes
+
+
 @dataclass
 class _Context:
     """What stays fixed during one control step: initial state, references (N, 13) and (N, 4), slots."""
@@ -224,8 +234,14 @@ class _Plan:
 
     @property
     def ecbf_violation(self) -> float:
-        """Sum over neighbours of the largest exact ECBF violation along the plan (m^2)."""
-        return float(np.sum(np.max(np.maximum(0.0, -self.G), axis=0))) if self.G.size else 0.0
+        """Sum over neighbours of the largest node-weighted exact ECBF violation along the plan (m^2).
+
+        Node ``k`` of ``K`` is weighted by ``K / k`` (see :func:`ecbf_node_weights`): a violation in the near future
+        costs more than the same one at the end of the horizon.
+        """
+        if not self.G.size:
+            return 0.0
+        return float(np.sum(np.max(np.maximum(0.0, -self.G) / ecbf_node_weights(self.G.shape[0])[:, None], axis=0)))
 
     @property
     def merit(self) -> float:
@@ -786,10 +802,12 @@ class EcbfNmpc:
         return H, f, A, np.concatenate([bu, up]), np.concatenate([bl, lo])
 
     def _slack_columns(self, n_active: int) -> Array:
-        """The ECBF rows' slack columns: row ``kk * n_active + j`` uses slack ``j``, shape (K n_active, n_active)."""
+        """The ECBF rows' slack columns: row ``kk * n_active + j`` uses slack ``j`` with the weight of node ``kk``,
+        shape (K n_active, n_active)."""
         cols = self._slack_cols.get(n_active)
         if cols is None:
-            cols = self._slack_cols[n_active] = np.tile(np.eye(n_active), (self.n_ecbf_nodes, 1))
+            weights = ecbf_node_weights(self.n_ecbf_nodes)
+            cols = self._slack_cols[n_active] = np.kron(weights[:, None], np.eye(n_active))
         return cols
 
     def _solve_qp(self, n_active: int, U: Array, H: Array, f: Array, A: Array, bu: Array,
