@@ -155,7 +155,7 @@ def test_two_swap_layout() -> None:
     assert (a.start_m, a.goal_m) == ((-3.0, 0.05, 1.5), (3.0, 0.05, 1.5))
     assert (b.start_m, b.goal_m) == ((3.0, -0.05, 1.5), (-3.0, -0.05, 1.5))
     assert mission.controller.v_max_m_s == 1.5 and mission.peak_speed_m_s == 1.5
-    assert mission.reference.legs == 1 and mission.duration_s == 20
+    assert mission.reference.legs == 1 and mission.duration_s == 30
     assert mission.obstacles == ()
     assert mission.arena.min_m == (-5.0, -5.0, 0.0) and mission.arena.max_m == (5.0, 5.0, 4.0)
     assert mission.controller.detection_range_quad_spec == "auto"

@@ -264,6 +264,11 @@ class _Linearization:
     upper: Array
     dG: Array
 
+    @property
+    def finite(self) -> bool:
+        """False when a diverging rollout left non-finite sensitivities or gradients."""
+        return bool(np.isfinite(self.S).all() and np.isfinite(self.grad).all() and np.isfinite(self.rows).all())
+
 
 class EcbfNmpc:
     """Decentralized ECBF-NMPC for one quadrotor.
@@ -659,6 +664,8 @@ class EcbfNmpc:
         U = self._warm_start(t_s)
         self._ref = ref
         plan, lin, ctx = self._linearize(x0, U, ref, slots, n_active)
+        if not lin.finite:
+            return None  # the rollout itself diverged: nothing to linearize around
         if n_active == 0:
             z = self._solve_qp(n_active, U, *self._qp(plan, lin, ctx, math.inf))
             if z is None:
@@ -674,6 +681,8 @@ class EcbfNmpc:
         for it in range(1, self.config.max_sqp_iterations + 1):
             if lin is None:
                 lin = self._linearize_at(plan, ctx)
+                if not lin.finite:
+                    break
             qp = self._qp(plan, lin, ctx, self._trust_n)
             z = self._solve_qp(n_active, plan.U, *qp)
             if z is None:
