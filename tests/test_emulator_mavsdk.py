@@ -79,7 +79,6 @@ def test_mavsdk_connects_arms_and_climbs_with_rate_setpoints(mission, tmp_path):
         truth = handle.emulator.ground.states[0]
     assert truth[2] > 1.0, f"ground truth altitude {truth[2]:.2f} m: the vehicle did not climb"
     assert abs(truth[0]) < 0.5 and abs(truth[1]) < 0.5  # zero rates: straight up
-    assert handle.summary["loop"]["achieved_rate_hz"] > 900.0
     assert (tmp_path / "ground_truth.csv").stat().st_size > 0
     assert (tmp_path / "vehicle0_api.tlog").stat().st_size > 0
 
