@@ -148,9 +148,16 @@ def test_fuzzed_datagrams_do_not_stop_the_emulator(tmp_path):
         assert process.poll() is None, "the emulator process died"
         # Still alive: heartbeats keep coming and a command is answered.
         assert _heartbeat_within(sock, 2.5)
-        sock.sendto(CLIENT.encode(CLIENT.mav.command_long_encode(
-            1, 1, mav.MAV_CMD_REQUEST_MESSAGE, 0, mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION, *[math.nan] * 6)), target)
-        assert _ack_for(sock, mav.MAV_CMD_REQUEST_MESSAGE, 2.0) == mav.MAV_RESULT_ACCEPTED
+        # Sent the way real clients send commands over UDP: retransmitted (confirmation counter up) until acknowledged.
+        result = None
+        for confirmation in range(4):
+            sock.sendto(CLIENT.encode(CLIENT.mav.command_long_encode(
+                1, 1, mav.MAV_CMD_REQUEST_MESSAGE, confirmation, mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
+                *[math.nan] * 6)), target)
+            result = _ack_for(sock, mav.MAV_CMD_REQUEST_MESSAGE, 1.0)
+            if result is not None:
+                break
+        assert result == mav.MAV_RESULT_ACCEPTED
     finally:
         sock.close()
         process.send_signal(signal.SIGINT)

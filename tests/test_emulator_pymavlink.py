@@ -54,9 +54,15 @@ def wait_for(conn, msg_type: str, predicate=lambda m: True, timeout_s: float = 3
 
 
 def command(conn, cmd: int, *params: float, target_component: int = 1, target_system: int = 1):
+    """COMMAND_LONG with retransmission (confirmation counter incremented), as MAVSDK and QGC do over UDP."""
     values = [float(p) for p in params] + [math.nan] * (7 - len(params))
-    conn.mav.command_long_send(target_system, target_component, cmd, 0, *values)
-    return wait_for(conn, "COMMAND_ACK", lambda m: m.command == cmd, 3.0 if target_component in (0, 1) else 1.0)
+    attempts = 4 if target_component in (0, 1) else 2
+    for confirmation in range(attempts):
+        conn.mav.command_long_send(target_system, target_component, cmd, confirmation, *values)
+        ack = wait_for(conn, "COMMAND_ACK", lambda m: m.command == cmd, 0.75)
+        if ack is not None:
+            return ack
+    return None
 
 
 def request(conn, msg_id: int, reply_type: str):
