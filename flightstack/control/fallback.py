@@ -1,10 +1,11 @@
 """Braking fallback: a geometric attitude controller that stops the vehicle when the NMPC cannot be trusted.
 
 It needs nothing but the state estimate and the vehicle parameters, so it also covers a failed or non-finite
-solve. It commands a deceleration ``a = -k_v v`` (horizontal part limited to ``BRAKING_FRACTION_G`` of g, vertical
-part to the same, so that stopping a fall always has priority over stopping sideways) while holding heading, turns
-that into an attitude and collective thrust by differential flatness, and tracks the attitude with the SO(3)
-controller of Lee et al. (2010), mixed into motor thrusts by the inverse allocation.
+solve. It commands a deceleration ``a = -k_v v`` plus a push away from nearby hazards (horizontal part limited to
+``BRAKING_FRACTION_G`` of g, vertical part to the same, so that stopping a fall always has priority over stopping
+sideways) while holding heading, turns that into an attitude and collective thrust by differential flatness, and
+tracks the attitude with the SO(3) controller of Lee et al. (2010), mixed into motor thrusts by the inverse
+allocation.
 """
 
 from __future__ import annotations
@@ -25,6 +26,8 @@ Array = NDArray[np.float64]
 
 #: Largest braking deceleration, horizontal and vertical separately, as a fraction of g.
 BRAKING_FRACTION_G = 0.5
+#: Hazards closer than this beyond their required distance push the braking vehicle away (m).
+HAZARD_BUFFER_M = 0.5
 
 
 class BrakingController:
@@ -49,10 +52,13 @@ class BrakingController:
         self._inertia = np.asarray(vehicle.inertia_kg_m2, dtype=float)
         self._alloc_inv = np.linalg.inv(allocation_matrix(vehicle))
 
-    def thrusts(self, state: Array, floor_z_m: float | None = None) -> Array:
+    def thrusts(self, state: Array, floor_z_m: float | None = None,
+                hazards: tuple[Array, Array] | None = None) -> Array:
         """Motor thrusts (N), shape (4,), that brake the vehicle in state ``state`` (13,).
 
-        Below ``floor_z_m`` (ENU z, m) it also climbs back to it.
+        Below ``floor_z_m`` (ENU z, m) it also climbs back to it. ``hazards`` (positions (M, 3) ENU m, required
+        distances (M,) m) are the entities in the barrier constraints: closer than ``HAZARD_BUFFER_M`` beyond their
+        required distance, each pushes the vehicle straight away from it.
         """
         x = np.nan_to_num(np.asarray(state, dtype=float))
         v = x[3:6]
@@ -62,6 +68,11 @@ class BrakingController:
         acc = -self.k_vel * v
         if floor_z_m is not None and x[2] < floor_z_m:
             acc[2] += self.k_vel * self.k_vel * (floor_z_m - x[2])
+        if hazards is not None and len(hazards[0]):
+            away = x[0:3] - np.asarray(hazards[0], dtype=float)
+            dist = np.maximum(np.linalg.norm(away, axis=1), 1e-6)
+            push = np.clip(np.asarray(hazards[1]) + HAZARD_BUFFER_M - dist, 0.0, None) / HAZARD_BUFFER_M
+            acc += self.a_max * (push[:, None] * away / dist[:, None]).sum(axis=0)
         horizontal = np.linalg.norm(acc[0:2])
         if horizontal > self.a_max:
             acc[0:2] *= self.a_max / horizontal

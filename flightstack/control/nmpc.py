@@ -320,6 +320,8 @@ class EcbfNmpc:
         self._t_plan: float | None = None
         self._t_last_good: float = -math.inf
         self._trust_n = TRUST_INIT_N
+        self._no_slots = np.zeros((SLOT_PARAMS, self.m_slots))
+        self._hazards: tuple[Array, Array] = (np.zeros((0, 3)), np.zeros(0))
         self._active_set: dict[int, Array] = {}
         self._log_state: dict[str, tuple[float, int]] = {}
 
@@ -609,6 +611,15 @@ class EcbfNmpc:
             self._log(logging.ERROR, "state", "invalid state estimate %s: braking fallback", x0)
             return self._fallback_output(t_s, x0, start, "invalid state")
         x0[6:10] /= np.linalg.norm(x0[6:10])
+        # q and -q are the same rotation: use the one in the reference's hemisphere (yaw-only reference).
+        if x0[6] * self._yaw_half[0] + x0[9] * self._yaw_half[1] < 0.0:
+            x0[6:10] = -x0[6:10]
+        try:
+            slots, chosen = self.slot_parameters(x0, others)
+        except Exception as exc:
+            self._log(logging.ERROR, "slots", "neighbour list unusable: %s", exc, exc_info=True)
+            slots, chosen = self._no_slots, []
+        self._hazards = (slots[0:3, : len(chosen)].T.copy(), slots[6, : len(chosen)].copy())
         cos_tilt = 1.0 - 2.0 * (x0[7] ** 2 + x0[8] ** 2)
         below_floor = self._arena is not None and x0[2] < self._arena[2] - ARENA_MARGIN_M
         if cos_tilt < self._cos_recover or np.max(np.abs(x0[10:13])) > RECOVERY_RATE_FACTOR * self._rate_max \
@@ -617,12 +628,8 @@ class EcbfNmpc:
             # the braking fallback brings the vehicle back first (and climbs back above the floor margin).
             self._u_plan = None
             return self._fallback_output(t_s, x0, start, "outside the flight envelope (tilt, body rate or floor)")
-        # q and -q are the same rotation: use the one in the reference's hemisphere (yaw-only reference).
-        if x0[6] * self._yaw_half[0] + x0[9] * self._yaw_half[1] < 0.0:
-            x0[6:10] = -x0[6:10]
         try:
             ref = self._reference(t_s, reference)
-            slots, chosen = self.slot_parameters(x0, others)
             if chosen and self.config.deadlock == "right_hand":
                 n_c = len(chosen)
                 ref[0:3, :] += right_hand_offset(x0[0:3], ref[0:3, -1] - x0[0:3], slots[0:3, :n_c].T,
@@ -894,7 +901,8 @@ class EcbfNmpc:
             status = "reused"
             thrusts = u[0]
         else:
-            thrusts = self._fallback.thrusts(x0, floor_z_m=None if self._arena is None else float(self._arena[2]))
+            thrusts = self._fallback.thrusts(x0, floor_z_m=None if self._arena is None else float(self._arena[2]),
+                                             hazards=self._hazards)
             status = "braking"
             u = np.tile(thrusts, (self.n, 1))
         self._log(logging.WARNING, "fallback", "NMPC fallback (%s): %s", status, why)
