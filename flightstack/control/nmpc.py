@@ -46,6 +46,7 @@ Measured with ``flightstack bench nmpc`` (the notes' squeeze scene): see the clo
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import logging
 import math
@@ -200,6 +201,7 @@ class ControlOutput:
         return self.status != "ok"
 
 
+@functools.lru_cache(maxsize=8)
 def ecbf_node_weights(n_nodes: int) -> Array:
     """How much of a neighbour's slack relaxes its ECBF at each node: ``k / K`` for node ``k`` of ``K``, shape (K,).
 
@@ -207,7 +209,9 @@ def ecbf_node_weights(n_nodes: int) -> Array:
     unavoidable late in the horizon (a neighbour predicted to keep coming) from relaxing the near-term nodes, which
     decide the command, for free.
     """
-    return np.arange(1, n_nodes + 1) / n_nodes
+    weights = np.arange(1, n_nodes + 1) / n_nodes
+    weights.flags.writeable = False  # shared by every caller
+    return weights
 
 
 @dataclass
@@ -224,7 +228,9 @@ class _Context:
 @dataclass
 class _Plan:
     """A plan ``U`` (N, 4) rolled out: states ``X`` (N, 13) at nodes 1..N, its cost, the merit's penalty of the
-    state constraints along it, and ``G`` (K, n_active), the exact ``G / alpha1`` (m^2) at the K ECBF nodes."""
+    state constraints along it, and ``G`` (K, n_active), the exact ``G / alpha1`` (m^2) at the K ECBF nodes.
+
+    Treated as immutable: the merit is computed once and cached."""
 
     U: Array
     X: Array
@@ -232,7 +238,7 @@ class _Plan:
     state_penalty: float
     G: Array
 
-    @property
+    @functools.cached_property
     def ecbf_violation(self) -> float:
         """Sum over neighbours of the largest node-weighted exact ECBF violation along the plan (m^2).
 
@@ -243,7 +249,7 @@ class _Plan:
             return 0.0
         return float(np.sum(np.max(np.maximum(0.0, -self.G) / ecbf_node_weights(self.G.shape[0])[:, None], axis=0)))
 
-    @property
+    @functools.cached_property
     def merit(self) -> float:
         """Exact-penalty merit: cost + L1 penalties of the constraint violations."""
         if not np.all(np.isfinite(self.X)):
@@ -679,9 +685,9 @@ class EcbfNmpc:
                 return None
             # Nothing to avoid: a plain real-time iteration, one full step, states predicted by the linearization.
             d = z[:nu]
-            plan.U = np.clip(U + d.reshape(n, 4), self._umin, self._umax)
-            plan.X = plan.X + (lin.S @ d).reshape(n, 13)
-            return plan, 1, False
+            U_new = np.clip(U + d.reshape(n, 4), self._umin, self._umax)
+            X_new = plan.X + (lin.S @ d).reshape(n, 13)
+            return _Plan(U=U_new, X=X_new, cost=plan.cost, state_penalty=plan.state_penalty, G=plan.G), 1, False
         iterations = 0
         relaxed = False
         # The trust radius carries over from the previous control step: it is the last one the model earned.
