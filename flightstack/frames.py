@@ -16,13 +16,9 @@ from numpy.typing import ArrayLike, NDArray
 
 Array = NDArray[np.float64]
 
-#: Rotation that takes ENU world vectors to NED world vectors (and back: it is its own inverse).
-ENU_TO_NED: Array = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
-#: Rotation that takes FLU body vectors to FRD body vectors (and back).
-FLU_TO_FRD: Array = np.diag([1.0, -1.0, -1.0])
-#: Quaternion of ENU_TO_NED (NED <- ENU), w, x, y, z.
+#: Quaternion of the ENU -> NED axis permutation (NED <- ENU), w, x, y, z.
 Q_NED_FROM_ENU: Array = np.array([0.0, np.sqrt(0.5), np.sqrt(0.5), 0.0])
-#: Quaternion of FLU_TO_FRD read as a rotation (FLU <- FRD, which equals FRD <- FLU), w, x, y, z.
+#: Quaternion of the FLU <-> FRD sign flip read as a rotation (FLU <- FRD, which equals FRD <- FLU), w, x, y, z.
 Q_FLU_FROM_FRD: Array = np.array([0.0, 1.0, 0.0, 0.0])
 
 
@@ -147,9 +143,6 @@ def flu_to_frd(vec_flu: ArrayLike) -> Array:
     v = np.asarray(vec_flu, dtype=float)
     return np.stack([v[..., 0], -v[..., 1], -v[..., 2]], axis=-1)
 
-
-#: FRD -> FLU is the same sign flip.
-frd_to_flu = flu_to_frd
 
 
 def quat_enu_flu_to_ned_frd(q_enu_flu_wxyz: ArrayLike) -> Array:
