@@ -57,16 +57,22 @@ async def _connect(port: int) -> tuple[Mavsdk, object]:
     return drone_sdk, system
 
 
+async def _arm_and_start_rate_offboard(system, thrust: float):
+    """Arm (and see it armed), stream a level rate setpoint first, as PX4 requires, then enter OFFBOARD."""
+    tel, act, off = TelemetryAsync(system), ActionAsync(system), OffboardAsync(system)
+    await act.arm()
+    assert await _first(tel.subscribe_armed(), bool, 3.0)
+    await off.set_attitude_rate(AttitudeRate(0.0, 0.0, 0.0, thrust))
+    await off.start()
+    await _first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.OFFBOARD, 3.0)  # raises on timeout
+    return tel, off
+
+
 def test_mavsdk_connects_arms_and_climbs_with_rate_setpoints(mission, tmp_path):
     async def scenario(handle):
         sdk, system = await _connect(handle.api_port)
         try:
-            tel, act, off = TelemetryAsync(system), ActionAsync(system), OffboardAsync(system)
-            await act.arm()
-            assert await _first(tel.subscribe_armed(), bool, 3.0)
-            await off.set_attitude_rate(AttitudeRate(0.0, 0.0, 0.0, HOVER_PLUS_THRUST))
-            await off.start()
-            await _first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.OFFBOARD, 3.0)
+            tel, off = await _arm_and_start_rate_offboard(system, HOVER_PLUS_THRUST)
             pv = await _first(tel.subscribe_position_velocity_ned(), lambda p: p.position.down_m < -1.0, 4.0)
             assert pv.velocity.down_m_s < -1.0  # climbing (NED: down is negative)
             await off.stop()
@@ -118,11 +124,7 @@ def test_mavsdk_sees_the_failsafe_when_its_stream_stops(mission, tmp_path):
     async def scenario(handle):
         sdk, system = await _connect(handle.api_port)
         try:
-            tel, act, off = TelemetryAsync(system), ActionAsync(system), OffboardAsync(system)
-            await act.arm()
-            await off.set_attitude_rate(AttitudeRate(0.0, 0.0, 0.0, 0.45))
-            await off.start()
-            await _first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.OFFBOARD, 3.0)
+            tel, off = await _arm_and_start_rate_offboard(system, 0.45)
             await asyncio.sleep(0.8)
             # Stop MAVSDK's 20 Hz resend loop without it commanding a mode: drop the offboard plugin.
             off.destroy()
