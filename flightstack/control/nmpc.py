@@ -77,7 +77,7 @@ Array = NDArray[np.float64]
 #: RK4 steps per shooting interval (one step over 0.1 s keeps rotations at 6 rad/s accurate to ~1e-3).
 RK4_SUBSTEPS = 1
 #: Bump when the generated functions change so cached compiled code is rebuilt.
-FORMULATION_VERSION = "condensed-ss-v11"
+FORMULATION_VERSION = "condensed-ss-v12"
 #: Slot parameters: other entity's position (3), velocity (3), required distance D (1).
 SLOT_PARAMS = 7
 #: Exact (L1) penalties of the slack variables, which are shared by the merit function so that the QP minimizes a
@@ -377,8 +377,9 @@ class EcbfNmpc:
             repr(self._q_nodes.tolist()), repr(self._r), _source_digest(),
         ])
         shapes = {
-            "fs_nmpc_lin": ([(13, 1), (4, n), (9, n), (2, 1)],
-                            [(13, n), (13 * n, 4 * n), (4 * n, 1), (8 * n, 4 * n), (13, n), (4, n), (8, n)]),
+            "fs_nmpc_lin": ([(13, 1), (4, n), (9, n), (2, 1), (6, 1)],
+                            [(13, n), (13 * n, 4 * n), (4 * n, 1), (8 * n, 4 * n), (13, n), (4, n), (8, n), (1, 1),
+                             (1, 1)]),
             "fs_nmpc_roll": ([(13, 1), (4, n), (13, n), (4, n), (6, 1)], [(13, n), (1, 1), (1, 1)]),
             "fs_nmpc_ecbf": ([(13, n), (4, n), (SLOT_PARAMS, m)], [(m * k, 1), (m * k, 17)]),
             "fs_nmpc_ecbf_value": ([(13, n), (4, n), (SLOT_PARAMS, m)], [(m * k, 1)]),
@@ -401,14 +402,17 @@ class EcbfNmpc:
     def _make_rollout(self, linearize: bool):
         """RK4 rollout of nodes 1..N from ``x0`` under ``U`` and the state-constraint quantities at each node.
 
-        With ``linearize``: ``(x0, U, ref, yaw_half) -> (X, S, grad, rows, x_ref, u_ref, c)``: the condensed
-        sensitivities ``S`` (13 N, 4 N), ``S[13 k + i, 4 j + l] = d x_{k+1, i} / d u_{j, l}`` (recursion
-        ``S_{k+1} = A_k S_k + B_k E_k`` over each interval's Jacobians), the tracking cost's gradient (4 N), the rows
-        ``d c_k / d U`` (8 N, 4 N, node-major) of the constrained quantities ``c_k = [|v|^2, cos(tilt), omega (3),
-        p (3)]`` whose values are ``c`` (8, N), and the node references ``x_ref``/``u_ref`` (attitude and thrust
-        from the reference acceleration by differential flatness; ``ref`` (9, N) is the reference position,
-        velocity and acceleration at nodes 1..N). Without:
-        ``(x0, U) -> (X, c)``, for the merit of trial steps.
+        With ``linearize``: ``(x0, U, ref, yaw_half, arena) -> (X, S, grad, rows, x_ref, u_ref, c, cost,
+        penalty)``: the condensed sensitivities ``S`` (13 N, 4 N), ``S[13 k + i, 4 j + l] = d x_{k+1, i} / d u_{j, l}``
+        (recursion ``S_{k+1} = A_k S_k + B_k E_k`` over each interval's Jacobians), the tracking cost's gradient
+        (4 N), the rows ``d c_k / d U`` (8 N, 4 N, node-major) of the constrained quantities ``c_k = [|v|^2,
+        cos(tilt), omega (3), p (3)]`` whose values are ``c`` (8, N), the node references ``x_ref``/``u_ref``
+        (attitude and thrust from the reference acceleration by differential flatness; ``ref`` (9, N) is the
+        reference position, velocity and acceleration at nodes 1..N), and the plan's cost and penalty (below).
+        Without: ``(x0, U, x_ref, u_ref, arena) -> (X, cost, penalty)``, for the merit of trial steps: the tracking
+        cost ``0.5 (sum |x_k - x*_k|_Q^2 + R |u_k - u*_k|^2)`` and the merit's penalty of the state constraints
+        (weighted by ``LIMIT_PENALTY`` and ``HARD_PENALTY``: the relative speed violation, and the largest tilt
+        (cosine), body-rate (rad/s) and arena (m) violation).
         """
         import casadi as ca
 
@@ -447,10 +451,9 @@ class EcbfNmpc:
             outs["X"].append(x)
             outs["c"].append(c)
         X, C = ca.horzcat(*outs["X"]), ca.horzcat(*outs["c"])
-        if not linearize:
-            x_ref = ca.MX.sym("x_ref", 13, self.n)
-            u_ref = ca.MX.sym("u_ref", 4, self.n)
-            arena = ca.MX.sym("arena", 6)
+        arena = ca.MX.sym("arena", 6)
+
+        def cost_and_penalty(x_ref, u_ref):
             err, du = X - x_ref, U - u_ref
             cost = 0.5 * (ca.sum1(ca.sum2(ca.DM(self._q_nodes.T) * err * err)) + self._r * ca.sum1(ca.sum2(du * du)))
             v2, cos_max, rate_max = self.config.v_max_m_s ** 2, self._cos_tilt, self._rate_max
@@ -459,8 +462,12 @@ class EcbfNmpc:
             if self._arena is not None:
                 hard += [ca.vec(ca.repmat(arena[0:3], 1, self.n) - C[5:8, :]),
                          ca.vec(C[5:8, :] - ca.repmat(arena[3:6], 1, self.n))]
-            penalty = LIMIT_PENALTY * soft + HARD_PENALTY * ca.mmax(ca.vertcat(0, *hard))
-            return ca.Function("fs_nmpc_roll", [x0, U, x_ref, u_ref, arena], [X, cost, penalty])
+            return cost, LIMIT_PENALTY * soft + HARD_PENALTY * ca.mmax(ca.vertcat(0, *hard))
+
+        if not linearize:
+            x_ref = ca.MX.sym("x_ref", 13, self.n)
+            u_ref = ca.MX.sym("u_ref", 4, self.n)
+            return ca.Function("fs_nmpc_roll", [x0, U, x_ref, u_ref, arena], [X, *cost_and_penalty(x_ref, u_ref)])
         refk = ca.SX.sym("refk", 9)
         yh = ca.SX.sym("yh", 2)
         q_ref, thrust_ref = flat_attitude(ca, refk[6], refk[7], refk[8], yh[0], yh[1], self.vehicle.mass_kg)
@@ -485,8 +492,8 @@ class EcbfNmpc:
             blocks.append(sens)
             rows.append(ca.mtimes(ca.densify(outs["cj"][k]), sens))
             grad = grad + ca.mtimes(sens.T, ca.DM(self._q_nodes[k]) * (outs["X"][k] - XR[:, k]))
-        outputs = [X, ca.vertcat(*blocks), grad, ca.vertcat(*rows), XR, UR, C]
-        return ca.Function("fs_nmpc_lin", [x0, U, ref, yaw_half], [ca.densify(o) for o in outputs])
+        outputs = [X, ca.vertcat(*blocks), grad, ca.vertcat(*rows), XR, UR, C, *cost_and_penalty(XR, UR)]
+        return ca.Function("fs_nmpc_lin", [x0, U, ref, yaw_half, arena], [ca.densify(o) for o in outputs])
 
     def _make_barrier(self, with_gradient: bool):
         """``(X, U, slots) -> G [, dG]``: ECBF of every slot at the ECBF nodes, and its gradient in ``(x_k, u_k)``."""
@@ -735,7 +742,7 @@ class EcbfNmpc:
     def _linearize(self, x0: Array, U: Array, ref: Array, slots: Array,
                    n_active: int) -> tuple[_Plan, _Linearization, _Context]:
         """First evaluation of a control step: the rollout, its references and linearization."""
-        X, S, grad, rows, XR, UR, C = self._lin(x0, U.T, ref, self._yaw_half)
+        X, S, grad, rows, XR, UR, C, cost, penalty = self._lin(x0, U.T, ref, self._yaw_half, self._arena_param)
         ctx = _Context(x0=x0, x_ref=XR.T.copy(), u_ref=UR.T.copy(), slots=slots, n_active=n_active)
         X = X.T.copy()
         G, dG = self._no_rows, self._no_grad
@@ -744,13 +751,12 @@ class EcbfNmpc:
             k, m = self.n_ecbf_nodes, self.m_slots
             G = G.reshape(k, m)[:, :n_active].copy()
             dG = dG.reshape(k, m, 17)[:, :n_active, :].copy()
-        _, cost, penalty = self._roll(x0, U.T, XR, UR, self._arena_param)
         plan = _Plan(U=U, X=X, cost=float(cost[0, 0]), state_penalty=float(penalty[0, 0]), G=G)
         return plan, self._state_rows(S, grad, rows, C.T, dG), ctx
 
     def _linearize_at(self, plan: _Plan, ctx: _Context) -> _Linearization:
         """Linearization around an accepted plan (later SQP iterations)."""
-        _, S, grad, rows, _, _, C = self._lin(ctx.x0, plan.U.T, self._ref, self._yaw_half)
+        _, S, grad, rows, _, _, C, _, _ = self._lin(ctx.x0, plan.U.T, self._ref, self._yaw_half, self._arena_param)
         dG = self._no_grad
         if ctx.n_active:
             _, dG = self._ecbf(plan.X.T, plan.U.T, ctx.slots)
