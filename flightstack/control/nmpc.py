@@ -216,9 +216,11 @@ def ecbf_node_weights(n_nodes: int) -> Array:
 
 @dataclass
 class _Context:
-    """What stays fixed during one control step: initial state, references (N, 13) and (N, 4), slots."""
+    """What stays fixed during one control step: initial state, the sampled reference (9, N), the node references
+    (N, 13) and (N, 4), slots."""
 
     x0: Array
+    ref: Array
     x_ref: Array
     u_ref: Array
     slots: Array
@@ -356,7 +358,6 @@ class EcbfNmpc:
         if self._arena is not None:
             order.append((node_rows + np.arange(5, 8)).reshape(-1))
         self._row_order = np.concatenate(order)
-        self._ref = np.zeros((9, n))
         nu = self.nu_total
         self._slack_diag = {na: (np.arange(nu, nu + na + 1), np.arange(nu, nu + na + 1))
                             for na in range(self.m_slots + 1)}
@@ -682,7 +683,6 @@ class EcbfNmpc:
         """
         n, nu = self.n, self.nu_total
         U = self._warm_start(t_s)
-        self._ref = ref
         plan, lin, ctx = self._linearize(x0, U, ref, slots, n_active)
         if not lin.finite:
             return None  # the rollout itself diverged: nothing to linearize around
@@ -743,7 +743,7 @@ class EcbfNmpc:
                    n_active: int) -> tuple[_Plan, _Linearization, _Context]:
         """First evaluation of a control step: the rollout, its references and linearization."""
         X, S, grad, rows, XR, UR, C, cost, penalty = self._lin(x0, U.T, ref, self._yaw_half, self._arena_param)
-        ctx = _Context(x0=x0, x_ref=XR.T.copy(), u_ref=UR.T.copy(), slots=slots, n_active=n_active)
+        ctx = _Context(x0=x0, ref=ref, x_ref=XR.T.copy(), u_ref=UR.T.copy(), slots=slots, n_active=n_active)
         X = X.T.copy()
         G, dG = self._no_rows, self._no_grad
         if n_active:
@@ -756,7 +756,7 @@ class EcbfNmpc:
 
     def _linearize_at(self, plan: _Plan, ctx: _Context) -> _Linearization:
         """Linearization around an accepted plan (later SQP iterations)."""
-        _, S, grad, rows, _, _, C, _, _ = self._lin(ctx.x0, plan.U.T, self._ref, self._yaw_half, self._arena_param)
+        _, S, grad, rows, _, _, C, _, _ = self._lin(ctx.x0, plan.U.T, ctx.ref, self._yaw_half, self._arena_param)
         dG = self._no_grad
         if ctx.n_active:
             _, dG = self._ecbf(plan.X.T, plan.U.T, ctx.slots)
