@@ -20,10 +20,11 @@ from flightstack.emulator.autopilot import (
     Autopilot,
     Setpoint,
 )
-from flightstack.emulator.control import Mixer, MotorModel, output_from_rel_thrust, rel_thrust_from_output
+from flightstack.emulator.control import Mixer, MotorModel
 from flightstack.emulator.emulator import line_mission
 from flightstack.emulator.params import ParameterStore, default_param_specs, hover_collective
 from flightstack.emulator.physics import GroundedWorld, ground_states
+from flightstack.model.motors import output_from_rel_thrust, rel_thrust_from_output
 from flightstack.sim.world import World
 
 VEHICLE = load_vehicle(Path(__file__).resolve().parents[1] / "vehicles" / "voxl2_quad.yaml")

@@ -3,8 +3,7 @@
 These are small stand-ins for PX4's ``mc_rate_control``, ``control_allocator``, ``mc_att_control`` and
 ``mc_pos_control``, with PX4's parameter names and units, written for the emulator (not ports of PX4 code):
 
-- :func:`rel_thrust_from_output` / :func:`output_from_rel_thrust`: the thrust curve ``rel = f x^2 + (1 - f) x``
-  with ``f = THR_MDL_FAC``, and its inverse that PX4 applies before the outputs.
+- :class:`MotorModel`: PX4's relative thrust -> newtons through the curves of :mod:`flightstack.model.motors`.
 - :class:`Mixer`: normalized collective + FRD torque -> per-motor relative thrust, PX4 quad-X order, with
   roll/pitch-before-yaw desaturation and motor saturation.
 - :class:`RateController`: PID per FRD axis (``MC_*RATE_P/I/D/FF/K``, integrator limits).
@@ -24,26 +23,12 @@ from numpy.typing import ArrayLike, NDArray
 
 from flightstack import frames
 from flightstack.config import VehicleConfig
+from flightstack.model.motors import thrust_for_rel_thrust
 from flightstack.model.quadrotor import GRAVITY_M_S2, allocation_matrix
 
 Array = NDArray[np.float64]
 
 _FLU_TO_FRD = np.array([1.0, -1.0, -1.0])
-
-
-def rel_thrust_from_output(output: ArrayLike, factor: float) -> Array:
-    """Relative thrust of a motor at normalized output ``x``: ``f x^2 + (1 - f) x``, shape like ``output``."""
-    x = np.asarray(output, dtype=float)
-    return factor * x * x + (1.0 - factor) * x
-
-
-def output_from_rel_thrust(rel_thrust: ArrayLike, factor: float) -> Array:
-    """Normalized output ``x in [0, 1]`` that gives ``rel_thrust`` on the curve ``f x^2 + (1 - f) x``."""
-    rel = np.clip(np.asarray(rel_thrust, dtype=float), 0.0, 1.0)
-    if factor < 1e-6:
-        return rel
-    b = 1.0 - factor
-    return (-b + np.sqrt(b * b + 4.0 * factor * rel)) / (2.0 * factor)
 
 
 @dataclass(frozen=True)
@@ -78,9 +63,8 @@ class MotorModel:
         param_factor : float
             ``THR_MDL_FAC``: PX4 inverts this curve to get the outputs.
         """
-        x = output_from_rel_thrust(rel_thrust_cmd, param_factor)
-        rel = rel_thrust_from_output(x, self.true_factor)
-        return self.thrust_min_n + (self.thrust_max_n - self.thrust_min_n) * rel
+        return thrust_for_rel_thrust(rel_thrust_cmd, param_factor=param_factor, true_factor=self.true_factor,
+                                     thrust_min_n=self.thrust_min_n, thrust_max_n=self.thrust_max_n)
 
 
 class Mixer:

@@ -1,0 +1,282 @@
+"""The PX4 offboard state machine of one companion: from the autopilot's first heartbeat to disarmed on the ground.
+
+::
+
+    wait_autopilot -> preflight -> streaming -> offboard -> arming -> flying -> landing -> landed
+                          (any state after preflight)          \\-> released (someone else took over)
+                                                                \\-> link_lost, aborted
+
+- ``wait_autopilot``: until the autopilot's heartbeat arrives.
+- ``preflight``: until the caller says it is ready (state estimate healthy, parameters read).
+- ``streaming``: setpoints (idle: zero rates, zero thrust) are streamed for ``stream_before_offboard_s`` before
+  OFFBOARD is requested, as PX4 requires (it refuses OFFBOARD without a fresh setpoint stream).
+- ``offboard``: ``DO_SET_MODE(OFFBOARD)`` until the heartbeat shows it; a refusal is retried every
+  ``retry_interval_s``, at most ``attempts`` times, then ``aborted``.
+- ``arming``: ``COMPONENT_ARM_DISARM(1)``, never forced, same retry rule.
+- ``flying``: the caller's controller owns the vehicle and streams its setpoints. If the autopilot leaves OFFBOARD
+  (a pilot or ground station changed the mode, or a failsafe did) or disarms, the machine goes to ``released``
+  and the stack stops commanding for good: it never takes the vehicle back.
+- ``landing``: after :meth:`request_land`, ``DO_SET_MODE(AUTO.LAND)``; PX4 lands and auto-disarms
+  (``COM_DISARM_LAND``); if it is still armed ``disarm_after_landed_s`` after reporting on-ground, a normal
+  (not forced) disarm is sent.
+- ``landed``: disarmed after having flown (or never armed at all): the end.
+- ``link_lost``: no heartbeat for ``heartbeat_timeout_s``; if it comes back within ``link_lost_exit_s`` the
+  machine returns to where a vehicle in that mode belongs (``released`` when it had been flying), else it is final.
+
+The machine only decides; :class:`~flightstack.bridge.px4.Px4Link` sends. Times are the caller's clock, s.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+from flightstack.bridge.px4 import CommandResult, Px4Link
+from flightstack.comms.mavlink import PX4_AUTO_LAND, PX4_AUTO_LOITER, PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD, mav
+from flightstack.config import ConfigError
+
+__all__ = ["FINAL_STATES", "OffboardConfig", "OffboardStateMachine"]
+
+log = logging.getLogger(__name__)
+
+FINAL_STATES = frozenset({"landed", "aborted", "link_lost_final"})
+
+
+@dataclass(frozen=True)
+class OffboardConfig:
+    """Timing of the offboard sequence.
+
+    Attributes
+    ----------
+    stream_before_offboard_s : float
+        Setpoint streaming before OFFBOARD is requested, s (PX4 wants a live stream; 1 s is safe).
+    retry_interval_s : float
+        Wait after a refused mode change or arming before trying again, s.
+    attempts : int
+        Attempts at entering OFFBOARD and at arming before giving up.
+    heartbeat_timeout_s : float
+        No autopilot heartbeat for this long means the link is lost, s.
+    link_lost_exit_s : float
+        A lost link that stays lost this long is final, s.
+    disarm_after_landed_s : float
+        Send a normal disarm if the autopilot is still armed this long after reporting on-ground, s.
+    """
+
+    stream_before_offboard_s: float = 1.0
+    retry_interval_s: float = 1.0
+    attempts: int = 10
+    heartbeat_timeout_s: float = 3.0
+    link_lost_exit_s: float = 10.0
+    disarm_after_landed_s: float = 4.0
+
+    def __post_init__(self) -> None:
+        for key in ("stream_before_offboard_s", "retry_interval_s", "heartbeat_timeout_s", "link_lost_exit_s",
+                    "disarm_after_landed_s"):
+            value = getattr(self, key)
+            if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+                raise ConfigError("out of range", key_path=f"offboard.{key}", value=value, allowed="a number > 0")
+        if not isinstance(self.attempts, int) or self.attempts < 1:
+            raise ConfigError("out of range", key_path="offboard.attempts", value=self.attempts,
+                              allowed="an integer >= 1")
+
+
+class OffboardStateMachine:
+    """Decides what to ask of the autopilot; see the module docstring for the states.
+
+    Parameters
+    ----------
+    px4 : Px4Link
+    config : OffboardConfig
+    """
+
+    def __init__(self, px4: Px4Link, config: OffboardConfig | None = None) -> None:
+        self.px4 = px4
+        self.config = config or OffboardConfig()
+        self.state = "wait_autopilot"
+        self.reason = ""
+        self.transitions: list[tuple[float, str, str]] = []
+        self._since_s = -math.inf
+        self._next_try_s = -math.inf
+        self._tries = 0
+        self._flown = False
+        self._land_requested = False
+        self._on_ground_since_s: float | None = None
+        self._state_before_loss = ""
+
+    # ------------------------------------------------------------------ queries
+    @property
+    def streaming(self) -> bool:
+        """Whether setpoints must be sent now: idle ones before ``flying``, the controller's during it and while a
+        requested landing has not yet taken the autopilot out of OFFBOARD."""
+        if self.state == "landing":
+            return self.px4.in_mode(PX4_MAIN_OFFBOARD)
+        return self.state in ("streaming", "offboard", "arming", "flying")
+
+    @property
+    def flying(self) -> bool:
+        """Whether the caller's controller owns the vehicle."""
+        return self.state == "flying"
+
+    @property
+    def final(self) -> bool:
+        """Whether nothing more will happen."""
+        return self.state in FINAL_STATES
+
+    @property
+    def has_flown(self) -> bool:
+        """Whether the vehicle was armed under this machine at some point."""
+        return self._flown
+
+    def _go(self, state: str, now_s: float, reason: str = "") -> None:
+        if state == self.state:
+            return
+        log.log(logging.WARNING if state in ("released", "aborted", "link_lost", "link_lost_final") else logging.INFO,
+                "offboard: %s -> %s%s", self.state, state, f" ({reason})" if reason else "")
+        self.transitions.append((now_s, self.state, state))
+        self.state = state
+        self.reason = reason
+        self._since_s = now_s
+        self._tries = 0
+        self._next_try_s = -math.inf
+
+    # ------------------------------------------------------------------ requests from the controller side
+    def request_land(self, now_s: float) -> None:
+        """Hand the vehicle to PX4's land mode (end of mission, or a fault such as a lost state estimate)."""
+        if self.state in ("flying", "streaming", "offboard", "arming"):
+            self._land_requested = True
+            self._go("landing", now_s, "land requested")
+
+    def request_hold(self, now_s: float) -> None:
+        """Hand the vehicle to PX4's hold mode and stop commanding (``released``)."""
+        if self.state == "flying":
+            self.px4.set_mode(PX4_MAIN_AUTO, PX4_AUTO_LOITER, now_s)
+            self._go("released", now_s, "hold requested")
+
+    # ------------------------------------------------------------------ the step
+    def update(self, now_s: float, *, ready: bool) -> None:
+        """Advance the machine.
+
+        Parameters
+        ----------
+        now_s : float
+            Now, s.
+        ready : bool
+            Whether the caller can fly (healthy estimate, parameters read); only used before arming.
+        """
+        st = self.px4.status
+        cfg = self.config
+        connected = st.connected(now_s, cfg.heartbeat_timeout_s)
+        if st.armed:
+            self._flown = True
+        if self.state == "link_lost":
+            if connected:
+                back = "released" if self._state_before_loss in ("flying", "landing", "released") and st.armed \
+                    else ("landed" if self._flown and not st.armed else "preflight")
+                self._go(back, now_s, "autopilot heartbeats are back")
+            elif now_s - self._since_s >= cfg.link_lost_exit_s:
+                self._go("link_lost_final", now_s, f"no autopilot heartbeat for {now_s - st.last_heartbeat_s:.1f} s")
+            return
+        if self.final:
+            return
+        if self.state == "wait_autopilot":
+            if connected:
+                self._go("preflight", now_s, f"autopilot system {st.system_id}")
+            return
+        if not connected:
+            self._state_before_loss = self.state
+            self._go("link_lost", now_s, f"no autopilot heartbeat for {cfg.heartbeat_timeout_s:g} s")
+            return
+        handler = getattr(self, f"_update_{self.state}")
+        handler(now_s, ready)
+
+    def _update_preflight(self, now_s: float, ready: bool) -> None:
+        if self.px4.status.armed:
+            self._go("released", now_s, "the vehicle was armed by someone else")
+        elif ready:
+            self._go("streaming", now_s, "ready")
+
+    def _update_streaming(self, now_s: float, ready: bool) -> None:
+        if not ready:
+            self._go("preflight", now_s, "no longer ready")
+        elif now_s - self._since_s >= self.config.stream_before_offboard_s:
+            self._go("offboard", now_s)
+
+    def _retry(self, now_s: float, what: str, send) -> None:
+        if now_s < self._next_try_s or self.px4.pending(self._command_of(what)):
+            return
+        if self._tries >= self.config.attempts:
+            self._go("aborted", now_s, f"{what} refused {self._tries} times")
+            return
+        self._tries += 1
+        self._next_try_s = now_s + self.config.retry_interval_s
+        send(now_s, self._result_logger(what))
+
+    @staticmethod
+    def _command_of(what: str) -> int:
+        return mav.MAV_CMD_COMPONENT_ARM_DISARM if what == "arming" else mav.MAV_CMD_DO_SET_MODE
+
+    @staticmethod
+    def _result_logger(what: str):
+        def on_result(result: CommandResult) -> None:
+            if not result.accepted:
+                log.warning("%s: %s (attempt %d)", what, "no acknowledgement" if result.result is None
+                            else f"refused, result {result.result}", result.attempts)
+        return on_result
+
+    def _update_offboard(self, now_s: float, ready: bool) -> None:
+        if self.px4.in_mode(PX4_MAIN_OFFBOARD):
+            self._go("flying" if self.px4.status.armed else "arming", now_s)
+            return
+        if not ready:
+            self._go("preflight", now_s, "no longer ready")
+            return
+        self._retry(now_s, "OFFBOARD", lambda t, cb: self.px4.set_mode(PX4_MAIN_OFFBOARD, 0, t, cb))
+
+    def _update_arming(self, now_s: float, ready: bool) -> None:
+        st = self.px4.status
+        if not self.px4.in_mode(PX4_MAIN_OFFBOARD):
+            self._go("offboard", now_s, f"autopilot left OFFBOARD before arming (mode {st.main_mode}.{st.sub_mode})")
+            return
+        if st.armed:
+            self._go("flying", now_s)
+            return
+        if not ready:
+            self._go("preflight", now_s, "no longer ready")
+            return
+        self._retry(now_s, "arming", self.px4.arm)
+
+    def _update_flying(self, now_s: float, ready: bool) -> None:
+        st = self.px4.status
+        if not st.armed:
+            self._go("released", now_s, "the autopilot disarmed")
+        elif not self.px4.in_mode(PX4_MAIN_OFFBOARD):
+            self._go("released", now_s, f"the autopilot left OFFBOARD (now mode {st.main_mode}.{st.sub_mode}): "
+                                        "a pilot, the ground station or a failsafe took over; not commanding")
+
+    def _update_landing(self, now_s: float, ready: bool) -> None:
+        st = self.px4.status
+        if not st.armed:
+            self._go("landed", now_s, "disarmed")
+            return
+        if not self.px4.in_mode(PX4_MAIN_AUTO, PX4_AUTO_LAND):
+            if self.px4.status.mode != (PX4_MAIN_OFFBOARD, 0) and now_s - self._since_s > 2.0 and self._tries > 0:
+                self._go("released", now_s, f"the autopilot is in mode {st.main_mode}.{st.sub_mode}, not landing")
+                return
+            self._retry(now_s, "landing", lambda t, cb: self.px4.set_mode(PX4_MAIN_AUTO, PX4_AUTO_LAND, t, cb))
+            return
+        self._disarm_when_down(now_s)
+
+    def _update_released(self, now_s: float, ready: bool) -> None:
+        if not self.px4.status.armed:
+            self._go("landed", now_s, "disarmed")
+
+    def _disarm_when_down(self, now_s: float) -> None:
+        if self.px4.status.landed_state != mav.MAV_LANDED_STATE_ON_GROUND:
+            self._on_ground_since_s = None
+            return
+        if self._on_ground_since_s is None:
+            self._on_ground_since_s = now_s
+        elif now_s - self._on_ground_since_s >= self.config.disarm_after_landed_s \
+                and not self.px4.pending(mav.MAV_CMD_COMPONENT_ARM_DISARM):
+            self.px4.disarm(now_s)
