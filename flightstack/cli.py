@@ -9,6 +9,8 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
+import signal
 import sys
 from pathlib import Path
 
@@ -101,12 +103,136 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
         return 2
     log.warning("emulating %d vehicle(s) of %s; run folder %s; Ctrl-C stops", len(emulator.vehicles), mission.name,
                 run_dir)
+
+    def on_sigterm(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt  # SIGTERM stops like Ctrl-C: the run folder is written
+
+    signal.signal(signal.SIGTERM, on_sigterm)
     try:
         summary = emulator.run(duration_s=args.duration)
     except KeyboardInterrupt:
         summary = emulator.close()
     print(json.dumps({key: summary[key] for key in ("mission", "vehicles", "world_time_s", "violations",
                                                     "collisions", "min_margin_m", "loop")}, indent=2))
+    return 0
+
+
+def _cmd_onboard(args: argparse.Namespace) -> int:
+    from flightstack.config import load_mission
+    from flightstack.onboard import Onboard, OnboardConfig, OnboardError, default_links
+
+    mission = load_mission(args.mission)
+    index = [e.id for e in mission.vehicles].index(args.vehicle) if args.vehicle in [e.id for e in mission.vehicles] \
+        else 0
+    px4_default, mocap_default = default_links(index)
+    out = args.out or Path("runs") / f"onboard-{mission.name}-vehicle{args.vehicle}"
+    config = OnboardConfig(mission=mission, vehicle_id=args.vehicle, px4=args.px4 or px4_default,
+                           mocap=args.mocap or mocap_default, mocap_body=args.mocap_body or "",
+                           neighbours=args.neighbours, key_file=args.key_file, out_dir=out,
+                           setpoint_mode=args.setpoints, start_at_unix_s=args.start_at,
+                           mocap_lost_action=args.mocap_lost, time_limit_s=args.time_limit)
+    out.mkdir(parents=True, exist_ok=True)
+    handler = logging.FileHandler(out / "onboard.log")
+    handler.setLevel(logging.INFO)
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    root = logging.getLogger()
+    root.addHandler(handler)
+    root.setLevel(min(root.level, logging.INFO))
+    for h in root.handlers:
+        if h is not handler and isinstance(h, logging.StreamHandler):
+            h.setLevel(logging.WARNING - 10 * min(args.verbose, 2))
+    try:
+        onboard = Onboard(config)
+    except OnboardError as exc:
+        print(f"flightstack onboard: {exc}", file=sys.stderr)
+        return 2
+    return onboard.run()
+
+
+def _cmd_fly(args: argparse.Namespace) -> int:
+    from flightstack.fly import FlyConfig, fly
+
+    kills = []
+    for item in args.kill:
+        vid, _, t = item.partition("@")
+        try:
+            kills.append((int(vid), float(t)))
+        except ValueError:
+            print(f"flightstack fly: --kill {item!r}: expected VEHICLE_ID@SECONDS", file=sys.stderr)
+            return 2
+    summary = fly(FlyConfig(mission_path=args.mission, out_dir=args.out, setpoint_mode=args.setpoints,
+                            time_limit_s=args.time_limit, seed=args.seed, kill=tuple(kills),
+                            emulator_args=tuple(args.emulator_arg), onboard_args=tuple(args.onboard_arg)))
+    keys = ("mission", "setpoint_mode", "violations", "collisions", "min_margin_m", "goals_reached", "legs_total",
+            "legs_completed", "all_legs_completed", "infeasible_steps", "solve_ms", "processes", "run_dir")
+    print(json.dumps({k: summary.get(k) for k in keys}, indent=2))
+    for name, o in summary["onboard"].items():
+        dt, lat = o.get("loop_dt_ms") or {}, o.get("latency_ms") or {}
+        print(f"{name}: {o.get('exit_reason')}, loop {o.get('achieved_rate_hz') or 0:.1f} Hz "
+              f"(interval p99 {dt.get('p99') or math.nan:.1f} ms), mocap-to-setpoint latency "
+              f"p50 {lat.get('median') or math.nan:.1f} ms p99 {lat.get('p99') or math.nan:.1f} ms")
+    ok = summary["violations"] == 0 and summary["collisions"] == 0 and summary["all_legs_completed"]
+    return 0 if ok else 1
+
+
+def _worker_log_level(verbose: int) -> int:
+    """Log level of campaign and experiment workers: errors only, -v warnings, -vv info."""
+    return logging.ERROR - 10 * min(verbose, 2)
+
+
+def _cmd_campaign(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from flightstack.sim import campaign
+
+    overrides = campaign.parse_overrides(args.set)
+    out = args.out or campaign.default_campaign_dir(args.grid, overrides)
+    try:
+        if args.report_only:
+            report = campaign.write_report(out)
+        else:
+            grid = campaign.GRIDS[args.grid]
+            if args.max_time is not None:
+                grid = dataclasses.replace(grid, max_time_s=args.max_time)
+            report = campaign.run_campaign(grid, out, workers=args.workers, executor=args.executor,
+                                           scheduler=args.scheduler, resume=args.resume, overrides=overrides,
+                                           keep_runs=args.keep_runs, progress=not args.no_progress,
+                                           log_level=_worker_log_level(args.verbose))
+    except campaign.CampaignError as exc:
+        print(f"flightstack campaign: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"flightstack campaign: interrupted; finished runs are in {out}/runs.jsonl, continue with --resume",
+              file=sys.stderr)
+        return 130
+    print(f"{report['ok']} runs ok, {report['errors']} errors; {report['violations']} barrier violations, "
+          f"{report['collisions']} collisions; simulated {report['sim_s']:.0f} s in {report['wall_s']:.0f} s "
+          "worker wall time")
+    for claim in report["claims"]:
+        print(f"  [{claim['verdict']}] {claim['claim']} ({claim['detail']})")
+    print("\n".join(report["files"]))
+    return 0 if report["errors"] == 0 else 1
+
+
+def _cmd_experiment_detection_range(args: argparse.Namespace) -> int:
+    from flightstack.sim.experiments import format_detection_table, run_detection_range_experiment
+
+    out = args.out or Path("runs") / "detection-range"
+    result = run_detection_range_experiment(out, resolution_m=args.resolution, workers=args.workers,
+                                            progress=not args.no_progress,
+                                            log_level=_worker_log_level(args.verbose))
+    print(format_detection_table(result["rows"]))
+    print(f"{sum(r['runs'] for r in result['rows'])} runs in {result['wall_s']:.0f} s")
+    print("\n".join(result["files"]))
+    return 0
+
+
+def _cmd_bench_campaign(args: argparse.Namespace) -> int:
+    from flightstack.sim.campaign import benchmark_campaign, format_benchmark
+
+    report = benchmark_campaign(workers=args.workers, seconds=args.seconds, n_obstacles=args.obstacles,
+                                scenes=args.scenes, progress=args.verbose > 0)
+    print(json.dumps(report) if args.json else format_benchmark(report))
     return 0
 
 
@@ -146,6 +272,14 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--mission", type=Path, default=None, help="take controller settings from this mission")
     b.add_argument("--json", action="store_true", help="print one JSON object")
     b.set_defaults(func=_cmd_bench)
+    b = bench_sub.add_parser("campaign", help="campaign throughput at N = 10: simulated vehicle-seconds per "
+                                              "wall-second per core, 1 worker and --workers")
+    b.add_argument("--workers", type=int, default=2, help="worker processes of the parallel pass")
+    b.add_argument("--seconds", type=float, default=10.0, help="simulated seconds per run")
+    b.add_argument("--obstacles", type=int, default=10, help="static obstacles per scene")
+    b.add_argument("--scenes", type=int, default=None, help="runs per pass (default max(2, workers))")
+    b.add_argument("--json", action="store_true", help="print one JSON object")
+    b.set_defaults(func=_cmd_bench_campaign)
 
     p = sub.add_parser("emulate", help="PX4-like MAVLink emulator hosting every vehicle of a mission in real time")
     p.add_argument("mission", type=Path, nargs="?", default=None, help="mission YAML file (or use --count)")
@@ -173,6 +307,68 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the sensor and mocap noise")
     p.add_argument("--out", type=Path, default=None, help="run folder (default runs/emulate-<mission>-<time>)")
     p.set_defaults(func=_cmd_emulate)
+
+    p = sub.add_parser("onboard", help="one vehicle's flight stack: EKF, neighbour sharing, ECBF-NMPC, PX4 bridge")
+    p.add_argument("--mission", type=Path, required=True, help="mission YAML file")
+    p.add_argument("--vehicle", type=int, required=True, help="this vehicle's id in the mission")
+    p.add_argument("--px4", default=None, help="pymavlink connection to PX4 (default udpin:0.0.0.0:14540+index; "
+                                               "udpout:HOST:PORT, /dev/ttyS1,921600, tcp:HOST:PORT)")
+    p.add_argument("--mocap", default=None, help="mocap source (default udp:0.0.0.0:14640+index: ATT_POS_MOCAP; "
+                                                 "vicon:HOST, optitrack:HOST, qualisys:HOST, vrpn:HOST)")
+    p.add_argument("--mocap-body", default=None, help="rigid-body name in the mocap system (default quad<id>)")
+    p.add_argument("--neighbours", default=None, help="neighbour channel: mcast:GROUP:PORT or "
+                                                      "peers:bind=HOST:PORT,HOST:PORT,...")
+    p.add_argument("--key-file", type=Path, default=None, help="the team's 32-byte signing key (hex)")
+    p.add_argument("--setpoints", choices=("rate", "actuator"), default="rate",
+                   help="attitude rate + thrust (current PX4) or per-motor actuator setpoints (PX4 <= 1.13)")
+    p.add_argument("--start-at", type=float, default=None, help="Unix time the mission starts (default: when the "
+                                                                "whole team hovers at its starts)")
+    p.add_argument("--mocap-lost", choices=("land", "hold"), default="land",
+                   help="what PX4 is asked to do when the state estimate is lost in flight")
+    p.add_argument("--time-limit", type=float, default=None, help="wall-clock limit of the process (s)")
+    p.add_argument("--out", type=Path, default=None, help="run folder (default runs/onboard-<mission>-vehicle<id>)")
+    p.set_defaults(func=_cmd_onboard)
+
+    p = sub.add_parser("fly", help="emulator + one onboard process per vehicle, end to end over real sockets")
+    p.add_argument("mission", type=Path, help="mission YAML file")
+    p.add_argument("--out", type=Path, default=None, help="run folder (default runs/fly-<mission>-<time>)")
+    p.add_argument("--setpoints", choices=("rate", "actuator"), default="rate", help="setpoint kind")
+    p.add_argument("--time-limit", type=float, default=None, help="wall-clock limit (s; default duration + 90)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the emulator's sensor noise")
+    p.add_argument("--kill", action="append", default=[], metavar="ID@SECONDS",
+                   help="fault injection: SIGKILL vehicle ID's onboard process this long into its mission")
+    p.add_argument("--emulator-arg", action="append", default=[], help="extra argument for the emulator")
+    p.add_argument("--onboard-arg", action="append", default=[], help="extra argument for every onboard process")
+    p.set_defaults(func=_cmd_fly)
+
+    p = sub.add_parser("campaign", help="the paper's simulation campaign (Fig. 3): random scenes over N, N_o and "
+                                        "detection ranges, in parallel, resumable")
+    p.add_argument("--grid", choices=("paper", "smoke"), default="paper",
+                   help="paper: 3 x 4 setups x 4 detection settings x 10 seeds (480 runs); smoke: 4 short runs")
+    p.add_argument("--workers", type=int, default=2, help="parallel workers")
+    p.add_argument("--executor", choices=("local", "dask"), default="local",
+                   help="local worker processes, or a Dask distributed cluster")
+    p.add_argument("--scheduler", default=None, metavar="ADDR",
+                   help="Dask scheduler address (default: a LocalCluster of --workers processes)")
+    p.add_argument("--out", type=Path, default=None, help="output folder (default runs/campaign-<grid>[-<overrides>])")
+    p.add_argument("--resume", action="store_true", help="continue the campaign in --out, skipping finished runs")
+    p.add_argument("--report-only", action="store_true", help="only rewrite the report from --out's runs.jsonl")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="controller override of every run, e.g. deadlock=right_hand (repeatable)")
+    p.add_argument("--max-time", type=float, default=None, help="cap each run's simulated time (s)")
+    p.add_argument("--keep-runs", action="store_true", help="keep each run's folder (CSV files) under --out/runs/")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_campaign)
+
+    p = sub.add_parser("experiment", help="the paper's experiments")
+    experiment_sub = p.add_subparsers(dest="experiment", required=True)
+    e = experiment_sub.add_parser("detection-range", help="Fig. 2: smallest violation-free detection range of a "
+                                                          "head-on swap per v_max, against the bounds")
+    e.add_argument("--out", type=Path, default=None, help="output folder (default runs/detection-range)")
+    e.add_argument("--resolution", type=float, default=0.05, help="bisection resolution (m)")
+    e.add_argument("--workers", type=int, default=1, help="worker processes (one speed each)")
+    e.add_argument("--no-progress", action="store_true", help="no progress bar")
+    e.set_defaults(func=_cmd_experiment_detection_range)
     return parser
 
 

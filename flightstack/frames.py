@@ -11,6 +11,8 @@ the last axis (shape ``(..., 3)`` / ``(..., 4)``).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -36,17 +38,16 @@ def quat_multiply(q1_wxyz: ArrayLike, q2_wxyz: ArrayLike) -> Array:
     """
     a = np.asarray(q1_wxyz, dtype=float)
     b = np.asarray(q2_wxyz, dtype=float)
-    w1, x1, y1, z1 = np.moveaxis(a, -1, 0)
-    w2, x2, y2, z2 = np.moveaxis(b, -1, 0)
-    return np.stack(
-        [
-            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-        ],
-        axis=-1,
-    )
+    single = a.ndim == 1 and b.ndim == 1  # the common case in the loops: plain floats avoid NumPy's overhead
+    w1, x1, y1, z1 = a.tolist() if single else np.moveaxis(a, -1, 0)
+    w2, x2, y2, z2 = b.tolist() if single else np.moveaxis(b, -1, 0)
+    parts = [
+        w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+        w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+        w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+        w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+    ]
+    return np.array(parts) if single else np.stack(parts, axis=-1)
 
 
 def quat_conjugate(q_wxyz: ArrayLike) -> Array:
@@ -66,15 +67,16 @@ def quat_normalize(q_wxyz: ArrayLike) -> Array:
 def quat_to_rotmat(q_wxyz: ArrayLike) -> Array:
     """Rotation matrix of a unit quaternion (body -> world), shape (..., 3, 3)."""
     q = np.asarray(q_wxyz, dtype=float)
-    w, x, y, z = np.moveaxis(q, -1, 0)
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], axis=-1),
-            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], axis=-1),
-            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=-1),
-        ],
-        axis=-2,
-    )
+    single = q.ndim == 1
+    w, x, y, z = q.tolist() if single else np.moveaxis(q, -1, 0)
+    rows = [
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ]
+    if single:
+        return np.array(rows)
+    return np.stack([np.stack(row, axis=-1) for row in rows], axis=-2)
 
 
 def rotmat_to_quat(rot: ArrayLike) -> Array:
@@ -114,6 +116,11 @@ def quat_from_euler(roll_rad: float, pitch_rad: float, yaw_rad: float) -> Array:
 def quat_to_euler(q_wxyz: ArrayLike) -> Array:
     """Roll, pitch, yaw (rad) of a unit quaternion, intrinsic z-y'-x'', shape (..., 4) -> (..., 3)."""
     q = np.asarray(q_wxyz, dtype=float)
+    if q.ndim == 1:
+        w, x, y, z = q.tolist()
+        return np.array([math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y)),
+                         math.asin(min(1.0, max(-1.0, 2 * (w * y - z * x)))),
+                         math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))])
     w, x, y, z = np.moveaxis(q, -1, 0)
     roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
     pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
@@ -161,3 +168,29 @@ def yaw_enu_to_ned(yaw_enu_rad: ArrayLike) -> Array:
     """Heading ENU (counter-clockwise from east) -> NED (clockwise from north), wrapped to (-pi, pi]."""
     yaw = np.pi / 2 - np.asarray(yaw_enu_rad, dtype=float)
     return np.arctan2(np.sin(yaw), np.cos(yaw))
+
+
+def mocap_y_up_to_enu(pos_m: ArrayLike, q_wxyz: ArrayLike) -> tuple[Array, Array]:
+    """Pose in a Y-up motion-capture world (x, y up, z) into the Z-up world: ``(x, y, z)_enu = (x, -z, y)_mocap``.
+
+    The permutation is the rotation ``P`` by +90 degrees about x (``P = [[1, 0, 0], [0, 0, -1], [0, 1, 0]]``). A
+    rigid body's own axes are taken to be the mocap world's axes when the vehicle sits level facing mocap +x (how
+    rigid bodies are usually defined), i.e. its y axis is up and its z axis points right, so the same permutation maps
+    them to FLU: ``R_enu_flu = P R_mocap P^T``, ``q_enu_flu = q_P ⊗ q_mocap ⊗ q_P*``.
+
+    Parameters
+    ----------
+    pos_m : array_like, shape (..., 3)
+        Position in the Y-up world, m.
+    q_wxyz : array_like, shape (..., 4)
+        Unit quaternion, body (mocap axes) to the Y-up world.
+
+    Returns
+    -------
+    pos_enu_m : ndarray, shape (..., 3)
+    q_enu_flu_wxyz : ndarray, shape (..., 4)
+    """
+    p = np.asarray(pos_m, dtype=float)
+    q_p = np.array([np.sqrt(0.5), np.sqrt(0.5), 0.0, 0.0])
+    pos_enu = np.stack([p[..., 0], -p[..., 2], p[..., 1]], axis=-1)
+    return pos_enu, quat_normalize(quat_multiply(q_p, quat_multiply(q_wxyz, quat_conjugate(q_p))))

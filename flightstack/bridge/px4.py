@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -48,6 +48,8 @@ COMMAND_RETRIES = 3
 PARAM_TIMEOUT_S = 0.5
 PARAM_RETRIES = 5
 HEARTBEAT_PERIOD_S = 1.0
+#: Window of the IMU clock mapping (see :meth:`Px4Link._imu_time_s`), s.
+IMU_CLOCK_WINDOW_S = 1.0
 
 _NOT_AUTOPILOT_TYPES = frozenset({mav.MAV_TYPE_GCS, mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_TYPE_GIMBAL,
                                   mav.MAV_TYPE_ADSB, mav.MAV_TYPE_CAMERA})
@@ -154,6 +156,7 @@ class Px4Link:
         self._params: dict[str, _ParamRequest] = {}
         self._next_heartbeat_s = -math.inf
         self._boot_s: float | None = None
+        self._imu_offsets: deque[tuple[float, float]] = deque()
 
     # ------------------------------------------------------------------ receiving
     def poll(self, now_s: float) -> None:
@@ -186,7 +189,7 @@ class Px4Link:
             if self.on_imu is not None:
                 accel = np.array([msg.xacc, msg.yacc, msg.zacc], dtype=float)
                 gyro = np.array([msg.xgyro, msg.ygyro, msg.zgyro], dtype=float)
-                self.on_imu(now_s, accel, gyro)
+                self.on_imu(self._imu_time_s(int(msg.time_usec), now_s), accel, gyro)
         elif kind == "COMMAND_ACK":
             self._on_ack(msg)
         elif kind == "EXTENDED_SYS_STATE":
@@ -200,6 +203,21 @@ class Px4Link:
         elif kind == "STATUSTEXT":
             text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode("ascii", "replace")
             log.log(_STATUSTEXT_LEVELS.get(int(msg.severity), logging.INFO), "PX4: %s", text.rstrip("\x00"))
+
+    def _imu_time_s(self, time_usec: int, arrival_s: float) -> float:
+        """An IMU sample's time on our clock: the autopilot's ``time_usec`` plus the smallest arrival-minus-stamp
+        offset over the last ``IMU_CLOCK_WINDOW_S`` (the least-delayed sample of that window).
+
+        Samples read in one batch then keep their spacing and order instead of sharing the batch's arrival time;
+        a step of the autopilot's clock against ours (a reboot, a stalled simulator) is followed within the window.
+        """
+        offset = arrival_s - time_usec * 1e-6
+        window = self._imu_offsets
+        window.append((arrival_s, offset))
+        while window and window[0][0] < arrival_s - IMU_CLOCK_WINDOW_S:
+            window.popleft()
+        best = min(o for _, o in window)
+        return min(time_usec * 1e-6 + best, arrival_s)
 
     def _on_heartbeat(self, msg: Any, now_s: float) -> None:
         if msg.get_srcComponent() != mav.MAV_COMP_ID_AUTOPILOT1 or int(msg.type) in _NOT_AUTOPILOT_TYPES \

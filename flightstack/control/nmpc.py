@@ -318,7 +318,8 @@ class EcbfNmpc:
             self._arena = np.concatenate([np.asarray(arena_min_m, dtype=float) + keep,
                                           np.asarray(arena_max_m, dtype=float) - keep])
         self._n_state_rows = 5 * self.n + (3 * self.n if self._arena is not None else 0)
-        self._arena_param = self._arena if self._arena is not None else np.zeros(6)
+        self._arena_param = self._arena if self._arena is not None else np.zeros(6)  # the same array when set
+        self._floor_limit_m = float(self._arena[2]) if self._arena is not None else -math.inf
         self._yaw_half = np.array([math.cos(self.yaw_rad / 2.0), math.sin(self.yaw_rad / 2.0)])
         self._compile = compile_code
         self._layout()
@@ -332,6 +333,20 @@ class EcbfNmpc:
         self._hazards: tuple[Array, Array] = (np.zeros((0, 3)), np.zeros(0))
         self._active_set: dict[int, Array] = {}
         self._log_state: dict[str, tuple[float, int]] = {}
+
+    def lower_floor(self, floor_z_m: float | None) -> None:
+        """Let the plan go below the arena's floor limit, for a takeoff from (or a descent to) the ground.
+
+        Parameters
+        ----------
+        floor_z_m : float or None
+            Lowest allowed height of the vehicle's centre (ENU z, m) until the next call: the arena's own limit
+            (floor + radius + ``ARENA_MARGIN_M``) or this value, whichever is lower. ``None`` restores the limit.
+        """
+        if self._arena is None:
+            return
+        limit = self._floor_limit_m if floor_z_m is None else min(self._floor_limit_m, float(floor_z_m))
+        self._arena[2] = limit
 
     # ------------------------------------------------------------------ build
     def _layout(self) -> None:

@@ -121,7 +121,7 @@ class EmulatorConfig:
     imu_noise: ImuNoise = field(default_factory=ImuNoise)
     floor_z_m: float = 0.0
     truth_rate_hz: float = 100.0
-    max_catch_up_s: float = 0.05
+    max_catch_up_s: float = 0.5
     tlogs: bool = True
     origin: GlobalOrigin = field(default_factory=GlobalOrigin)
 
@@ -212,6 +212,7 @@ class Emulator:
         self.safety = SafetyMonitor.from_pairs(self.world.pairs)
         self.world.add_step_listener(self.safety.update)
         self.epoch_us = unix_time_us()
+        self._epoch0_us: int | None = None
         self.selector = selectors.DefaultSelector()
         self.vehicles: list[EmulatedVehicle] = []
         self._stop = threading.Event()
@@ -315,9 +316,26 @@ class Emulator:
             self._thread.join(10.0)
         return self.close()
 
+    def _anchor_mocap_clock(self) -> None:
+        """Make the mocap clock (``epoch_us`` + world time) read the wall clock now, as a real mocap system's does.
+
+        Called when the loop starts (world time stood still while the emulator was being set up) and after every
+        slip (world time fell behind the wall clock), so that the onboard processes can compare mocap capture
+        times with their own clocks. The autopilots' telemetry clocks move on by the same slips, so that IMU and
+        mocap time stamps stay consistent with each other.
+        """
+        self.epoch_us = unix_time_us() - round(self.world.time_s * 1e6)
+        if self._epoch0_us is None:
+            self._epoch0_us = self.epoch_us
+        for v in self.vehicles:
+            v.slipped_s = (self.epoch_us - self._epoch0_us) * 1e-6
+            if v.mocap is not None:
+                v.mocap.epoch_us = self.epoch_us
+
     def _loop(self, duration_s: float | None) -> None:
         wall0 = time.perf_counter()
         t0 = self.world.time_s
+        self._anchor_mocap_clock()
         self._tick_vehicles()
         self.ready.set()
         try:
@@ -345,6 +363,7 @@ class Emulator:
                 self.stats["slips"] += 1
                 self.stats["slipped_s"] += skipped * dt
                 due = max_steps
+                self._anchor_mocap_clock()
             self.stats["max_lag_s"] = max(self.stats["max_lag_s"], max(0.0, due - 1) * dt)
             for _ in range(max(0, due)):
                 self._physics_step()

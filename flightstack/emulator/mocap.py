@@ -1,10 +1,12 @@
 """The world's motion-capture system: each vehicle's pose as ``ATT_POS_MOCAP`` to its onboard process.
 
 A :class:`MocapPublisher` samples one vehicle's true pose at ``rate_hz`` (world time), adds Gaussian position and
-attitude noise, drops frames with probability ``dropout``, and delivers each frame ``latency_s`` after its
-capture on UDP, in the wire format of :func:`flightstack.comms.mavlink.encode_mocap_pose` (the same code the
-onboard process decodes it with). ``time_usec`` is the capture time on the mocap clock: ``epoch_us`` plus the
-world time of the capture.
+attitude noise, drops frames with probability ``dropout``, and delivers each frame ``latency_s`` plus a uniform
+random jitter in ``[0, latency_jitter_s]`` after its capture on UDP, in the wire format of
+:func:`flightstack.comms.mavlink.encode_mocap_pose` (the same code the onboard process decodes it with). Frames are
+delivered in capture order, as a mocap system sends them: a frame whose jitter would let it overtake the one captured
+ahead of it waits for that one. ``time_usec`` is the capture time on the mocap clock: ``epoch_us`` plus the world time
+of the capture.
 """
 
 from __future__ import annotations
@@ -40,6 +42,9 @@ class MocapConfig:
         Frames per second (0 disables the stream).
     latency_s : float
         Capture-to-delivery delay, s.
+    latency_jitter_s : float
+        Extra delay of each frame, uniform in ``[0, latency_jitter_s]``, s (0: every frame takes ``latency_s``). A
+        frame is never delivered before the one captured ahead of it.
     pos_noise_m : float
         Standard deviation of the position noise per axis, m.
     rot_noise_rad : float
@@ -50,19 +55,22 @@ class MocapConfig:
 
     rate_hz: float = 100.0
     latency_s: float = 0.005
+    latency_jitter_s: float = 0.0
     pos_noise_m: float = 0.0005
     rot_noise_rad: float = 0.002
     dropout: float = 0.0
 
     def __post_init__(self) -> None:
         checks = (("rate_hz", self.rate_hz >= 0.0), ("latency_s", 0.0 <= self.latency_s <= 5.0),
+                  ("latency_jitter_s", 0.0 <= self.latency_jitter_s <= 5.0),
                   ("pos_noise_m", self.pos_noise_m >= 0.0), ("rot_noise_rad", self.rot_noise_rad >= 0.0),
                   ("dropout", 0.0 <= self.dropout < 1.0))
         for key, ok in checks:
             value = getattr(self, key)
             if not ok or not math.isfinite(value):
                 raise ConfigError("out of range", key_path=f"mocap.{key}", value=value,
-                                  allowed="rate_hz >= 0, 0 <= latency_s <= 5, noise >= 0, 0 <= dropout < 1")
+                                  allowed="rate_hz >= 0, 0 <= latency_s <= 5, 0 <= latency_jitter_s <= 5, noise >= 0, "
+                                          "0 <= dropout < 1")
 
 
 class MocapPublisher:
@@ -95,6 +103,7 @@ class MocapPublisher:
         self.period_s = 1.0 / config.rate_hz if config.rate_hz > 0 else math.inf
         self._next_capture_s = 0.0
         self._queue: deque[tuple[float, bytes]] = deque()
+        self._last_delivery_s = -math.inf
         self.captured = 0
         self.dropped = 0
         self.sent = 0
@@ -126,4 +135,6 @@ class MocapPublisher:
                 q = frames.quat_multiply(q, frames.quat_from_axis_angle(small, angle))
         time_usec = self.epoch_us + round(t_s * 1e6)
         packet = encode_mocap_pose(self.codec, time_usec, pos, q)
-        self._queue.append((t_s + cfg.latency_s, packet))
+        delay_s = cfg.latency_s + (self.rng.uniform(0.0, cfg.latency_jitter_s) if cfg.latency_jitter_s > 0 else 0.0)
+        self._last_delivery_s = max(t_s + delay_s, self._last_delivery_s)
+        self._queue.append((self._last_delivery_s, packet))

@@ -191,6 +191,9 @@ class EmulatedVehicle:
         self.state[6] = 1.0
         self.acc_enu_m_s2 = np.zeros(3)
         self.now_s = 0.0
+        #: Wall-clock seconds the simulation has given up (slipped) so far: added to the time stamps of the
+        #: telemetry so that the autopilot's clock, like a real one, never falls behind the wall clock.
+        self.slipped_s = 0.0
         self._hb_version = -1
         self._warned: set[str] = set()
         self._handlers = {
@@ -626,6 +629,7 @@ class EmulatedVehicle:
     def _build(self, name: str) -> Any | None:
         """The message ``name`` as of now, or ``None`` if PX4 would not send it (e.g. no position estimate)."""
         t, state, codec = self.now_s, self.state, self.codec
+        stamp_s = t + self.slipped_s  # the autopilot's clock keeps running while the simulation slips
         if name == "HEARTBEAT":
             return self.heartbeat()
         if name == "SYS_STATUS":
@@ -633,22 +637,23 @@ class EmulatedVehicle:
         if name == "EXTENDED_SYS_STATE":
             return codec.mav.extended_sys_state_encode(mav.MAV_VTOL_STATE_UNDEFINED, self.autopilot.landed_state())
         if name == "ATTITUDE":
-            return telemetry.attitude_message(codec, t, state)
+            return telemetry.attitude_message(codec, stamp_s, state)
         if name == "ATTITUDE_QUATERNION":
-            return telemetry.attitude_quaternion_message(codec, t, state)
+            return telemetry.attitude_quaternion_message(codec, stamp_s, state)
         if name == "HIGHRES_IMU":
             alt = self.origin.alt_amsl_m + float(state[2])
-            return telemetry.highres_imu_message(codec, t, state, self.acc_enu_m_s2, alt, self.imu_noise, self.rng)
+            return telemetry.highres_imu_message(codec, stamp_s, state, self.acc_enu_m_s2, alt, self.imu_noise,
+                                                 self.rng)
         if name == "HOME_POSITION":
             return self._home_position()
         if name == "TIMESYNC":
-            return codec.mav.timesync_encode(0, int(t * 1e9))
+            return codec.mav.timesync_encode(0, int(stamp_s * 1e9))
         if not self.autopilot.position_valid(t):
             return None
         if name == "LOCAL_POSITION_NED":
-            return telemetry.local_position_ned_message(codec, t, state)
+            return telemetry.local_position_ned_message(codec, stamp_s, state)
         if name == "ODOMETRY":
-            return telemetry.odometry_message(codec, t, state)
+            return telemetry.odometry_message(codec, stamp_s, state)
         return None
 
     def tick(self, now_s: float, state: Array, acc_enu_m_s2: Array) -> None:

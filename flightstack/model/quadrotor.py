@@ -25,6 +25,7 @@ Two implementations share these definitions: :func:`casadi_dynamics` (symbolic, 
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -145,28 +146,34 @@ def numpy_xdot(vehicle: VehicleConfig, state: Array, thrusts_n: Array) -> Array:
     ndarray, shape (..., 13)
         State derivative (without quaternion renormalization; the plant renormalizes after each step).
     """
-    alloc = allocation_matrix(vehicle)
-    inertia = np.asarray(vehicle.inertia_kg_m2, dtype=float)
-    wrench = thrusts_n @ alloc.T
-    q = state[..., 6:10]
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    omega = state[..., 10:13]
-    body_z = np.stack([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)], axis=-1)
-    acc = body_z * (wrench[..., 0:1] / vehicle.mass_kg)
-    acc[..., 2] -= GRAVITY_M_S2
+    alloc_t, inertia, inv_mass = _rigid_body_constants(vehicle)
+    wrench = thrusts_n @ alloc_t
+    out = np.empty((*np.broadcast_shapes(state.shape[:-1], wrench.shape[:-1]), STATE_SIZE))
+    w, x, y, z = state[..., 6], state[..., 7], state[..., 8], state[..., 9]
+    wx, wy, wz = state[..., 10], state[..., 11], state[..., 12]
+    out[..., 0:3] = state[..., 3:6]
+    # Thrust along the body z axis, R e_z with R the body-to-world rotation of q.
+    thrust_acc = wrench[..., 0] * inv_mass
+    out[..., 3] = 2.0 * (x * z + w * y) * thrust_acc
+    out[..., 4] = 2.0 * (y * z - w * x) * thrust_acc
+    out[..., 5] = (1.0 - 2.0 * (x * x + y * y)) * thrust_acc - GRAVITY_M_S2
     # q_dot = 0.5 * q ⊗ [0, omega]
-    wx, wy, wz = omega[..., 0], omega[..., 1], omega[..., 2]
-    qdot = 0.5 * np.stack(
-        [
-            -x * wx - y * wy - z * wz,
-            w * wx + y * wz - z * wy,
-            w * wy - x * wz + z * wx,
-            w * wz + x * wy - y * wx,
-        ],
-        axis=-1,
-    )
-    omega_dot = (wrench[..., 1:4] - np.cross(omega, omega * inertia)) / inertia
-    return np.concatenate([state[..., 3:6], acc, qdot, omega_dot], axis=-1)
+    out[..., 6] = 0.5 * (-x * wx - y * wy - z * wz)
+    out[..., 7] = 0.5 * (w * wx + y * wz - z * wy)
+    out[..., 8] = 0.5 * (w * wy - x * wz + z * wx)
+    out[..., 9] = 0.5 * (w * wz + x * wy - y * wx)
+    # omega_dot = J^-1 (tau - omega x J omega), J diagonal.
+    jx, jy, jz = inertia[0] * wx, inertia[1] * wy, inertia[2] * wz
+    out[..., 10] = (wrench[..., 1] - (wy * jz - wz * jy)) / inertia[0]
+    out[..., 11] = (wrench[..., 2] - (wz * jx - wx * jz)) / inertia[1]
+    out[..., 12] = (wrench[..., 3] - (wx * jy - wy * jx)) / inertia[2]
+    return out
+
+
+@functools.lru_cache(maxsize=32)
+def _rigid_body_constants(vehicle: VehicleConfig) -> tuple[Array, Array, float]:
+    """Transposed allocation matrix, principal inertia and inverse mass of a vehicle (computed once per vehicle)."""
+    return allocation_matrix(vehicle).T.copy(), np.asarray(vehicle.inertia_kg_m2, dtype=float), 1.0 / vehicle.mass_kg
 
 
 @dataclass

@@ -1,0 +1,907 @@
+"""The onboard state estimator: an error-state EKF on IMU and motion capture, fused at the capture time.
+
+Design
+------
+*Nominal state* (16): position ``p`` and velocity ``v`` (ENU, m, m/s), attitude ``q`` (FLU -> ENU, ``[w, x, y, z]``)
+and two auxiliary 3-vectors whose meaning depends on the process model (below). *Error state* (15), the Kalman
+filter's: ``[dp, dv, dtheta, daux1, daux2]`` with the attitude error a small rotation in the body frame,
+``q_true = q ⊗ exp(dtheta)``. The covariance predict and update are filterpy's (:func:`filterpy.kalman.predict`,
+:func:`filterpy.kalman.update`, Joseph form); after each update the error is injected into the nominal state and
+reset to zero.
+
+Two process models, switched automatically (and logged):
+
+``"imu"`` (``HIGHRES_IMU`` present)
+    ``aux1, aux2`` = gyro bias and accelerometer bias (FLU). The IMU drives the prediction: specific force FRD ->
+    FLU, minus the accelerometer bias, rotated to ENU, plus gravity; gyro FRD -> FLU minus its bias integrates the
+    attitude. Between two samples the input is their average (the IMU signal is taken as piecewise linear), after
+    the newest sample it is held. Process noise: IMU white noise and bias random walks (noise densities).
+    The output body rates are the newest bias-corrected gyro sample.
+``"mocap_only"`` (no IMU sample for ``imu_timeout_s``)
+    ``aux1, aux2`` = body rates (FLU) and acceleration (ENU). Constant acceleration and constant rate, each decaying
+    with a time constant (a Singer model, so that a prediction through a mocap dropout settles instead of
+    extrapolating an acceleration forever), driven by white jerk and white angular acceleration. The body rates are
+    estimated from the attitude measurements. When the IMU comes back, the biases last estimated are restored.
+
+Measurements: mocap position (``H`` = identity on ``dp``) and attitude, whose residual is the rotation vector
+``log(q^* ⊗ q_mocap)`` (identity on ``dtheta``). Each of the two innovations must pass a chi-square gate
+(``gate_probability``, 3 degrees of freedom each, on ``H P H^T + R``); a rejected sample is counted ``gated``. If
+every sample is gated for ``reinit_after_s`` the vehicle really is elsewhere (or the filter diverged): the filter
+re-initializes from mocap (velocity from the last two gated samples) and logs a warning.
+
+Latency: the filter keeps ``history_s`` of events (IMU samples and fused mocap samples), each with the filter state
+after it. A mocap sample is fused at its capture time: the state of the last event before the capture is restored,
+predicted to the capture time, updated, and every later event is re-applied. A sample older than the history is
+``stale``; one older than an already fused one is fused the same way and counted ``out_of_order``.
+:meth:`Estimator.estimate` predicts the newest state (and its covariance) to the control tick without changing the
+filter, at most ``max_prediction_s`` ahead.
+
+Health: ``"initializing"`` until ``init_samples`` mocap samples are fused after a (re-)initialization, then ``"ok"``,
+``"dropout"`` once the newest fused capture is older than ``dropout_after_s`` and ``"lost"`` past ``lost_after_s``;
+fresh mocap brings it back to ``"ok"``.
+
+The velocity claim is measured by :func:`evaluate_velocity_rmse` on a synthetic lab (see :class:`LabSensorModel`).
+"""
+
+from __future__ import annotations
+
+import bisect
+import enum
+import logging
+import math
+from collections import Counter
+from dataclasses import dataclass, field, fields
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from filterpy.common import Q_continuous_white_noise
+from filterpy.kalman import predict as kf_predict
+from filterpy.kalman import update as kf_update
+from numpy.typing import ArrayLike, NDArray
+from scipy.stats import chi2
+
+from flightstack import frames
+from flightstack.config import ConfigError
+from flightstack.model.flatness import flat_attitude
+from flightstack.model.quadrotor import GRAVITY_M_S2
+
+if TYPE_CHECKING:
+    from flightstack.emulator.telemetry import ImuNoise
+
+log = logging.getLogger(__name__)
+
+Array = NDArray[np.float64]
+
+MODE_IMU = "imu"
+MODE_MOCAP_ONLY = "mocap_only"
+
+_N = 15  # error-state size
+_P, _V, _TH, _AUX1, _AUX2 = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15)
+_I3 = np.eye(3)
+_H = np.zeros((6, _N))
+_H[0:3, _P] = _I3
+_H[3:6, _TH] = _I3
+#: Error-state indices of the (position, velocity, acceleration) chain and the (attitude, rate) chain, in the order
+#: of filterpy's ``Q_continuous_white_noise(..., block_size=3, order_by_dim=False)``.
+_TRANSLATION_CHAIN = np.r_[0:6, 12:15]
+_ROTATION_CHAIN = np.r_[6:12]
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """Estimator settings (validated; :class:`~flightstack.config.ConfigError` on bad values).
+
+    Attributes
+    ----------
+    history_s : float
+        Length of the event history a late mocap sample can be fused into, s.
+    dropout_after_s, lost_after_s : float
+        Mocap age (newest fused capture) past which the health is ``"dropout"`` / ``"lost"``, s.
+    imu_timeout_s : float
+        No IMU sample for this long switches to the mocap-only process model, s.
+    imu_latency_s : float
+        Arrival-to-sample delay subtracted from the IMU time stamps, s.
+    mocap_pos_std_m, mocap_att_std_rad : float
+        Measurement noise (1-sigma per axis) of mocap position (m) and attitude (rad).
+    gate_probability : float
+        Chi-square gate probability of each 3-DOF innovation, in (0, 1).
+    reinit_after_s : float
+        Re-initialize from mocap when every sample is gated for this long, s.
+    init_samples : int
+        Fused samples after a (re-)initialization before the health is ``"ok"``.
+    max_prediction_s : float
+        :meth:`Estimator.estimate` predicts at most this far beyond the newest filter time, s.
+    quat_norm_tolerance : float
+        Mocap quaternions whose norm differs from 1 by more are rejected (``non_unit``).
+    init_vel_std_m_s, init_att_std_rad : float
+        Initial 1-sigma of velocity and attitude.
+    accel_noise_m_s2_rt_hz, gyro_noise_rad_s_rt_hz : float
+        IMU white-noise densities (per-sample std times ``sqrt(1 / rate)``).
+    accel_bias_walk_m_s3_rt_hz, gyro_bias_walk_rad_s2_rt_hz : float
+        Bias random-walk densities.
+    accel_bias_std_m_s2, gyro_bias_std_rad_s : float
+        Initial 1-sigma of the biases.
+    jerk_m_s3_rt_hz, angular_accel_rad_s2_rt_hz : float
+        Mocap-only model: densities of the white jerk and the white angular acceleration.
+    accel_time_constant_s, rate_time_constant_s : float
+        Mocap-only model: decay time constants of the acceleration and the body rates, s.
+    init_accel_std_m_s2, init_rate_std_rad_s : float
+        Mocap-only model: initial 1-sigma of the acceleration and the body rates.
+    """
+
+    history_s: float = 0.5
+    dropout_after_s: float = 0.1
+    lost_after_s: float = 0.5
+    imu_timeout_s: float = 0.1
+    imu_latency_s: float = 0.001
+    mocap_pos_std_m: float = 0.001
+    mocap_att_std_rad: float = 0.004
+    gate_probability: float = 0.9999
+    reinit_after_s: float = 0.3
+    init_samples: int = 5
+    max_prediction_s: float = 1.0
+    quat_norm_tolerance: float = 0.01
+    init_vel_std_m_s: float = 1.0
+    init_att_std_rad: float = 0.05
+    accel_noise_m_s2_rt_hz: float = 0.005
+    gyro_noise_rad_s_rt_hz: float = 0.0005
+    accel_bias_walk_m_s3_rt_hz: float = 0.002
+    gyro_bias_walk_rad_s2_rt_hz: float = 0.0002
+    accel_bias_std_m_s2: float = 0.3
+    gyro_bias_std_rad_s: float = 0.05
+    jerk_m_s3_rt_hz: float = 2.0
+    angular_accel_rad_s2_rt_hz: float = 2.0
+    accel_time_constant_s: float = 0.5
+    rate_time_constant_s: float = 1.0
+    init_accel_std_m_s2: float = 3.0
+    init_rate_std_rad_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.name == "init_samples":
+                if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                    raise ConfigError("must be an integer >= 1", key_path=f"estimator.{f.name}", value=value)
+                continue
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ConfigError("must be a finite number", key_path=f"estimator.{f.name}", value=value)
+            if value < 0.0 or (value == 0.0 and f.name not in ("imu_latency_s",)):
+                raise ConfigError("out of range", key_path=f"estimator.{f.name}", value=value,
+                                  allowed="> 0 (imu_latency_s >= 0)")
+        if not self.gate_probability < 1.0:
+            raise ConfigError("out of range", key_path="estimator.gate_probability", value=self.gate_probability,
+                              allowed="0 < gate_probability < 1")
+        if not self.lost_after_s > self.dropout_after_s:
+            raise ConfigError("must exceed dropout_after_s", key_path="estimator.lost_after_s",
+                              value=self.lost_after_s, allowed=f"> {self.dropout_after_s}")
+
+
+class MocapVerdict(str, enum.Enum):
+    """What :meth:`Estimator.on_mocap` did with a sample (the value is also its counter's key)."""
+
+    ACCEPTED = "accepted"
+    INITIALIZED = "initialized"
+    REINITIALIZED = "reinitialized"
+    GATED = "gated"
+    STALE = "stale"
+    DUPLICATE = "duplicate"
+    NON_FINITE = "non_finite"
+    NON_UNIT = "non_unit"
+    INVALID = "invalid"
+
+    @property
+    def accepted(self) -> bool:
+        """Whether the sample entered the filter."""
+        return self in (MocapVerdict.ACCEPTED, MocapVerdict.INITIALIZED, MocapVerdict.REINITIALIZED)
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """The estimator's output at one time.
+
+    Attributes
+    ----------
+    t_s : float
+        Time the estimate is predicted to, s (the caller's clock).
+    state : ndarray, shape (13,)
+        ``[p_enu_m, v_enu_m_s, q_enu_flu_wxyz, omega_flu_rad_s]``.
+    pos_std_m, vel_std_m_s, att_std_rad : ndarray, shape (3,)
+        1-sigma from the covariance (attitude: body-frame small rotation).
+    health : str
+        ``"initializing"``, ``"ok"``, ``"dropout"`` or ``"lost"``.
+    mocap_age_s : float
+        ``t_s`` minus the capture time of the newest fused mocap sample (``inf`` before the first).
+    mode : str
+        Process model: ``"imu"``, ``"mocap_only"``, or ``"none"`` before initialization.
+    """
+
+    t_s: float
+    state: Array
+    pos_std_m: Array
+    vel_std_m_s: Array
+    att_std_rad: Array
+    health: str
+    mocap_age_s: float
+    mode: str
+
+
+class _Node:
+    """Filter state after one event: nominal state, error covariance, process model, IMU input held."""
+
+    __slots__ = ("bias", "bias_cov", "cov", "mode", "t_imu_s", "t_s", "u", "x")
+
+    def __init__(self, t_s: float, x: Array, cov: Array, mode: str, u: Array | None, t_imu_s: float,
+                 bias: Array | None, bias_cov: Array | None) -> None:
+        self.t_s = t_s
+        self.x = x  # [p (3), v (3), q (4), aux1 (3), aux2 (3)]
+        self.cov = cov  # (15, 15)
+        self.mode = mode
+        self.u = u  # IMU input at t_s, FLU [specific force (3), rates (3)]; None in mocap-only mode
+        self.t_imu_s = t_imu_s  # time of the newest IMU sample applied
+        self.bias = bias  # biases remembered while in mocap-only mode, (6,)
+        self.bias_cov = bias_cov  # (6, 6)
+
+    def replace(self, **changes: Any) -> _Node:
+        values = {name: getattr(self, name) for name in self.__slots__}
+        values.update(changes)
+        return _Node(**values)
+
+
+class _Event:
+    """An IMU sample (``u``) or a fused mocap sample (``pos``, ``q``) and the filter state after it."""
+
+    __slots__ = ("kind", "node", "pos", "q", "t_s", "u")
+
+    def __init__(self, t_s: float, kind: str, node: _Node, *, u: Array | None = None, pos: Array | None = None,
+                 q: Array | None = None) -> None:
+        self.t_s = t_s
+        self.kind = kind
+        self.node = node
+        self.u = u
+        self.pos = pos
+        self.q = q
+
+
+def _skew(v: Array) -> Array:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def _quat_exp(rotvec: Array) -> Array:
+    """Unit quaternion of a rotation vector (rad)."""
+    angle = float(np.linalg.norm(rotvec))
+    if angle < 1e-12:
+        return np.array([1.0, 0.5 * rotvec[0], 0.5 * rotvec[1], 0.5 * rotvec[2]])
+    return frames.quat_from_axis_angle(rotvec, angle)
+
+
+def _quat_log(q_wxyz: Array) -> Array:
+    """Rotation vector (rad, shortest) of a unit quaternion."""
+    q = q_wxyz if q_wxyz[0] >= 0.0 else -q_wxyz
+    n = float(np.linalg.norm(q[1:]))
+    if n < 1e-12:
+        return 2.0 * q[1:]
+    return (2.0 * math.atan2(n, q[0]) / n) * q[1:]
+
+
+def _unit(q_wxyz: Array) -> Array:
+    return q_wxyz / np.linalg.norm(q_wxyz)
+
+
+class Estimator:
+    """Error-state EKF of one vehicle (see the module docstring for the design).
+
+    Parameters
+    ----------
+    config : EstimatorConfig
+
+    Attributes
+    ----------
+    counters : collections.Counter
+        Mocap verdicts (``accepted``, ``gated``, ``stale``, ``out_of_order``, ``duplicate``, ``non_finite``,
+        ``non_unit``, ``invalid``, ``initialized``, ``reinitialized``), IMU samples (``imu``, ``imu_non_finite``,
+        ``imu_invalid``, ``imu_out_of_order``, ``imu_stale``) and process-model switches (``switch_to_imu``,
+        ``switch_to_mocap_only``).
+    """
+
+    def __init__(self, config: EstimatorConfig | None = None) -> None:
+        self.config = config or EstimatorConfig()
+        cfg = self.config
+        self.counters: Counter[str] = Counter()
+        self._gate = float(chi2.ppf(cfg.gate_probability, 3))
+        self._r = np.diag([cfg.mocap_pos_std_m ** 2] * 3 + [cfg.mocap_att_std_rad ** 2] * 3)
+        self._imu_q_rate = np.concatenate([np.zeros(3), np.full(3, cfg.accel_noise_m_s2_rt_hz ** 2),
+                                           np.full(3, cfg.gyro_noise_rad_s_rt_hz ** 2),
+                                           np.full(3, cfg.gyro_bias_walk_rad_s2_rt_hz ** 2),
+                                           np.full(3, cfg.accel_bias_walk_m_s3_rt_hz ** 2)])
+        self._bias_prior_cov = np.diag([cfg.gyro_bias_std_rad_s ** 2] * 3 + [cfg.accel_bias_std_m_s2 ** 2] * 3)
+        self._motion_prior_cov = np.diag([cfg.init_rate_std_rad_s ** 2] * 3 + [cfg.init_accel_std_m_s2 ** 2] * 3)
+        self._events: list[_Event] = []
+        self._times: list[float] = []
+        self._imu_t_s = -math.inf  # newest IMU sample (also before initialization)
+        self._imu_u: Array | None = None
+        self._last_capture_s = -math.inf  # newest fused capture time
+        self._fused_since_init = 0
+        self._gated: list[tuple[float, Array]] = []  # the current streak of gated samples (capture time, position)
+        self._reported_mode = "none"
+
+    # ------------------------------------------------------------------------------------------------------------
+    # Inputs
+
+    def on_imu(self, t_s: float, accel_frd_m_s2: ArrayLike, gyro_frd_rad_s: ArrayLike) -> bool:
+        """Feed one ``HIGHRES_IMU`` sample.
+
+        Parameters
+        ----------
+        t_s : float
+            Arrival time, s (``imu_latency_s`` is subtracted).
+        accel_frd_m_s2 : array_like, shape (3,)
+            Specific force, FRD, m/s^2.
+        gyro_frd_rad_s : array_like, shape (3,)
+            Body rates, FRD, rad/s.
+
+        Returns
+        -------
+        bool
+            Whether the sample was used (rejections are counted in :attr:`counters`, never raised).
+        """
+        try:
+            t = float(t_s) - self.config.imu_latency_s
+            accel = np.asarray(accel_frd_m_s2, dtype=float).reshape(3)
+            gyro = np.asarray(gyro_frd_rad_s, dtype=float).reshape(3)
+        except (TypeError, ValueError):
+            self.counters["imu_invalid"] += 1
+            return False
+        if not (math.isfinite(t) and np.all(np.isfinite(accel)) and np.all(np.isfinite(gyro))):
+            self.counters["imu_non_finite"] += 1
+            return False
+        if t <= self._imu_t_s:
+            self.counters["imu_out_of_order"] += 1
+            return False
+        # FRD -> FLU: flu_to_frd is its own inverse (a sign flip of y and z).
+        u = np.concatenate([frames.flu_to_frd(accel), frames.flu_to_frd(gyro)])
+        self._imu_t_s, self._imu_u = t, u
+        self.counters["imu"] += 1
+        if not self._events:
+            return True
+        i = bisect.bisect_right(self._times, t)
+        if i == 0:
+            self.counters["imu_stale"] += 1
+            return False
+        node = self._imu_node(self._events[i - 1].node, t, u)
+        self._insert(i, _Event(t, "imu", node, u=u))
+        return True
+
+    def on_mocap(self, t_capture_s: float, pos_enu_m: ArrayLike, q_enu_flu_wxyz: ArrayLike) -> MocapVerdict:
+        """Fuse one mocap sample at its capture time.
+
+        Parameters
+        ----------
+        t_capture_s : float
+            Capture time on the caller's clock, s.
+        pos_enu_m : array_like, shape (3,)
+            Position, ENU, m.
+        q_enu_flu_wxyz : array_like, shape (4,)
+            Attitude FLU -> ENU (normalized here if within ``quat_norm_tolerance`` of unit length).
+
+        Returns
+        -------
+        MocapVerdict
+            Accepted (``verdict.accepted``) or why not; also counted in :attr:`counters`.
+        """
+        verdict = self._on_mocap(t_capture_s, pos_enu_m, q_enu_flu_wxyz)
+        self.counters[verdict.value] += 1
+        self._report_mode()
+        return verdict
+
+    def _on_mocap(self, t_capture_s: float, pos_enu_m: ArrayLike, q_enu_flu_wxyz: ArrayLike) -> MocapVerdict:
+        try:
+            t = float(t_capture_s)
+            pos = np.asarray(pos_enu_m, dtype=float).reshape(3)
+            q = np.asarray(q_enu_flu_wxyz, dtype=float).reshape(4)
+        except (TypeError, ValueError):
+            return MocapVerdict.INVALID
+        if not (math.isfinite(t) and np.all(np.isfinite(pos)) and np.all(np.isfinite(q))):
+            return MocapVerdict.NON_FINITE
+        norm = float(np.linalg.norm(q))
+        if abs(norm - 1.0) > self.config.quat_norm_tolerance:
+            return MocapVerdict.NON_UNIT
+        q = q / norm
+        if not self._events:
+            self._initialize(t, pos, q, np.zeros(3), self.config.init_vel_std_m_s)
+            log.info("estimator initialized from mocap at %.3f (mode %s)", t, self._events[0].node.mode)
+            return MocapVerdict.INITIALIZED
+        i = bisect.bisect_right(self._times, t)
+        if i == 0:
+            return MocapVerdict.STALE
+        before = self._events[i - 1]
+        if before.t_s == t and before.kind != "imu":
+            return MocapVerdict.DUPLICATE
+        predicted = self._predict(before.node, t, self._next_imu(i))
+        residual = self._residual(predicted, pos, q)
+        if not self._gate_passes(predicted, residual):
+            return self._on_gated(t, pos, q, residual)
+        self._gated.clear()
+        if t < self._last_capture_s:
+            self.counters["out_of_order"] += 1
+        self._insert(i, _Event(t, "mocap", self._correct(predicted, residual), pos=pos, q=q))
+        self._last_capture_s = max(self._last_capture_s, t)
+        self._fused_since_init += 1
+        return MocapVerdict.ACCEPTED
+
+    # ------------------------------------------------------------------------------------------------------------
+    # Output
+
+    def estimate(self, t_s: float) -> Estimate:
+        """The state predicted to ``t_s`` (the filter is not changed); never raises.
+
+        Parameters
+        ----------
+        t_s : float
+            Time to predict to, s; predictions stop ``max_prediction_s`` after the newest filter time, and a time
+            before it (or a non-finite one) gets the newest filter state.
+
+        Returns
+        -------
+        Estimate
+        """
+        try:
+            return self._estimate(float(t_s))
+        except Exception:  # the control loop must always get an answer
+            log.exception("estimator failed to predict to %r; reporting the last state as lost", t_s)
+            return self._lost_estimate(t_s)
+
+    def _estimate(self, t_s: float) -> Estimate:
+        if not self._events:
+            return self._lost_estimate(t_s, health="initializing", mode="none")
+        node = self._events[-1].node
+        t = t_s if math.isfinite(t_s) else node.t_s
+        dt = min(max(t - node.t_s, 0.0), self.config.max_prediction_s)
+        if dt > 0.0:
+            node = self._predict(node, node.t_s + dt, None)
+        if node.mode == MODE_IMU:
+            omega = node.u[3:6] - node.x[10:13]
+        else:
+            omega = node.x[10:13]
+        std = np.sqrt(np.maximum(np.diag(node.cov), 0.0))
+        age = t - self._last_capture_s
+        state = np.concatenate([node.x[0:10], omega])
+        if state[6] < 0.0:
+            state[6:10] *= -1.0  # the representative with w >= 0, as frames.quat_normalize gives
+        return Estimate(t, state, std[_P], std[_V], std[_TH], self._health(age), age, node.mode)
+
+    def _health(self, mocap_age_s: float) -> str:
+        if mocap_age_s > self.config.lost_after_s:
+            return "lost"
+        if mocap_age_s > self.config.dropout_after_s:
+            return "dropout"
+        if self._fused_since_init < self.config.init_samples:
+            return "initializing"
+        return "ok"
+
+    def _lost_estimate(self, t_s: Any, health: str = "lost", mode: str | None = None) -> Estimate:
+        state = np.zeros(13)
+        state[6] = 1.0
+        if self._events:
+            node = self._events[-1].node
+            state[0:10] = node.x[0:10]
+            mode = mode or node.mode
+        inf3 = np.full(3, math.inf)
+        try:
+            t = float(t_s)
+        except (TypeError, ValueError):
+            t = math.nan
+        return Estimate(t, state, inf3, inf3.copy(), inf3.copy(), health, t - self._last_capture_s, mode or "none")
+
+    # ------------------------------------------------------------------------------------------------------------
+    # History
+
+    def _insert(self, i: int, event: _Event) -> None:
+        """Insert ``event`` (its node already computed) at index ``i``, re-apply the later events, trim."""
+        self._events.insert(i, event)
+        self._times.insert(i, event.t_s)
+        for k in range(i + 1, len(self._events)):
+            ev = self._events[k]
+            prev = self._events[k - 1].node
+            if ev.kind == "imu":
+                ev.node = self._imu_node(prev, ev.t_s, ev.u)
+            else:
+                predicted = self._predict(prev, ev.t_s, self._next_imu(k + 1))
+                ev.node = self._correct(predicted, self._residual(predicted, ev.pos, ev.q))
+        cut = min(bisect.bisect_left(self._times, self._times[-1] - self.config.history_s), len(self._times) - 1)
+        if cut > 0:
+            del self._events[:cut]
+            del self._times[:cut]
+        self._report_mode()
+
+    def _next_imu(self, i: int) -> _Event | None:
+        for k in range(i, len(self._events)):
+            if self._events[k].kind == "imu":
+                return self._events[k]
+        return None
+
+    def _report_mode(self) -> None:
+        mode = self._events[-1].node.mode if self._events else "none"
+        if mode != self._reported_mode:
+            if self._reported_mode != "none":
+                self.counters[f"switch_to_{mode}"] += 1
+                if mode == MODE_MOCAP_ONLY:
+                    log.warning("no HIGHRES_IMU for %.2f s: switching to the mocap-only process model",
+                                self.config.imu_timeout_s)
+                else:
+                    log.info("HIGHRES_IMU samples again: switching to the IMU-driven process model")
+            self._reported_mode = mode
+
+    # ------------------------------------------------------------------------------------------------------------
+    # Initialization and gating
+
+    def _initialize(self, t_s: float, pos: Array, q: Array, vel: Array, vel_std_m_s: float) -> None:
+        cfg = self.config
+        imu_fresh = self._imu_u is not None and abs(t_s - self._imu_t_s) <= cfg.imu_timeout_s
+        x = np.concatenate([pos, vel, q, np.zeros(6)])
+        cov = np.zeros((_N, _N))
+        cov[_P, _P] = _I3 * cfg.mocap_pos_std_m ** 2
+        cov[_V, _V] = _I3 * vel_std_m_s ** 2
+        cov[_TH, _TH] = _I3 * max(cfg.mocap_att_std_rad, cfg.init_att_std_rad) ** 2
+        cov[9:15, 9:15] = self._bias_prior_cov if imu_fresh else self._motion_prior_cov
+        node = _Node(t_s, x, cov, MODE_IMU if imu_fresh else MODE_MOCAP_ONLY, self._imu_u if imu_fresh else None,
+                     self._imu_t_s, None, None)
+        self._events = [_Event(t_s, "init", node)]
+        self._times = [t_s]
+        self._last_capture_s = t_s
+        self._fused_since_init = 1
+        self._gated.clear()
+        self._reported_mode = node.mode
+
+    def _residual(self, node: _Node, pos: Array, q: Array) -> Array:
+        att = _quat_log(frames.quat_multiply(frames.quat_conjugate(node.x[6:10]), q))
+        return np.concatenate([pos - node.x[0:3], att])
+
+    def _gate_passes(self, node: _Node, residual: Array) -> bool:
+        """Chi-square test of the position and the attitude innovation, each on its ``H P H^T + R``."""
+        s_pos = node.cov[_P, _P] + self._r[0:3, 0:3]
+        s_att = node.cov[_TH, _TH] + self._r[3:6, 3:6]
+        d2_pos = float(residual[0:3] @ np.linalg.solve(s_pos, residual[0:3]))
+        d2_att = float(residual[3:6] @ np.linalg.solve(s_att, residual[3:6]))
+        return d2_pos <= self._gate and d2_att <= self._gate
+
+    def _on_gated(self, t_s: float, pos: Array, q: Array, residual: Array) -> MocapVerdict:
+        self._gated.append((t_s, pos))
+        first = min(t for t, _ in self._gated)
+        log.debug("mocap sample at %.3f gated (innovation %.3f m, %.3f rad)", t_s,
+                  float(np.linalg.norm(residual[0:3])), float(np.linalg.norm(residual[3:6])))
+        if t_s - first < self.config.reinit_after_s or len(self._gated) < 2:
+            return MocapVerdict.GATED
+        (t0, p0), (t1, p1) = sorted(self._gated[-2:], key=lambda s: s[0])
+        vel = (p1 - p0) / (t1 - t0) if 0.0 < t1 - t0 <= self.config.dropout_after_s else np.zeros(3)
+        log.warning("every mocap sample gated for %.2f s (%d samples, last innovation %.3f m, %.3f rad): the "
+                    "estimate disagrees with mocap; RE-INITIALIZING from mocap", t_s - first, len(self._gated),
+                    float(np.linalg.norm(residual[0:3])), float(np.linalg.norm(residual[3:6])))
+        later_imu = [ev for ev in self._events if ev.kind == "imu" and ev.t_s > t_s]
+        self._initialize(t_s, pos, q, vel, self.config.init_vel_std_m_s)
+        for ev in later_imu:
+            self._insert(len(self._events), _Event(ev.t_s, "imu", self._imu_node(self._events[-1].node, ev.t_s, ev.u),
+                                                   u=ev.u))
+        return MocapVerdict.REINITIALIZED
+
+    # ------------------------------------------------------------------------------------------------------------
+    # Process models and the measurement update
+
+    def _predict(self, node: _Node, t_s: float, next_imu: _Event | None) -> _Node:
+        """Predict ``node`` to ``t_s``; ``next_imu`` (the first IMU sample after ``t_s``, if known) interpolates."""
+        if node.mode == MODE_IMU and t_s - node.t_imu_s > self.config.imu_timeout_s:
+            node = self._to_mocap_only(node)
+        if node.mode == MODE_MOCAP_ONLY:
+            return self._mocap_only_step(node, t_s)
+        u_end = node.u
+        if next_imu is not None and next_imu.t_s > node.t_s:
+            w = (t_s - node.t_s) / (next_imu.t_s - node.t_s)
+            u_end = node.u + w * (next_imu.u - node.u)
+        return self._imu_step(node, t_s, u_end)
+
+    def _imu_node(self, prev: _Node, t_s: float, u: Array) -> _Node:
+        """The node after the IMU sample ``u`` at ``t_s``."""
+        if prev.mode == MODE_MOCAP_ONLY:
+            node = self._to_imu(self._mocap_only_step(prev, t_s), u)
+        else:
+            node = self._imu_step(prev, t_s, u)
+        node.t_imu_s = t_s
+        return node
+
+    def _imu_step(self, node: _Node, t_s: float, u_end: Array) -> _Node:
+        dt = t_s - node.t_s
+        if dt <= 0.0:
+            return node.replace(u=u_end)
+        x = node.x
+        u = 0.5 * (node.u + u_end)
+        f = u[0:3] - x[13:16]
+        w = u[3:6] - x[10:13]
+        rot = frames.quat_to_rotmat(x[6:10])
+        acc = rot @ f
+        acc[2] -= GRAVITY_M_S2
+        dq = _quat_exp(w * dt)
+        x_new = x.copy()
+        x_new[0:3] = x[0:3] + x[3:6] * dt + 0.5 * acc * dt * dt
+        x_new[3:6] = x[3:6] + acc * dt
+        x_new[6:10] = _unit(frames.quat_multiply(x[6:10], dq))
+        fmat = np.eye(_N)
+        fmat[_P, _V] = _I3 * dt
+        fmat[_V, _TH] = -(rot @ _skew(f)) * dt
+        fmat[_V, _AUX2] = -rot * dt
+        fmat[_TH, _TH] = _I3 - _skew(w * dt)  # exp(-[w]x dt) to first order (|w dt| ~ 0.01 rad)
+        fmat[_TH, _AUX1] = -_I3 * dt
+        _, cov = kf_predict(np.zeros(_N), node.cov, fmat, np.diag(self._imu_q_rate * dt))
+        return node.replace(t_s=t_s, x=x_new, cov=cov, u=u_end)
+
+    def _mocap_only_step(self, node: _Node, t_s: float) -> _Node:
+        dt = t_s - node.t_s
+        if dt <= 0.0:
+            return node
+        cfg = self.config
+        x = node.x
+        decay_a = math.exp(-dt / cfg.accel_time_constant_s)
+        decay_w = math.exp(-dt / cfg.rate_time_constant_s)
+        int_a = cfg.accel_time_constant_s * (1.0 - decay_a)  # integral of the decaying acceleration over dt
+        int2_a = cfg.accel_time_constant_s * (dt - int_a)  # its double integral
+        int_w = cfg.rate_time_constant_s * (1.0 - decay_w)
+        dq = _quat_exp(x[10:13] * int_w)
+        x_new = x.copy()
+        x_new[0:3] = x[0:3] + x[3:6] * dt + x[13:16] * int2_a
+        x_new[3:6] = x[3:6] + x[13:16] * int_a
+        x_new[6:10] = _unit(frames.quat_multiply(x[6:10], dq))
+        x_new[10:13] = x[10:13] * decay_w
+        x_new[13:16] = x[13:16] * decay_a
+        fmat = np.eye(_N)
+        fmat[_P, _V] = _I3 * dt
+        fmat[_P, _AUX2] = _I3 * int2_a
+        fmat[_V, _AUX2] = _I3 * int_a
+        fmat[_AUX2, _AUX2] = _I3 * decay_a
+        fmat[_TH, _TH] = frames.quat_to_rotmat(dq).T
+        fmat[_TH, _AUX1] = _I3 * int_w
+        fmat[_AUX1, _AUX1] = _I3 * decay_w
+        qmat = np.zeros((_N, _N))
+        qmat[np.ix_(_TRANSLATION_CHAIN, _TRANSLATION_CHAIN)] = Q_continuous_white_noise(
+            3, dt, cfg.jerk_m_s3_rt_hz ** 2, block_size=3, order_by_dim=False)
+        qmat[np.ix_(_ROTATION_CHAIN, _ROTATION_CHAIN)] = Q_continuous_white_noise(
+            2, dt, cfg.angular_accel_rad_s2_rt_hz ** 2, block_size=3, order_by_dim=False)
+        _, cov = kf_predict(np.zeros(_N), node.cov, fmat, qmat)
+        return node.replace(t_s=t_s, x=x_new, cov=cov)
+
+    def _to_mocap_only(self, node: _Node) -> _Node:
+        """Switch an IMU-mode node to the mocap-only model: rates and acceleration from the held IMU input."""
+        x = node.x.copy()
+        rot = frames.quat_to_rotmat(x[6:10])
+        x[10:13] = node.u[3:6] - node.x[10:13]
+        x[13:16] = rot @ (node.u[0:3] - node.x[13:16]) - np.array([0.0, 0.0, GRAVITY_M_S2])
+        cov = node.cov.copy()
+        bias_cov = cov[9:15, 9:15].copy()
+        cov[9:15, :] = 0.0
+        cov[:, 9:15] = 0.0
+        cov[9:15, 9:15] = self._motion_prior_cov
+        return node.replace(x=x, cov=cov, mode=MODE_MOCAP_ONLY, u=None, bias=node.x[10:16].copy(),
+                            bias_cov=bias_cov)
+
+    def _to_imu(self, node: _Node, u: Array) -> _Node:
+        """Switch a mocap-only node to the IMU model, restoring the biases last estimated (or their prior)."""
+        x = node.x.copy()
+        cov = node.cov.copy()
+        cov[9:15, :] = 0.0
+        cov[:, 9:15] = 0.0
+        if node.bias is None:
+            x[10:16] = 0.0
+            cov[9:15, 9:15] = self._bias_prior_cov
+        else:
+            x[10:16] = node.bias
+            cov[9:15, 9:15] = node.bias_cov
+        return node.replace(x=x, cov=cov, mode=MODE_IMU, u=u, bias=None, bias_cov=None)
+
+    def _correct(self, node: _Node, residual: Array) -> _Node:
+        dx, cov = kf_update(np.zeros(_N), node.cov, residual, self._r, _H)
+        x = node.x.copy()
+        x[0:6] += dx[0:6]
+        x[6:10] = _unit(frames.quat_multiply(x[6:10], _quat_exp(dx[_TH])))
+        x[10:16] += dx[9:15]
+        return node.replace(x=x, cov=0.5 * (cov + cov.T))
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# The velocity claim
+
+
+@dataclass(frozen=True)
+class LabSensorModel:
+    """Sensors of the synthetic lab that :func:`evaluate_velocity_rmse` flies through.
+
+    Mocap (Vicon/OptiTrack class): frames nominally every ``1 / mocap_rate_hz``, each true capture instant jittered
+    uniformly by up to ``capture_jitter_s`` either side; the reported capture stamp differs from the true instant by
+    Gaussian ``stamp_std_s`` (clock synchronization); Gaussian position noise ``pos_std_m`` per axis; attitude
+    noise a Gaussian small rotation of ``att_std_rad`` per axis; delivery ``latency_s`` plus uniform
+    ``[0, latency_jitter_s]`` after the true capture, in capture order; each frame lost with probability
+    ``drop_probability``.
+
+    IMU (``HIGHRES_IMU``-like): samples at ``imu_rate_hz`` of the true specific force (FRD) and body rates (FRD) with
+    the white noise of ``imu_noise`` (default :class:`flightstack.emulator.telemetry.ImuNoise`) plus constant
+    biases, stamped with their arrival time ``imu_latency_s`` after the sample.
+    """
+
+    mocap_rate_hz: float = 100.0
+    pos_std_m: float = 0.0005
+    att_std_rad: float = 0.002
+    capture_jitter_s: float = 0.0005
+    stamp_std_s: float = 0.0002
+    latency_s: float = 0.005
+    latency_jitter_s: float = 0.005
+    drop_probability: float = 0.01
+    imu_rate_hz: float = 200.0
+    imu_latency_s: float = 0.001
+    imu_noise: ImuNoise | None = None
+    accel_bias_frd_m_s2: tuple[float, float, float] = (0.04, -0.03, 0.05)
+    gyro_bias_frd_rad_s: tuple[float, float, float] = (0.003, -0.002, 0.004)
+
+
+@dataclass(frozen=True)
+class VelocityEvaluation:
+    """Errors at the control ticks of :func:`evaluate_velocity_rmse` (ticks after the warm-up).
+
+    Attributes
+    ----------
+    ekf_vel_rmse_m_s : float
+        RMSE of the estimator's velocity (3-D norm of the error).
+    diff_vel_rmse_m_s : float
+        RMSE of the finite difference of the last two mocap positions received (capture stamps).
+    ekf_pos_rmse_m : float
+        RMSE of the estimator's position.
+    ekf_att_rms_rad : float
+        RMS attitude error angle.
+    ekf_rate_rmse_rad_s : float
+        RMSE of the estimator's body rates.
+    ticks : int
+        Control ticks compared.
+    counters : dict
+        The estimator's counters at the end.
+    """
+
+    ekf_vel_rmse_m_s: float
+    diff_vel_rmse_m_s: float
+    ekf_pos_rmse_m: float
+    ekf_att_rms_rad: float
+    ekf_rate_rmse_rad_s: float
+    ticks: int
+    counters: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def ratio(self) -> float:
+        """How many times smaller the estimator's velocity RMSE is than the differentiated mocap's."""
+        return self.diff_vel_rmse_m_s / self.ekf_vel_rmse_m_s
+
+
+def truth_trajectory(t_s: ArrayLike) -> tuple[Array, Array, Array, Array, Array]:
+    """The evaluation's flight: a smooth 3-D Lissajous figure with a slowly swinging heading.
+
+    Accelerations are about 2 m/s^2 (RMS 1.9, peak 2.7) and speeds up to 2.1 m/s; the attitude is the one that
+    produces the acceleration with that heading (:func:`flightstack.model.flatness.flat_attitude`), the body rates
+    its derivative.
+
+    Parameters
+    ----------
+    t_s : array_like, shape (K,)
+        Times, s.
+
+    Returns
+    -------
+    pos_enu_m, vel_enu_m_s, acc_enu_m_s2 : ndarray, shape (K, 3)
+    q_enu_flu_wxyz : ndarray, shape (K, 4)
+    omega_flu_rad_s : ndarray, shape (K, 3)
+    """
+    t = np.atleast_1d(np.asarray(t_s, dtype=float))
+    amp = np.array([1.4, 0.8, 0.3])
+    w = np.array([1.2, 1.5, 1.0])
+    phase = np.array([0.0, 0.7, 1.3])
+    centre = np.array([0.0, 0.0, 1.5])
+    arg = w * t[:, None] + phase
+    pos = centre + amp * np.sin(arg)
+    vel = amp * w * np.cos(arg)
+    acc = -amp * w * w * np.sin(arg)
+
+    def attitude(tt: Array) -> Array:
+        a = -amp * w * w * np.sin(w * tt[:, None] + phase)
+        half_yaw = 0.5 * 0.4 * np.sin(0.5 * tt)
+        q, _ = flat_attitude(np, a[:, 0], a[:, 1], a[:, 2], np.cos(half_yaw), np.sin(half_yaw), 1.0)
+        return np.stack(q, axis=1)
+
+    q = attitude(t)
+    h = 1e-5
+    qdot = (attitude(t + h) - attitude(t - h)) / (2.0 * h)
+    omega = 2.0 * frames.quat_multiply(frames.quat_conjugate(q), qdot)[:, 1:]
+    return pos, vel, acc, q, omega
+
+
+def evaluate_velocity_rmse(*, duration_s: float = 15.0, seed: int = 0, use_imu: bool = True,
+                           sensors: LabSensorModel | None = None, config: EstimatorConfig | None = None,
+                           control_rate_hz: float = 100.0, warmup_s: float = 1.0) -> VelocityEvaluation:
+    """Fly :func:`truth_trajectory` through the lab sensors and compare velocity estimates at every control tick.
+
+    At each tick ``t`` every sample that has arrived by ``t`` has been fed to an :class:`Estimator` (in arrival
+    order), and ``estimate(t)`` is compared with the truth at ``t``; the baseline is the finite difference of the
+    last two mocap positions received by ``t``, over their capture stamps.
+
+    Parameters
+    ----------
+    duration_s : float
+        Flight length, s.
+    seed : int
+        Seed of every random draw (deterministic).
+    use_imu : bool
+        Feed the IMU samples (``False``: the estimator runs its mocap-only model).
+    sensors : LabSensorModel, optional
+        Sensor model; default :class:`LabSensorModel`.
+    config : EstimatorConfig, optional
+        Estimator settings; default :class:`EstimatorConfig`.
+    control_rate_hz : float
+        Control ticks per second.
+    warmup_s : float
+        Ticks before this time are not scored.
+
+    Returns
+    -------
+    VelocityEvaluation
+    """
+    from flightstack.emulator.telemetry import ImuNoise, specific_force_frd
+
+    lab = sensors or LabSensorModel()
+    imu_noise = lab.imu_noise or ImuNoise()
+    rng = np.random.default_rng(seed)
+    events: list[tuple[float, int, tuple[Any, ...]]] = []  # (arrival time, order, payload)
+
+    if use_imu:
+        t_imu = np.arange(0.0, duration_s, 1.0 / lab.imu_rate_hz)
+        _, _, acc, q, omega = truth_trajectory(t_imu)
+        accel_bias = np.asarray(lab.accel_bias_frd_m_s2, dtype=float)
+        gyro_bias = np.asarray(lab.gyro_bias_frd_rad_s, dtype=float)
+        state = np.zeros(13)
+        for k, t in enumerate(t_imu):
+            state[6:10] = q[k]
+            accel = specific_force_frd(state, acc[k]) + accel_bias + rng.normal(0.0, imu_noise.accel_m_s2, 3)
+            gyro = frames.flu_to_frd(omega[k]) + gyro_bias + rng.normal(0.0, imu_noise.gyro_rad_s, 3)
+            events.append((t + lab.imu_latency_s, 0, ("imu", accel, gyro)))
+
+    n_frames = int(duration_s * lab.mocap_rate_hz)
+    t_true = np.arange(n_frames) / lab.mocap_rate_hz + rng.uniform(-lab.capture_jitter_s, lab.capture_jitter_s,
+                                                                   n_frames)
+    pos, _, _, q, _ = truth_trajectory(t_true)
+    stamps = t_true + rng.normal(0.0, lab.stamp_std_s, n_frames)
+    arrivals = t_true + lab.latency_s + rng.uniform(0.0, lab.latency_jitter_s, n_frames)
+    arrivals = np.maximum.accumulate(arrivals)
+    kept = rng.random(n_frames) >= lab.drop_probability
+    for k in np.flatnonzero(kept):
+        noisy_pos = pos[k] + rng.normal(0.0, lab.pos_std_m, 3)
+        noisy_q = frames.quat_multiply(q[k], _quat_exp(rng.normal(0.0, lab.att_std_rad, 3)))
+        events.append((arrivals[k], 1, ("mocap", stamps[k], noisy_pos, noisy_q)))
+    events.sort(key=lambda e: (e[0], e[1]))
+
+    ticks = np.arange(0.0, duration_s, 1.0 / control_rate_hz) + 0.5 / control_rate_hz
+    tick_pos, tick_vel, _, tick_q, tick_omega = truth_trajectory(ticks)
+    est = Estimator(config)
+    received: list[tuple[float, Array]] = []
+    j = 0
+    errors = []
+    for k, t in enumerate(ticks):
+        while j < len(events) and events[j][0] <= t:
+            arrival, _, payload = events[j]
+            if payload[0] == "imu":
+                est.on_imu(arrival, payload[1], payload[2])
+            else:
+                est.on_mocap(payload[1], payload[2], payload[3])
+                received.append((payload[1], payload[2]))
+            j += 1
+        if t < warmup_s or len(received) < 2:
+            continue
+        e = est.estimate(t)
+        (s0, p0), (s1, p1) = received[-2], received[-1]
+        diff_vel = (p1 - p0) / (s1 - s0)
+        att_err = _quat_log(frames.quat_multiply(frames.quat_conjugate(tick_q[k]), e.state[6:10]))
+        errors.append([np.sum((e.state[3:6] - tick_vel[k]) ** 2), np.sum((diff_vel - tick_vel[k]) ** 2),
+                       np.sum((e.state[0:3] - tick_pos[k]) ** 2), np.sum(att_err ** 2),
+                       np.sum((e.state[10:13] - tick_omega[k]) ** 2)])
+    rms = np.sqrt(np.mean(np.asarray(errors), axis=0))
+    return VelocityEvaluation(float(rms[0]), float(rms[1]), float(rms[2]), float(rms[3]), float(rms[4]),
+                              len(errors), dict(est.counters))

@@ -1,0 +1,560 @@
+"""``flightstack fly MISSION``: the emulator and one onboard process per vehicle, as separate OS processes.
+
+The emulator runs in its mocap-lab setup (``--require-vision``: a vehicle has a position estimate, can arm and can
+hold position only while its onboard process forwards the mocap pose as vision input). Each onboard process talks
+to its emulated autopilot over real UDP exactly as it would to PX4, reads its mocap stream, and shares its state
+with the others over the signed neighbour channel (a fresh random key per run, in ``team.key``, mode 0600).
+
+The orchestrator
+
+1. builds the NMPC once (so the processes load the compiled controller from the cache instead of compiling it
+   three times at once), writes the key, picks free UDP ports;
+2. starts the emulator, then the onboard processes, each in its own session (a Ctrl-C in the terminal reaches only
+   the orchestrator, which stops the children in order) and with a parent-death signal (Linux), so nothing is
+   orphaned even if the orchestrator is killed;
+3. listens to the vehicles' ground-station links (as a ground station does) to know when every vehicle is
+   disarmed;
+4. waits until every onboard process has ended and every vehicle is disarmed, or the time limit; on Ctrl-C or at
+   the limit it sends SIGINT to the onboard processes (they land), then stops the emulator (which writes the
+   ground truth), escalating to SIGKILL after a grace period;
+5. writes ``summary.json`` (the form of ``flightstack sim``'s, judged on the emulator's ground truth, plus the
+   legs completed, the onboard loop figures and the process exit codes) and the plots.
+
+Run folder: ``emulator/`` (its log, ``.tlog`` of every link, ``ground_truth.csv``, ``distances.csv``, its
+``summary.json``), ``vehicle<id>/`` (``onboard.log``, ``console.log``, ``px4.tlog``, ``neighbours.tlog``,
+``vehicle_<id>.csv``, ``onboard.json``), ``summary.json``, ``distances.png``, ``paths.png``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from flightstack.comms.mavlink import MavlinkCodec, UdpEndpoint, mav
+from flightstack.config import ConfigError, MissionConfig, load_mission
+from flightstack.control.reference import MinimumJerkReference
+from flightstack.sim.run import default_run_dir, make_controller
+from flightstack.sim.world import PairSet, vehicle_name
+
+__all__ = ["FlyConfig", "fly", "summarize_run"]
+
+log = logging.getLogger(__name__)
+
+Array = NDArray[np.float64]
+
+_API_BASE, _GCS_REMOTE, _API_LOCAL_BASE, _GCS_LOCAL_BASE, _MOCAP_BASE, _NEIGHBOUR_BASE = (
+    14540, 14550, 14580, 18570, 14640, 14700)
+_PORT_OFFSETS = (0, 1000, 2000, 3000, 4000, 5000, 6000, 7000)
+_GRACE_S = 30.0
+_STOP_EMULATOR_S = 20.0
+_POLL_S = 0.2
+_PR_SET_PDEATHSIG = 1
+
+
+@dataclass(frozen=True)
+class FlyConfig:
+    """One ``flightstack fly`` run.
+
+    Attributes
+    ----------
+    mission_path : Path
+        Mission file (the children load it themselves).
+    out_dir : Path or None
+        Run folder; default ``runs/fly-<mission>-<time>``.
+    setpoint_mode : str
+        ``"rate"`` or ``"actuator"`` (the emulator then honours actuator setpoints, like PX4 <= v1.13).
+    time_limit_s : float or None
+        Wall-clock limit from launch, s; default the mission's duration + 90 s (start-up, takeoff, landing).
+    seed : int
+        Seed of the emulator's sensor noise.
+    kill : tuple of (int, float)
+        Fault injection: ``(vehicle id, t)`` sends SIGKILL to that vehicle's onboard process ``t`` seconds after
+        its mission started (read from its table).
+    emulator_args, onboard_args : tuple of str
+        Extra command-line arguments for the children.
+    host : str
+        Loopback address everything binds to.
+    """
+
+    mission_path: Path
+    out_dir: Path | None = None
+    setpoint_mode: str = "rate"
+    time_limit_s: float | None = None
+    seed: int = 0
+    kill: tuple[tuple[int, float], ...] = ()
+    emulator_args: tuple[str, ...] = ()
+    onboard_args: tuple[str, ...] = ()
+    host: str = "127.0.0.1"
+    extra_env: dict[str, str] = field(default_factory=dict)
+
+
+@dataclass
+class _Child:
+    name: str
+    process: subprocess.Popen[bytes]
+    console: Any
+    vehicle_id: int | None = None
+    exit_code: int | None = None
+    killed: bool = False
+
+
+def _ports_free(host: str, ports: Sequence[int]) -> bool:
+    sockets = []
+    try:
+        for port in ports:
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            sockets.append(s)
+            s.bind((host, port))
+        return True
+    except OSError:
+        return False
+    finally:
+        for s in sockets:
+            s.close()
+
+
+def _port_offset(host: str, n: int) -> int:
+    for offset in _PORT_OFFSETS:
+        ports = [base + offset + k for base in (_API_BASE, _API_LOCAL_BASE, _GCS_LOCAL_BASE, _MOCAP_BASE,
+                                                _NEIGHBOUR_BASE) for k in range(n)] + [_GCS_REMOTE + offset]
+        if _ports_free(host, ports):
+            return offset
+    raise ConfigError("no free block of UDP ports for the emulator and the onboard processes",
+                      allowed=f"free ports {_API_BASE}.. {_NEIGHBOUR_BASE + n} (or one of the offsets "
+                              f"{list(_PORT_OFFSETS)})")
+
+
+def _die_with_parent() -> None:  # pragma: no cover - runs in the child between fork and exec
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+    except (OSError, AttributeError):
+        pass
+
+
+class _GroundStation:
+    """Listens to the emulated vehicles' ground-station links: armed flags from their heartbeats."""
+
+    def __init__(self, host: str, port: int, n: int) -> None:
+        self.endpoint = UdpEndpoint(host, port)
+        self.codec = MavlinkCodec(250, mav.MAV_COMP_ID_MISSIONPLANNER)
+        self.armed: dict[int, bool] = {}
+        self.seen: set[int] = set()
+        self.n = n
+
+    def poll(self) -> None:
+        for data, _ in self.endpoint.receive():
+            for msg in self.codec.decode(data).messages:
+                if msg.get_type() == "HEARTBEAT" and msg.get_srcComponent() == mav.MAV_COMP_ID_AUTOPILOT1:
+                    sysid = msg.get_srcSystem()
+                    self.seen.add(sysid)
+                    self.armed[sysid] = bool(int(msg.base_mode) & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+
+    @property
+    def any_armed(self) -> bool:
+        return any(self.armed.values())
+
+    def close(self) -> None:
+        self.endpoint.close()
+
+
+def fly(config: FlyConfig) -> dict[str, Any]:
+    """Run the emulated mission end to end and write the run folder.
+
+    Parameters
+    ----------
+    config : FlyConfig
+
+    Returns
+    -------
+    dict
+        The contents of ``summary.json`` plus ``run_dir``.
+
+    Raises
+    ------
+    ConfigError
+        If the mission is invalid or no ports are free.
+    """
+    mission = load_mission(config.mission_path)
+    if config.setpoint_mode not in ("rate", "actuator"):
+        raise ConfigError("unknown setpoint mode", key_path="setpoints", value=config.setpoint_mode,
+                          allowed="rate or actuator")
+    run_dir = Path(config.out_dir) if config.out_dir is not None else default_run_dir(mission, kind="fly")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    n = mission.n_vehicles
+    offset = _port_offset(config.host, n)
+    key_path = run_dir / "team.key"
+    fd = os.open(key_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as stream:
+        stream.write(os.urandom(32).hex() + "\n")
+    build_start = time.perf_counter()
+    for entry in {e.vehicle.name: e for e in mission.vehicles}.values():
+        make_controller(entry, mission)  # warms the compiled-code cache for the children
+    log.info("controller built/loaded in %.1f s", time.perf_counter() - build_start)
+
+    limit_s = config.time_limit_s if config.time_limit_s is not None else mission.duration_s + 90.0
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", **config.extra_env}
+    python = [sys.executable, "-m", "flightstack"]
+    children: list[_Child] = []
+    ground = _GroundStation(config.host, _GCS_REMOTE + offset, n)
+    interrupted = False
+    launch = time.time()
+
+    def start(name: str, argv: list[str], folder: Path, vehicle_id: int | None = None) -> None:
+        folder.mkdir(parents=True, exist_ok=True)
+        console = (folder / "console.log").open("wb")
+        proc = subprocess.Popen(argv, stdout=console, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
+                                start_new_session=True, preexec_fn=_die_with_parent if sys.platform == "linux"
+                                else None)
+        children.append(_Child(name, proc, console, vehicle_id))
+        log.info("started %s (pid %d)", name, proc.pid)
+
+    emulator_dir = run_dir / "emulator"
+    try:
+        emulator_argv = [*python, "emulate", str(config.mission_path), "--require-vision", "--out", str(emulator_dir),
+                         "--host", config.host, "--api-port", str(_API_BASE + offset),
+                         "--gcs-port", str(_GCS_REMOTE + offset), "--api-local-port", str(_API_LOCAL_BASE + offset),
+                         "--gcs-local-port", str(_GCS_LOCAL_BASE + offset),
+                         "--mocap-port", str(_MOCAP_BASE + offset), "--seed", str(config.seed),
+                         *config.emulator_args]
+        if config.setpoint_mode == "actuator":
+            emulator_argv.append("--legacy-actuator")
+        start("emulator", emulator_argv, emulator_dir)
+        peers = [f"{config.host}:{_NEIGHBOUR_BASE + offset + k}" for k in range(n)]
+        for k, entry in enumerate(mission.vehicles):
+            folder = run_dir / f"vehicle{entry.id}"
+            argv = [*python, "onboard", "--mission", str(config.mission_path), "--vehicle", str(entry.id),
+                    "--px4", f"udpin:{config.host}:{_API_BASE + offset + k}",
+                    "--mocap", f"udp:{config.host}:{_MOCAP_BASE + offset + k}",
+                    "--out", str(folder), "--setpoints", config.setpoint_mode,
+                    "--time-limit", f"{limit_s:.1f}", *config.onboard_args]
+            if n > 1:
+                own = peers[k]
+                argv += ["--neighbours", f"peers:bind={own}," + ",".join(p for p in peers if p != own),
+                         "--key-file", str(key_path)]
+            start(vehicle_name(entry.id), argv, folder, entry.id)
+        interrupted = _supervise(children, ground, config, launch, limit_s, run_dir)
+    finally:
+        _stop_all(children, ground)
+    summary = summarize_run(run_dir, mission, children=children, setpoint_mode=config.setpoint_mode,
+                            wall_s=time.time() - launch, interrupted=interrupted)
+    summary["run_dir"] = str(run_dir)
+    return summary
+
+
+def _supervise(children: list[_Child], ground: _GroundStation, config: FlyConfig, launch: float, limit_s: float,
+               run_dir: Path) -> bool:
+    """Wait for the mission to end; returns whether it was interrupted (Ctrl-C)."""
+    onboard = [c for c in children if c.vehicle_id is not None]
+    emulator = children[0]
+    kills = dict(config.kill)
+    interrupted = False
+    stop_sent_s: float | None = None
+    previous = signal.getsignal(signal.SIGINT)
+    flags = {"sigint": 0}
+
+    def on_sigint(signum: int, frame: Any) -> None:
+        flags["sigint"] += 1
+        log.warning("Ctrl-C: %s", "landing every vehicle, then stopping" if flags["sigint"] == 1
+                    else "stopping now")
+
+    try:
+        signal.signal(signal.SIGINT, on_sigint)
+    except ValueError:  # not in the main thread
+        previous = None
+    try:
+        while True:
+            time.sleep(_POLL_S)
+            ground.poll()
+            now = time.time()
+            for child in children:
+                if child.exit_code is None and child.process.poll() is not None:
+                    child.exit_code = child.process.returncode
+                    log.log(logging.INFO if child.exit_code == 0 else logging.WARNING, "%s exited with %d",
+                            child.name, child.exit_code)
+            if emulator.exit_code is not None:
+                log.error("the emulator ended (exit %s): stopping", emulator.exit_code)
+                return interrupted
+            for child in onboard:
+                t_kill = kills.get(child.vehicle_id)  # type: ignore[arg-type]
+                if t_kill is not None and child.exit_code is None and not child.killed:
+                    t0 = _mission_t0_from_table(run_dir / f"vehicle{child.vehicle_id}" /
+                                                f"vehicle_{child.vehicle_id}.csv")
+                    if t0 is not None and now - t0 >= t_kill:
+                        log.warning("fault injection: SIGKILL to %s at mission time %.1f s", child.name, now - t0)
+                        child.process.kill()
+                        child.killed = True
+            if flags["sigint"] and stop_sent_s is None:
+                interrupted = True
+                stop_sent_s = now
+                for child in onboard:
+                    if child.exit_code is None:
+                        child.process.send_signal(signal.SIGINT)
+            if flags["sigint"] > 1:
+                return interrupted
+            if now - launch >= limit_s and stop_sent_s is None:
+                log.error("time limit %.0f s reached: asking every onboard process to land and stop", limit_s)
+                stop_sent_s = now
+                for child in onboard:
+                    if child.exit_code is None:
+                        child.process.send_signal(signal.SIGINT)
+            all_ended = all(c.exit_code is not None for c in onboard)
+            if all_ended and (not ground.any_armed or (stop_sent_s is not None and now - stop_sent_s > _GRACE_S)):
+                return interrupted
+            if all_ended and ground.any_armed and now - launch >= limit_s + _GRACE_S:
+                log.error("vehicles still armed after their onboard processes ended: stopping anyway")
+                return interrupted
+            if stop_sent_s is not None and now - stop_sent_s > _GRACE_S:
+                return interrupted
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
+
+
+def _mission_t0_from_table(path: Path) -> float | None:
+    """Unix time the vehicle's mission started, from the first ``mission`` row of its table (``None`` before)."""
+    try:
+        with path.open(newline="") as stream:
+            reader = csv.reader(stream)
+            header = next(reader)
+            i_phase, i_unix, i_t = header.index("phase"), header.index("unix_s"), header.index("t_s")
+            for row in reader:
+                if len(row) > i_phase and row[i_phase] == "mission" and row[i_t]:
+                    return float(row[i_unix]) - float(row[i_t])
+    except (OSError, StopIteration, ValueError):
+        return None
+    return None
+
+
+def _stop_all(children: list[_Child], ground: _GroundStation) -> None:
+    """Stop what still runs: onboard processes first (SIGINT, then SIGKILL), then the emulator (SIGINT)."""
+    onboard = [c for c in children if c.vehicle_id is not None]
+    for child in onboard:
+        if child.process.poll() is None:
+            child.process.send_signal(signal.SIGINT)
+    deadline = time.time() + 10.0
+    for child in onboard:
+        _wait(child, deadline)
+    for child in children:
+        if child.vehicle_id is None and child.process.poll() is None:
+            child.process.send_signal(signal.SIGINT)
+            _wait(child, time.time() + _STOP_EMULATOR_S)
+    for child in children:
+        child.exit_code = child.process.returncode if child.exit_code is None else child.exit_code
+        child.console.close()
+    ground.close()
+
+
+def _wait(child: _Child, deadline: float) -> None:
+    try:
+        child.process.wait(timeout=max(0.1, deadline - time.time()))
+    except subprocess.TimeoutExpired:
+        log.error("%s did not stop: SIGKILL", child.name)
+        child.process.kill()
+        child.process.wait(timeout=5.0)
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# The summary
+
+
+def _read_csv(path: Path) -> tuple[list[str], Array]:
+    with path.open(newline="") as stream:
+        reader = csv.reader(stream)
+        header = next(reader)
+        rows = [[float(v) if v not in ("", "nan") else math.nan for v in row] for row in reader if row]
+    return header, np.array(rows, dtype=float).reshape(len(rows), len(header))
+
+
+def _json_load(path: Path) -> dict[str, Any]:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def _percentile_stats(values: Sequence[float]) -> dict[str, float | None]:
+    a = np.asarray([v for v in values if math.isfinite(v)], dtype=float)
+    if not a.size:
+        return {"median": None, "p95": None, "max": None}
+    return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)), "max": float(np.max(a))}
+
+
+def summarize_run(run_dir: str | os.PathLike[str], mission: MissionConfig, *, children: Sequence[_Child] = (),
+                  setpoint_mode: str = "rate", wall_s: float | None = None,
+                  interrupted: bool = False) -> dict[str, Any]:
+    """Judge a ``fly`` run folder on the emulator's ground truth and write ``summary.json`` and the plots.
+
+    Parameters
+    ----------
+    run_dir : str or Path
+        The run folder (``emulator/`` and ``vehicle<id>/`` inside).
+    mission : MissionConfig
+    children : sequence
+        The processes (for their exit codes), if known.
+    setpoint_mode : str
+    wall_s : float, optional
+        Wall time of the whole run.
+    interrupted : bool
+        Whether the run was stopped by Ctrl-C.
+
+    Returns
+    -------
+    dict
+        ``summary.json``: the keys of ``flightstack sim``'s summary (violations, collisions, goals, solve times,
+        ...) plus ``legs_completed`` / ``legs_total`` per vehicle, ``onboard`` (per vehicle exit reason, loop rate,
+        p99 loop interval and latency) and ``processes`` (exit codes).
+    """
+    run_dir = Path(run_dir)
+    emu = _json_load(run_dir / "emulator" / "summary.json")
+    names = [vehicle_name(e.id) for e in mission.vehicles]
+    truth_path = run_dir / "emulator" / "ground_truth.csv"
+    header, truth = _read_csv(truth_path) if truth_path.exists() else ([], np.zeros((0, 1)))
+    epoch_s = float(emu.get("mocap_epoch_us", 0)) * 1e-6
+    onboard = {e.id: _json_load(run_dir / f"vehicle{e.id}" / "onboard.json") for e in mission.vehicles}
+    ref_cfg = mission.reference
+    legs_completed: dict[str, int] = {}
+    time_to_goal: list[float | None] = []
+    goal_distance: list[float | None] = []
+    goals_reached = 0
+    leg_windows: list[tuple[float, float]] = []
+    t_truth = truth[:, 0] if truth.size else np.zeros(0)
+    for entry, name in zip(mission.vehicles, names, strict=True):
+        t0_unix = onboard[entry.id].get("mission_t0_unix_s")
+        cols = [header.index(f"{name}_pos_{a}_m") for a in "xyz"] if header else []
+        if t0_unix is None or not cols:
+            legs_completed[name] = 0
+            time_to_goal.append(None)
+            goal_distance.append(None)
+            continue
+        t0_world = float(t0_unix) - epoch_s
+        ref = MinimumJerkReference(entry.start_m, entry.goal_m, peak_speed_m_s=mission.peak_speed_m_s,
+                                   a_max_m_s2=mission.controller.a_max_m_s2, legs=ref_cfg.legs,
+                                   hover_s=ref_cfg.hover_s, start_time_s=t0_world + ref_cfg.start_delay_s)
+        pos = truth[:, cols]
+        done = 0
+        for k, (_, t_end) in enumerate(ref.leg_windows_s()):
+            end_point = ref.goal_m if k % 2 == 0 else ref.start_m
+            window = (t_truth >= t_end) & (t_truth <= t_end + ref_cfg.hover_s + 1.0)
+            if np.any(window) and np.min(np.linalg.norm(pos[window] - end_point, axis=1)) \
+                    <= mission.goal_tolerance_m:
+                done += 1
+        legs_completed[name] = done
+        if not leg_windows:
+            leg_windows = ref.leg_windows_s()
+        after = t_truth >= ref.end_time_s
+        dist = np.linalg.norm(pos - ref.final_goal_m, axis=1)
+        at_end = (t_truth >= ref.end_time_s) & (t_truth <= ref.end_time_s + 1.0)
+        reached = bool(np.any(at_end)) and float(np.max(dist[at_end])) <= mission.goal_tolerance_m
+        goals_reached += int(reached)
+        hits = np.flatnonzero(after & (dist <= mission.goal_tolerance_m))
+        time_to_goal.append(float(t_truth[hits[0]] - t0_world) if reached and hits.size else None)
+        goal_distance.append(float(dist[at_end][-1]) if np.any(at_end) else None)
+
+    solve: list[float] = []
+    statuses: dict[str, int] = {}
+    infeasible = 0
+    for entry in mission.vehicles:
+        table = run_dir / f"vehicle{entry.id}" / f"vehicle_{entry.id}.csv"
+        if not table.exists():
+            continue
+        with table.open(newline="") as stream:
+            for row in csv.DictReader(stream):
+                status = row.get("status") or ""
+                if not status:
+                    continue
+                statuses[status] = statuses.get(status, 0) + 1
+                infeasible += int(status != "ok")
+                if row.get("solve_ms"):
+                    solve.append(float(row["solve_ms"]))
+
+    exits = {c.name: c.exit_code for c in children}
+    ctrl = mission.controller
+    summary: dict[str, Any] = {
+        "mission": mission.name,
+        "kind": "fly",
+        "setpoint_mode": setpoint_mode,
+        "duration_s": emu.get("world_time_s"),
+        "stop_reason": "interrupted" if interrupted else "mission ended",
+        "vehicles": mission.n_vehicles,
+        "vehicle_ids": [e.id for e in mission.vehicles],
+        "obstacles": len(mission.obstacles),
+        "violations": emu.get("violations"),
+        "collisions": emu.get("collisions"),
+        "min_margin_m": emu.get("min_margin_m"),
+        "goals_reached": goals_reached,
+        "time_to_goal_s": time_to_goal,
+        "goal_distance_m": goal_distance,
+        "legs_total": ref_cfg.legs,
+        "legs_completed": legs_completed,
+        "all_legs_completed": all(v == ref_cfg.legs for v in legs_completed.values()),
+        "solve_ms": _percentile_stats(solve),
+        "control_steps": len(solve),
+        "infeasible_steps": infeasible,
+        "status_counts": dict(sorted(statuses.items())),
+        "events": emu.get("events", []),
+        "pairs": emu.get("pairs", {}),
+        "hard_landings": emu.get("hard_landings", []),
+        "controller": {
+            "ecbf": ctrl.ecbf, "rate_hz": ctrl.rate_hz,
+            "detection_range_quad_m": ctrl.detection_range_quad_m if math.isfinite(ctrl.detection_range_quad_m)
+            else None,
+            "detection_range_obstacle_m": ctrl.detection_range_obstacle_m
+            if math.isfinite(ctrl.detection_range_obstacle_m) else None,
+            "safety_distance_quad_m": ctrl.safety_distance_quad_m,
+            "safety_distance_obstacle_m": ctrl.safety_distance_obstacle_m,
+        },
+        "onboard": {vehicle_name(i): {
+            "exit_reason": o.get("exit_reason"),
+            "achieved_rate_hz": o.get("achieved_rate_hz"),
+            "loop_dt_ms": o.get("loop_dt_ms"),
+            "latency_ms": o.get("latency_ms"),
+            "solve_ms": o.get("solve_ms"),
+            "late_ticks": (o.get("counters") or {}).get("late_ticks", 0),
+        } for i, o in onboard.items()},
+        "emulator_loop": emu.get("loop"),
+        "processes": exits,
+        "wall_s": wall_s,
+    }
+    with (run_dir / "summary.json").open("w") as stream:
+        json.dump(summary, stream, indent=2, default=lambda v: None)
+        stream.write("\n")
+    if truth.size:
+        _plots(run_dir, mission, header, truth, leg_windows)
+    return summary
+
+
+def _plots(run_dir: Path, mission: MissionConfig, header: list[str], truth: Array,
+           leg_windows: list[tuple[float, float]]) -> None:
+    from flightstack.sim.plots import plot_distances, plot_paths
+
+    dist_path = run_dir / "emulator" / "distances.csv"
+    pairs = PairSet.for_mission(mission)
+    if dist_path.exists():
+        _, dist = _read_csv(dist_path)
+        plot_distances(run_dir / "distances.png", dist[:, 0], dist[:, 1:], pairs.names, pairs.kinds,
+                       pairs.required_m, leg_windows_s=leg_windows, title=f"{mission.name} (fly): pairwise distances")
+    names = [vehicle_name(e.id) for e in mission.vehicles]
+    pos = np.stack([truth[:, [header.index(f"{n}_pos_{a}_m") for a in "xyz"]] for n in names], axis=1)
+    obstacles = np.stack([truth[:, [header.index(f"{o.name}_pos_{a}_m") for a in "xyz"]]
+                          for o in mission.obstacles], axis=1) if mission.obstacles else np.zeros((len(truth), 0, 3))
+    plot_paths(run_dir / "paths.png", pos, names, [e.start_m for e in mission.vehicles],
+               [e.goal_m for e in mission.vehicles], obstacles, [o.radius_m for o in mission.obstacles],
+               obstacle_names=[o.name for o in mission.obstacles], arena_min_m=mission.arena.min_m,
+               arena_max_m=mission.arena.max_m, title=f"{mission.name} (fly): paths")

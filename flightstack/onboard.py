@@ -1,0 +1,720 @@
+"""One vehicle's onboard process: estimator -> neighbour table -> ECBF-NMPC -> PX4 setpoints, at the control rate.
+
+``flightstack onboard --mission MISSION --vehicle ID [--px4 CONN] [--mocap SOURCE] [--neighbours SPEC]`` runs
+:class:`Onboard`. One thread, one loop; every control tick (``controller.rate_hz``, 100 Hz in the paper's
+missions):
+
+1. read the PX4 link (heartbeat, acknowledgements, HIGHRES_IMU -> estimator), the mocap source (pose ->
+   estimator, and forwarded to PX4 as vision input in NED/FRD, which EKF2 needs to arm and to run its failsafes) and
+   the neighbour channel (verified states -> neighbour table);
+2. predict the state estimate to now;
+3. advance the offboard state machine (:mod:`flightstack.bridge.offboard`) and the flight phase;
+4. while the stack owns the vehicle: the NMPC's thrusts for the phase's reference, with every neighbour (the table
+   extrapolates them, grows silent ones) and the mission's obstacles; the detection ranges are applied in the
+   NMPC; the thrusts become an attitude-rate or actuator setpoint (:mod:`flightstack.bridge.setpoints`);
+5. broadcast the own state to the neighbours; log one row of the vehicle table.
+
+Flight phases: ``idle`` (on the ground, until the autopilot is armed in OFFBOARD) -> ``takeoff`` (a minimum-jerk
+climb from where the vehicle stands to its mission start) -> ``ready`` (hovering at the start until the team
+starts: at ``--start-at`` if given, else when every vehicle of the mission is ready or flying, or after
+``ready_timeout_s``) -> ``mission`` (the mission's reference, back and forth) -> ``descend`` (down to
+``land_handover_m`` above the floor) -> ``landing`` (PX4's land mode, which lands and disarms) -> ``landed``.
+``released`` means the autopilot was taken over (pilot, ground station, failsafe) and the stack stopped
+commanding; ``failsafe`` means the stack itself handed over because its state estimate was lost (mocap dropout
+longer than the estimator's ``lost_after_s``): it asks PX4 to land (or hold) and tells its neighbours.
+
+The run folder (``--out``) gets ``onboard.log``, ``px4.tlog`` (both directions of the PX4 link),
+``neighbours.tlog`` (what was sent), ``vehicle_<id>.csv`` (one row per control tick, flushed every second so a
+killed process loses at most a second) and ``onboard.json`` (phases, loop rate, latency and solve-time
+percentiles, counters), written when the process ends.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import math
+import selectors
+import signal
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from flightstack.bridge.offboard import OffboardConfig, OffboardStateMachine
+from flightstack.bridge.px4 import Px4Link
+from flightstack.bridge.setpoints import (
+    SETPOINT_MODES,
+    SetpointConverter,
+    actuator_message,
+    attitude_rate_message,
+    body_rates_frd,
+    vision_odometry_message,
+)
+from flightstack.comms.mavlink import MavlinkCodec, MavlinkError, MavlinkLink, TlogWriter, mav
+from flightstack.comms.neighbours import (
+    NeighbourChannel,
+    NeighbourChannelConfig,
+    NeighbourState,
+    NeighbourStatus,
+    NeighbourTable,
+    Phase,
+    load_signing_key,
+)
+from flightstack.config import ConfigError, MissionConfig, VehicleEntry
+from flightstack.control.nmpc import ControlOutput, EcbfNmpc, Other
+from flightstack.control.reference import MinimumJerkReference
+from flightstack.estimation.ekf import Estimate, Estimator, EstimatorConfig
+from flightstack.estimation.mocap import MocapSourceError, open_mocap_source
+from flightstack.sim.run import make_controller
+from flightstack.sim.world import vehicle_name
+
+__all__ = ["Onboard", "OnboardConfig", "OnboardError", "default_links"]
+
+log = logging.getLogger(__name__)
+
+Array = NDArray[np.float64]
+
+#: Default ports of vehicle ``k`` (mission order), matching the emulator and PX4 SITL.
+PX4_BASE_PORT = 14540
+MOCAP_BASE_PORT = 14640
+NEIGHBOUR_MCAST = "mcast:239.255.145.51:14700"
+
+_LOG_FLUSH_S = 1.0
+_GOAL_HOLD_S = 1.0
+_PHASES_FLYING = ("takeoff", "ready", "mission", "descend")
+
+
+class OnboardError(Exception):
+    """The onboard process cannot start (a link cannot be opened, the run folder cannot be written)."""
+
+
+def default_links(index: int) -> tuple[str, str]:
+    """Default PX4 connection and mocap source of the vehicle at mission index ``index``."""
+    return f"udpin:0.0.0.0:{PX4_BASE_PORT + index}", f"udp:0.0.0.0:{MOCAP_BASE_PORT + index}"
+
+
+@dataclass(frozen=True)
+class OnboardConfig:
+    """Everything one onboard process needs.
+
+    Attributes
+    ----------
+    mission : MissionConfig
+    vehicle_id : int
+        The vehicle's id in the mission (its MAVLink system id is ``id + 1``).
+    px4 : str
+        pymavlink connection string of the autopilot link.
+    mocap : str
+        Mocap source (see :func:`flightstack.estimation.mocap.open_mocap_source`).
+    mocap_body : str
+        Rigid-body name of this vehicle in the mocap system.
+    neighbours : str or None
+        Neighbour channel (``mcast:GROUP:PORT`` or ``peers:...``); ``None`` for a one-vehicle mission.
+    key_file : Path or None
+        Shared 32-byte signing key of the neighbour channel (required with ``neighbours``).
+    out_dir : Path
+        Run folder.
+    setpoint_mode : str
+        ``"rate"`` (attitude rate + collective thrust) or ``"actuator"`` (per-motor commands).
+    start_at_unix_s : float or None
+        When the mission starts (Unix time); ``None``: when the team is ready.
+    ready_timeout_s : float
+        Start anyway this long after being ready if some vehicles never are, s.
+    mocap_lost_action : str
+        ``"land"`` or ``"hold"``: what PX4 is asked to do when the state estimate is lost in flight.
+    land_handover_m : float
+        Height above the floor at which PX4's land mode takes over, m.
+    takeoff_speed_m_s : float
+        Peak speed of the takeoff and descent references, m/s.
+    rate_lookahead_s : float
+        Body-rate setpoint taken this far ahead on the NMPC's plan, s.
+    vision_rate_hz : float
+        Largest rate at which mocap poses are forwarded to PX4, Hz.
+    imu_rate_hz : float
+        HIGHRES_IMU rate asked of the autopilot, Hz.
+    neighbour_rate_hz : float
+        Rate of the own-state broadcasts, Hz.
+    time_limit_s : float or None
+        Wall-clock limit of the whole process, s (default: the mission's duration + 60 s).
+    estimator : EstimatorConfig
+    offboard : OffboardConfig
+    """
+
+    mission: MissionConfig
+    vehicle_id: int
+    px4: str
+    mocap: str
+    out_dir: Path
+    mocap_body: str = ""
+    neighbours: str | None = None
+    key_file: Path | None = None
+    setpoint_mode: str = "rate"
+    start_at_unix_s: float | None = None
+    ready_timeout_s: float = 30.0
+    mocap_lost_action: str = "land"
+    land_handover_m: float = 0.3
+    takeoff_speed_m_s: float = 0.8
+    rate_lookahead_s: float = 0.02
+    vision_rate_hz: float = 50.0
+    imu_rate_hz: float = 100.0
+    neighbour_rate_hz: float = 50.0
+    time_limit_s: float | None = None
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    offboard: OffboardConfig = field(default_factory=OffboardConfig)
+
+    def __post_init__(self) -> None:
+        try:
+            self.mission.vehicle_by_id(self.vehicle_id)
+        except KeyError as exc:
+            raise ConfigError("unknown vehicle", key_path="vehicle", value=self.vehicle_id,
+                              allowed=f"an id of mission {self.mission.name!r}: "
+                                      f"{[e.id for e in self.mission.vehicles]}") from exc
+        if self.setpoint_mode not in SETPOINT_MODES:
+            raise ConfigError("unknown setpoint mode", key_path="setpoint_mode", value=self.setpoint_mode,
+                              allowed=" or ".join(SETPOINT_MODES))
+        if self.mocap_lost_action not in ("land", "hold"):
+            raise ConfigError("unknown action", key_path="mocap_lost_action", value=self.mocap_lost_action,
+                              allowed="land or hold")
+        if self.neighbours is not None and self.key_file is None:
+            raise ConfigError("the neighbour channel is signed: a key file is needed", key_path="key_file",
+                              allowed="a file with the team's 32-byte key")
+        if self.mission.n_vehicles > 1 and self.neighbours is None:
+            raise ConfigError("a team mission needs the neighbour channel", key_path="neighbours",
+                              allowed=f"e.g. {NEIGHBOUR_MCAST}")
+        for key in ("ready_timeout_s", "land_handover_m", "takeoff_speed_m_s", "vision_rate_hz", "imu_rate_hz",
+                    "neighbour_rate_hz"):
+            value = getattr(self, key)
+            if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+                raise ConfigError("out of range", key_path=key, value=value, allowed="a number > 0")
+        if not 0.0 <= self.rate_lookahead_s <= self.mission.controller.dt_s:
+            raise ConfigError("out of range", key_path="rate_lookahead_s", value=self.rate_lookahead_s,
+                              allowed=f"0 .. the NMPC step {self.mission.controller.dt_s:g} s")
+
+    @property
+    def entry(self) -> VehicleEntry:
+        """The vehicle's mission entry."""
+        return self.mission.vehicle_by_id(self.vehicle_id)
+
+    @property
+    def index(self) -> int:
+        """The vehicle's position in the mission's list."""
+        return [e.id for e in self.mission.vehicles].index(self.vehicle_id)
+
+
+class _Percentiles:
+    """Collects samples (ms) and reports median, p95, p99 and max."""
+
+    def __init__(self) -> None:
+        self.values: list[float] = []
+
+    def add(self, value: float) -> None:
+        if math.isfinite(value):
+            self.values.append(value)
+
+    def summary(self) -> dict[str, float | None]:
+        if not self.values:
+            return {"median": None, "p95": None, "p99": None, "max": None, "count": 0}
+        a = np.asarray(self.values)
+        return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)),
+                "p99": float(np.percentile(a, 99)), "max": float(np.max(a)), "count": int(a.size)}
+
+
+_COLUMNS = (
+    ["t_s", "unix_s", "phase", "offboard"]
+    + [f"est_{n}" for n in ("pos_x_m", "pos_y_m", "pos_z_m", "vel_x_m_s", "vel_y_m_s", "vel_z_m_s", "q_w", "q_x",
+                            "q_y", "q_z", "omega_x_rad_s", "omega_y_rad_s", "omega_z_rad_s")]
+    + ["health", "mocap_age_s", "pos_std_m"]
+    + [f"ref_pos_{a}_m" for a in "xyz"] + [f"ref_vel_{a}_m_s" for a in "xyz"]
+    + [f"thrust_{k}_n" for k in range(4)]
+    + [f"rate_sp_{a}_frd_rad_s" for a in "xyz"] + ["collective"] + [f"motor_cmd_{k}" for k in range(4)]
+    + ["solve_ms", "status", "sqp_iterations", "n_constraints", "min_h_m2", "min_g", "max_violation", "neighbours",
+       "silent", "hazards", "loop_dt_ms", "latency_ms"]
+)
+
+
+class Onboard:
+    """One vehicle's flight stack process; :meth:`run` flies the mission and returns an exit status.
+
+    Parameters
+    ----------
+    config : OnboardConfig
+
+    Raises
+    ------
+    OnboardError
+        If a link cannot be opened or the run folder cannot be written.
+    ConfigError
+        On a bad key file or mocap/neighbour specification.
+    """
+
+    def __init__(self, config: OnboardConfig) -> None:
+        self.config = config
+        self.mission = config.mission
+        self.entry = config.entry
+        self.name = vehicle_name(self.entry.id)
+        self.out_dir = Path(config.out_dir)
+        try:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise OnboardError(f"cannot create the run folder {self.out_dir}: {exc.strerror or exc}") from None
+        self.ctrl_cfg = self.mission.controller
+        self.period_s = 1.0 / self.ctrl_cfg.rate_hz
+        self.counters: Counter[str] = Counter()
+        self.phase = "idle"
+        self.phase_log: list[tuple[float, str]] = []
+        self._stop_requests = 0
+        self._closed = False
+        self._opened: list[Any] = []
+        try:
+            self._open(config)
+        except (MavlinkError, MocapSourceError) as exc:
+            self.close()
+            raise OnboardError(str(exc)) from None
+
+    # ------------------------------------------------------------------ set-up
+    def _open(self, config: OnboardConfig) -> None:
+        system_id = self.entry.id + 1
+        codec = MavlinkCodec(system_id, mav.MAV_COMP_ID_ONBOARD_COMPUTER)
+        link = MavlinkLink(config.px4, codec, tlog=TlogWriter(self.out_dir / "px4.tlog"))
+        self.px4 = Px4Link(link, target_system=system_id, on_imu=self._on_imu)
+        self._opened.append(self.px4)
+        self.offboard = OffboardStateMachine(self.px4, config.offboard)
+        self.estimator = Estimator(config.estimator)
+        self.mocap = open_mocap_source(config.mocap, body=config.mocap_body or self.name)
+        self._opened.append(self.mocap)
+        self.channel: NeighbourChannel | None = None
+        self.table: NeighbourTable | None = None
+        if config.neighbours is not None:
+            assert config.key_file is not None
+            key = load_signing_key(config.key_file)
+            channel_cfg = NeighbourChannelConfig.parse(config.neighbours, own_id=self.entry.id)
+            self.channel = NeighbourChannel(channel_cfg, own_id=self.entry.id, key=key,
+                                            tlog=TlogWriter(self.out_dir / "neighbours.tlog"))
+            self._opened.append(self.channel)
+            self.table = NeighbourTable(own_id=self.entry.id, v_max_m_s=self.ctrl_cfg.v_max_m_s,
+                                        allowed_ids=[e.id for e in self.mission.vehicles])
+        build_start = time.perf_counter()
+        self.nmpc: EcbfNmpc = make_controller(self.entry, self.mission)
+        self.build_s = time.perf_counter() - build_start
+        self.converter: SetpointConverter | None = None
+        self._table_file = (self.out_dir / f"vehicle_{self.entry.id}.csv").open("w", newline="")
+        self._opened.append(self._table_file)
+        self._table = csv.writer(self._table_file)
+        self._table.writerow(_COLUMNS)
+        self.selector = selectors.DefaultSelector()
+        for source in (self.px4.link, self.mocap, self.channel):
+            fileno = getattr(source, "fileno", None)
+            if source is not None and fileno is not None:
+                try:
+                    self.selector.register(fileno(), selectors.EVENT_READ)
+                except (OSError, ValueError, TypeError):
+                    pass  # a source without a pollable descriptor is read on every tick anyway
+
+    # ------------------------------------------------------------------ inputs
+    def _on_imu(self, t_s: float, accel_frd_m_s2: Array, gyro_frd_rad_s: Array) -> None:
+        self.estimator.on_imu(t_s, accel_frd_m_s2, gyro_frd_rad_s)
+
+    def _read_inputs(self, now: float) -> None:
+        self.px4.poll(now)
+        for sample in self.mocap.poll():
+            verdict = self.estimator.on_mocap(sample.t_capture_s, sample.pos_enu_m, sample.q_enu_flu_wxyz)
+            self.counters["mocap_samples"] += 1
+            if getattr(verdict, "accepted", bool(verdict)):
+                self._last_capture_s = max(self._last_capture_s, sample.t_capture_s)
+                self._forward_vision(now, sample)
+        if self.channel is not None and self.table is not None:
+            for state in self.channel.poll(now_s=now):
+                self.table.update(state, now)
+
+    def _forward_vision(self, now: float, sample: Any) -> None:
+        if self.px4.status.system_id is None or now - self._last_vision_s < 1.0 / self.config.vision_rate_hz:
+            return
+        self._last_vision_s = now
+        est_cfg = self.config.estimator
+        self.px4.send(vision_odometry_message(
+            self.px4.codec, time_usec=round(sample.t_capture_s * 1e6), pos_enu_m=sample.pos_enu_m,
+            q_enu_flu_wxyz=sample.q_enu_flu_wxyz, pos_std_m=max(est_cfg.mocap_pos_std_m, 1e-3),
+            angle_std_rad=max(est_cfg.mocap_att_std_rad, 1e-3)))
+        self.counters["vision_forwarded"] += 1
+
+    # ------------------------------------------------------------------ the loop
+    def run(self) -> int:
+        """Fly the mission; returns 0 after a normal landing, 1 otherwise (see ``onboard.json``)."""
+        self._install_signals()
+        self._epoch = time.time()
+        limit = self.config.time_limit_s if self.config.time_limit_s is not None else self.mission.duration_s + 60.0
+        self._deadline = self._epoch + limit
+        self._last_capture_s = -math.inf
+        self._last_vision_s = -math.inf
+        self._last_broadcast_s = -math.inf
+        self._next_flush_s = self._epoch + _LOG_FLUSH_S
+        self._reference: MinimumJerkReference | None = None
+        self._mission_t0: float | None = None
+        self._ready_since: float | None = None
+        self._land_target: Array | None = None
+        # The estimator needs HIGHRES_IMU; the attitude and position streams PX4 sends a companion by default
+        # (ATTITUDE at 100 Hz, ...) are not used in the loop, so they are slowed down to save both sides' CPU.
+        self._rate_requests: list[tuple[int, float]] = [
+            (mav.MAVLINK_MSG_ID_HIGHRES_IMU, self.config.imu_rate_hz), (mav.MAVLINK_MSG_ID_ATTITUDE, 5.0),
+            (mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, 5.0), (mav.MAVLINK_MSG_ID_ODOMETRY, 5.0),
+            (mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 5.0)]
+        self.loop_dt_ms, self.latency_ms, self.solve_ms = _Percentiles(), _Percentiles(), _Percentiles()
+        self.exit_reason = ""
+        log.info("%s: onboard process started (PX4 %s, mocap %s, neighbours %s, %s setpoints, NMPC built in "
+                 "%.2f s)", self.name, self.config.px4, self.config.mocap, self.config.neighbours,
+                 self.config.setpoint_mode, self.build_s)
+        next_tick = time.time()
+        last_tick = None
+        try:
+            while True:
+                now = time.time()
+                if now < next_tick:
+                    self._wait(next_tick - now)
+                    continue
+                if last_tick is not None:
+                    self.loop_dt_ms.add((now - last_tick) * 1e3)
+                    if now - last_tick > 1.5 * self.period_s:
+                        self.counters["late_ticks"] += 1
+                self._tick(now, (now - last_tick) * 1e3 if last_tick is not None else math.nan)
+                last_tick = now
+                next_tick += self.period_s
+                if next_tick < now - self.period_s:  # fell far behind (a stall): re-anchor, do not burst
+                    self.counters["tick_reanchors"] += 1
+                    next_tick = now + self.period_s
+                if self._finished(now):
+                    break
+        finally:
+            self.close()
+        return 0 if self.exit_reason == "landed" else 1
+
+    def _wait(self, timeout_s: float) -> None:
+        try:
+            events = self.selector.select(timeout_s)
+        except (OSError, ValueError):
+            time.sleep(min(timeout_s, 0.001))
+            return
+        if events:
+            self._read_inputs(time.time())
+
+    def _finished(self, now: float) -> bool:
+        off = self.offboard
+        if off.final:
+            self.exit_reason = off.state
+            if off.state == "landed" and self.phase != "landed":
+                self.exit_reason = f"landed after {self.phase}"
+            return True
+        if now >= self._deadline:
+            self.exit_reason = "time limit"
+            log.error("%s: time limit reached in phase %s / %s", self.name, self.phase, off.state)
+            return True
+        if self._stop_requests and not (off.flying or off.state == "landing"):
+            self.exit_reason = "stopped"
+            return True
+        if self._stop_requests > 1:
+            self.exit_reason = "stopped (forced)"
+            return True
+        return False
+
+    def _tick(self, now: float, loop_dt_ms: float) -> None:
+        self._read_inputs(now)
+        self.px4.tick(now)
+        est = self.estimator.estimate(now)
+        self._preflight_requests(now)
+        ready = est.health == "ok" and self.converter is not None and not self._stop_requests
+        self.offboard.update(now, ready=ready)
+        self._advance_phase(now, est)
+        out: ControlOutput | None = None
+        ref_pos = ref_vel = np.full(3, math.nan)
+        rates = np.full(3, math.nan)
+        collective = math.nan
+        motors = np.full(4, math.nan)
+        if self.offboard.streaming and self.converter is not None:
+            if self.offboard.flying or self.offboard.state == "landing":
+                out, ref_pos, ref_vel = self._control(now, est)
+                thrusts = out.thrusts_n
+                rates = body_rates_frd(out.predicted_states, self.ctrl_cfg.dt_s, self.config.rate_lookahead_s)
+            else:  # idle stream before OFFBOARD and arming: zero rates, zero thrust
+                thrusts = np.zeros(4)
+                rates = np.zeros(3)
+            collective, motors = self._send_setpoint(now, thrusts, rates)
+        latency_ms = (time.time() - self._last_capture_s) * 1e3 if out is not None else math.nan
+        self.latency_ms.add(latency_ms)
+        if out is not None:
+            self.solve_ms.add(out.solve_ms)
+        self._broadcast(now, est)
+        self._log_row(now, est, ref_pos, ref_vel, out, rates, collective, motors, loop_dt_ms, latency_ms)
+
+    def _preflight_requests(self, now: float) -> None:
+        st = self.px4.status
+        if st.system_id is None:
+            return
+        if "THR_MDL_FAC" not in st.params:
+            self.px4.request_param("THR_MDL_FAC", now)
+        elif self.converter is None:
+            self.converter = SetpointConverter(self.entry.vehicle, float(st.params["THR_MDL_FAC"]))
+            if abs(self.converter.param_factor - self.entry.vehicle.thrust_model_factor) > 0.02:
+                log.warning("%s: PX4 THR_MDL_FAC = %.3f but the vehicle file says %.3f; compensating, but fix the "
+                            "parameter or the file", self.name, self.converter.param_factor,
+                            self.entry.vehicle.thrust_model_factor)
+        if self._rate_requests and not self.px4.pending(mav.MAV_CMD_SET_MESSAGE_INTERVAL):
+            message_id, rate_hz = self._rate_requests.pop(0)
+            self.px4.set_message_rate(message_id, rate_hz, now)
+
+    # ------------------------------------------------------------------ phases
+    def _set_phase(self, phase: str, now: float, why: str = "") -> None:
+        if phase != self.phase:
+            log.info("%s: phase %s -> %s%s", self.name, self.phase, phase, f" ({why})" if why else "")
+            self.phase = phase
+            self.phase_log.append((now - self._epoch, phase))
+
+    def _clock(self, now: float) -> float:
+        """The NMPC's clock: seconds since the process started."""
+        return now - self._epoch
+
+    def _advance_phase(self, now: float, est: Estimate) -> None:
+        off = self.offboard
+        t = self._clock(now)
+        pos = est.state[0:3]
+        ctrl = self.ctrl_cfg
+        if off.state == "released":
+            self._set_phase("failsafe" if self.phase == "failsafe" else "released", now, off.reason)
+            return
+        if off.state == "landed":
+            if self.phase in ("landing", "descend"):
+                self._set_phase("landed", now, "disarmed on the ground")
+            return
+        if off.state == "landing":
+            if self.phase != "failsafe":
+                self._set_phase("landing", now, off.reason)
+            return
+        if not off.flying:
+            return
+        if est.health == "lost":
+            self._set_phase("failsafe", now, f"state estimate lost (mocap age {est.mocap_age_s:.2f} s)")
+            if self.config.mocap_lost_action == "hold":
+                off.request_hold(now)
+            else:
+                off.request_land(now)
+            return
+        if self._stop_requests and self.phase in _PHASES_FLYING and self.phase != "descend":
+            self._start_descent(now, pos, "stop requested")
+            return
+        if self.phase == "idle":
+            self._reference = MinimumJerkReference(pos, self.entry.start_m,
+                                                   peak_speed_m_s=self.config.takeoff_speed_m_s,
+                                                   a_max_m_s2=ctrl.a_max_m_s2, start_time_s=t + 0.2)
+            self._set_phase("takeoff", now, f"climbing to the start {np.round(self.entry.start_m, 2).tolist()}")
+        elif self.phase == "takeoff":
+            assert self._reference is not None
+            if t >= self._reference.end_time_s and np.linalg.norm(pos - self._reference.final_goal_m) \
+                    <= self.mission.goal_tolerance_m:
+                self._ready_since = now
+                self._set_phase("ready", now, "at the start")
+        elif self.phase == "ready":
+            start_at = self._team_start(now)
+            if start_at is not None and now >= start_at:
+                self._mission_t0 = start_at
+                ref = self.mission.reference
+                self._reference = MinimumJerkReference(
+                    self.entry.start_m, self.entry.goal_m, peak_speed_m_s=self.mission.peak_speed_m_s,
+                    a_max_m_s2=ctrl.a_max_m_s2, legs=ref.legs, hover_s=ref.hover_s,
+                    start_time_s=self._clock(start_at) + ref.start_delay_s)
+                self._set_phase("mission", now, f"mission clock starts at {start_at:.3f}")
+        elif self.phase == "mission":
+            assert self._reference is not None and self._mission_t0 is not None
+            if t >= self._reference.end_time_s + _GOAL_HOLD_S:
+                self._start_descent(now, pos, "mission complete")
+            elif now - self._mission_t0 >= self.mission.duration_s:
+                self._start_descent(now, pos, "mission duration limit")
+        elif self.phase == "descend":
+            assert self._land_target is not None and self._reference is not None
+            if t >= self._reference.end_time_s and np.linalg.norm(pos - self._land_target) <= 0.15:
+                self._set_phase("landing", now, "handing over to PX4's land mode")
+                off.request_land(now)
+
+    def _start_descent(self, now: float, pos: Array, why: str) -> None:
+        floor = float(self.mission.arena.min_m[2])
+        self._land_target = np.array([pos[0], pos[1], floor + self.config.land_handover_m])
+        self._reference = MinimumJerkReference(pos, self._land_target, peak_speed_m_s=self.config.takeoff_speed_m_s,
+                                               a_max_m_s2=self.ctrl_cfg.a_max_m_s2,
+                                               start_time_s=self._clock(now))
+        self._set_phase("descend", now, why)
+
+    def _team_start(self, now: float) -> float | None:
+        if self.config.start_at_unix_s is not None:
+            return self.config.start_at_unix_s
+        assert self._ready_since is not None
+        if self.table is None:
+            return now
+        phases = {r.vehicle_id: r.phase for r in self.table.report(now)}
+        others = [e.id for e in self.mission.vehicles if e.id != self.entry.id]
+        if all(phases.get(i) in (Phase.READY, Phase.MISSION) for i in others):
+            return now
+        if now - self._ready_since >= self.config.ready_timeout_s:
+            missing = [i for i in others if phases.get(i) not in (Phase.READY, Phase.MISSION)]
+            log.warning("%s: starting without vehicles %s after %.0f s", self.name, missing,
+                        self.config.ready_timeout_s)
+            return now
+        return None
+
+    # ------------------------------------------------------------------ control
+    def _others(self, now: float) -> list[Other]:
+        t_mission = 0.0 if self._mission_t0 is None else max(0.0, now - self._mission_t0)
+        others = list(self.table.others(now)) if self.table is not None else []
+        for k, obstacle in enumerate(self.mission.obstacles):
+            others.append(Other(pos_enu_m=np.asarray(obstacle.position_at(t_mission), dtype=float),
+                                vel_enu_m_s=np.asarray(obstacle.velocity_at(t_mission), dtype=float),
+                                radius_m=float(obstacle.radius_m), is_quadrotor=False,
+                                ident=obstacle.name or f"obstacle{k}"))
+        return others
+
+    def _control(self, now: float, est: Estimate) -> tuple[ControlOutput, Array, Array]:
+        t = self._clock(now)
+        reference = self._reference
+        if reference is None:  # landing requested before any phase reference: hold where we are
+            reference = MinimumJerkReference(est.state[0:3], est.state[0:3], peak_speed_m_s=1.0, a_max_m_s2=1.0)
+            self._reference = reference
+        if self.phase == "takeoff":  # from the ground: the floor limit follows the vehicle up
+            self.nmpc.lower_floor(float(est.state[2]) - 0.05)
+        elif self.phase in ("descend", "landing") and self._land_target is not None:
+            self.nmpc.lower_floor(float(self._land_target[2]) - 0.1)
+        else:
+            self.nmpc.lower_floor(None)
+        out = self.nmpc.step(t, est.state, reference, self._others(now))
+        self.counters[f"status_{out.status}"] += 1
+        ref_pos, ref_vel, _ = reference.sample(t)
+        return out, ref_pos[0], ref_vel[0]
+
+    def _send_setpoint(self, now: float, thrusts_n: Array, rates_frd: Array) -> tuple[float, Array]:
+        assert self.converter is not None
+        target = self.px4.status.system_id or self.entry.id + 1
+        if self.config.setpoint_mode == "actuator":
+            motors = self.converter.motor_commands(thrusts_n)
+            self.px4.send(actuator_message(self.px4.codec, time_usec=round(now * 1e6), target_system=target,
+                                           motor_commands=motors))
+            return math.nan, motors
+        collective = self.converter.collective(thrusts_n)
+        self.px4.send(attitude_rate_message(self.px4.codec, time_boot_ms=self.px4.time_boot_ms(now),
+                                            target_system=target, rates_frd_rad_s=rates_frd, thrust=collective))
+        return collective, np.full(4, math.nan)
+
+    # ------------------------------------------------------------------ outputs
+    def _broadcast(self, now: float, est: Estimate) -> None:
+        if self.channel is None or now - self._last_broadcast_s < 1.0 / self.config.neighbour_rate_hz:
+            return
+        if est.health == "initializing":
+            return
+        self._last_broadcast_s = now
+        quality = 100 if est.health == "ok" else (50 if est.health == "dropout" else -1)
+        self.channel.send(NeighbourState(vehicle_id=self.entry.id, t_s=now, pos_enu_m=est.state[0:3].copy(),
+                                         vel_enu_m_s=est.state[3:6].copy(), radius_m=self.entry.vehicle.radius_m,
+                                         quality=quality, phase=Phase(self.phase)))
+
+    def _log_row(self, now: float, est: Estimate, ref_pos: Array, ref_vel: Array, out: ControlOutput | None,
+                 rates: Array, collective: float, motors: Array, loop_dt_ms: float, latency_ms: float) -> None:
+        t_mission = (now - self._mission_t0) if self._mission_t0 is not None else math.nan
+        report = self.table.report(now) if self.table is not None else []
+        silent = sum(1 for r in report if r.status is NeighbourStatus.SILENT)
+        hazards = sum(1 for r in report if r.status is NeighbourStatus.HAZARD)
+        nan4 = [math.nan] * 4
+        row: list[Any] = [t_mission, now, self.phase, self.offboard.state, *est.state, est.health, est.mocap_age_s,
+                          float(np.max(est.pos_std_m)), *ref_pos, *ref_vel,
+                          *(out.thrusts_n if out is not None else nan4), *rates, collective, *motors]
+        if out is not None:
+            row += [out.solve_ms, out.status, out.sqp_iterations, out.n_constraints, out.min_h_m2, out.min_g,
+                    out.max_violation, ";".join(out.neighbours)]
+        else:
+            row += [math.nan, "", 0, 0, math.nan, math.nan, math.nan, ""]
+        row += [silent, hazards, loop_dt_ms, latency_ms]
+        self._table.writerow([_fmt(v) for v in row])
+        if now >= self._next_flush_s:
+            self._next_flush_s = now + _LOG_FLUSH_S
+            self._table_file.flush()
+
+    # ------------------------------------------------------------------ stopping
+    def _install_signals(self) -> None:
+        def handler(signum: int, frame: Any) -> None:
+            self._stop_requests += 1
+            log.warning("%s: %s received (%d): %s", self.name, signal.Signals(signum).name, self._stop_requests,
+                        "landing, then stopping" if self._stop_requests == 1 else "stopping now")
+
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                signal.signal(sig, handler)
+            except ValueError:  # not the main thread (tests): no signal handling
+                return
+
+    def summary(self) -> dict[str, Any]:
+        """What ``onboard.json`` holds."""
+        wall = time.time() - getattr(self, "_epoch", time.time())
+        ticks = self.loop_dt_ms.summary()["count"] or 0
+        return {
+            "vehicle": self.name,
+            "vehicle_id": self.entry.id,
+            "exit_reason": getattr(self, "exit_reason", "not started"),
+            "phase": self.phase,
+            "offboard_state": self.offboard.state,
+            "phases": [{"t_s": round(t, 3), "phase": p} for t, p in self.phase_log],
+            "offboard_transitions": [{"t_s": round(t - getattr(self, "_epoch", 0.0), 3), "from": a, "to": b}
+                                     for t, a, b in self.offboard.transitions],
+            "mission_t0_unix_s": getattr(self, "_mission_t0", None),
+            "setpoint_mode": self.config.setpoint_mode,
+            "control_rate_hz": self.ctrl_cfg.rate_hz,
+            "achieved_rate_hz": (ticks + 1) / wall if wall > 0 and ticks else None,
+            "loop_dt_ms": self.loop_dt_ms.summary() if hasattr(self, "loop_dt_ms") else None,
+            "latency_ms": self.latency_ms.summary() if hasattr(self, "latency_ms") else None,
+            "solve_ms": self.solve_ms.summary() if hasattr(self, "solve_ms") else None,
+            "build_s": self.build_s,
+            "counters": dict(self.counters),
+            "px4_counters": dict(self.px4.counters),
+            "link": {"rx_bytes": self.px4.link.rx_bytes, "tx_packets": self.px4.link.tx_packets},
+            "estimator_counters": dict(getattr(self.estimator, "counters", {})),
+            "neighbour_counters": dict(self.channel.counters) if self.channel is not None else {},
+            "neighbours": [r.as_row() for r in self.table.report(time.time())] if self.table is not None else [],
+        }
+
+    def close(self) -> None:
+        """Close every link and file, write ``onboard.json`` (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        if hasattr(self, "offboard"):
+            try:
+                with (self.out_dir / "onboard.json").open("w") as stream:
+                    json.dump(self.summary(), stream, indent=2, default=_json_default)
+                    stream.write("\n")
+            except OSError as exc:
+                log.error("%s: cannot write onboard.json: %s", self.name, exc)
+        for item in reversed(self._opened):
+            try:
+                item.close()
+            except Exception as exc:  # closing must not hide the summary
+                log.debug("close %r: %s", item, exc)
+        if hasattr(self, "selector"):
+            self.selector.close()
+        log.info("%s: onboard process stopped: %s", self.name, getattr(self, "exit_reason", ""))
+
+
+def _fmt(value: Any) -> str:
+    if isinstance(value, (float, np.floating)):
+        return "" if not math.isfinite(value) else format(float(value), ".6g")
+    return str(value)
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.floating):
+        return float(value) if math.isfinite(value) else None
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if hasattr(value, "__dict__"):
+        return {k: v for k, v in vars(value).items() if not k.startswith("_")}
+    return str(value)
+

@@ -1,0 +1,316 @@
+"""The onboard estimator: the velocity claim, gating, dropouts, latency and out-of-order samples, bad inputs."""
+
+from __future__ import annotations
+
+import logging
+import math
+import re
+
+import numpy as np
+import pytest
+
+from flightstack import frames
+from flightstack.config import ConfigError
+from flightstack.emulator.telemetry import specific_force_frd
+from flightstack.estimation.ekf import (
+    MODE_IMU,
+    MODE_MOCAP_ONLY,
+    Estimator,
+    EstimatorConfig,
+    MocapVerdict,
+    evaluate_velocity_rmse,
+    truth_trajectory,
+)
+from flightstack.model.quadrotor import hover_state
+
+#: Unix-time origin of the synthetic scenarios (the estimator runs on time.time() seconds).
+T0 = 1.7e9
+
+
+def hover_events(t_start: float, t_end: float, pos: np.ndarray, yaw_rad: float = 0.3, *, imu: bool = True,
+                 mocap: bool = True, latency_s: float = 0.012, seed: int = 0) -> list[tuple[float, str, tuple]]:
+    """IMU (200 Hz) and mocap (100 Hz, ``latency_s`` late) samples of a vehicle hovering at ``pos``, by arrival."""
+    rng = np.random.default_rng(seed)
+    state = hover_state(pos, yaw_rad)
+    events = []
+    if imu:
+        force = specific_force_frd(state, np.zeros(3))
+        for t in np.arange(t_start, t_end, 0.005):
+            events.append((t + 0.001, "imu", (t + 0.001, force + rng.normal(0, 0.05, 3), rng.normal(0, 0.005, 3))))
+    if mocap:
+        for t in np.arange(t_start, t_end, 0.01):
+            events.append((t + latency_s, "mocap", (t, pos + rng.normal(0, 5e-4, 3), state[6:10])))
+    return sorted(events, key=lambda e: e[0])
+
+
+def feed(est: Estimator, events: list[tuple[float, str, tuple]]) -> list[MocapVerdict]:
+    verdicts = []
+    for _, kind, args in events:
+        if kind == "imu":
+            est.on_imu(*args)
+        else:
+            verdicts.append(est.on_mocap(*args))
+    return verdicts
+
+
+POS = np.array([1.0, -2.0, 1.5])
+
+
+@pytest.fixture()
+def hovering() -> Estimator:
+    est = Estimator(EstimatorConfig())
+    feed(est, hover_events(T0, T0 + 1.0, POS))
+    return est
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# The measured claim
+
+
+def test_velocity_rmse_is_three_times_smaller_than_differentiated_mocap() -> None:
+    result = evaluate_velocity_rmse(duration_s=15.0, seed=0)
+    print(f"\nEKF velocity RMSE {result.ekf_vel_rmse_m_s:.4f} m/s, differentiated mocap {result.diff_vel_rmse_m_s:.4f}"
+          f" m/s (ratio {result.ratio:.1f}); EKF position RMSE {1000 * result.ekf_pos_rmse_m:.2f} mm, attitude RMS "
+          f"{result.ekf_att_rms_rad:.4f} rad, body-rate RMSE {result.ekf_rate_rmse_rad_s:.4f} rad/s; {result.counters}")
+    assert result.ticks > 1000
+    assert result.ratio >= 3.0
+    assert result.ekf_pos_rmse_m < 0.005
+    assert result.ekf_att_rms_rad < 0.005
+    assert result.ekf_rate_rmse_rad_s < 0.05
+    # Every sample of the lab model is plausible: none may be gated or lost to the history.
+    assert result.counters.get("gated", 0) == 0 and result.counters.get("stale", 0) == 0
+    assert result.counters["accepted"] > 1400
+
+
+def test_no_imu_mode_still_tracks() -> None:
+    result = evaluate_velocity_rmse(duration_s=8.0, seed=1, use_imu=False)
+    assert result.ekf_pos_rmse_m < 0.005
+    assert result.ekf_att_rms_rad < 0.01
+    assert result.ekf_vel_rmse_m_s < result.diff_vel_rmse_m_s
+    assert result.counters.get("gated", 0) == 0
+
+
+def test_truth_trajectory_is_consistent() -> None:
+    t = np.linspace(0.0, 10.0, 2001)
+    pos, vel, acc, q, omega = truth_trajectory(t)
+    np.testing.assert_allclose(np.gradient(pos, t, axis=0)[1:-1], vel[1:-1], atol=1e-3)
+    np.testing.assert_allclose(np.gradient(vel, t, axis=0)[1:-1], acc[1:-1], atol=1e-3)
+    acc_norm = np.linalg.norm(acc, axis=1)
+    assert 1.5 < np.sqrt(np.mean(acc_norm ** 2)) < 2.5 and np.max(acc_norm) < 3.0
+    # The thrust axis (body z) is along acceleration + gravity.
+    body_z = frames.quat_to_rotmat(q)[:, :, 2]
+    thrust = acc + np.array([0.0, 0.0, 9.81])
+    np.testing.assert_allclose(body_z, thrust / np.linalg.norm(thrust, axis=1, keepdims=True), atol=1e-9)
+    # Body rates integrate to the attitude.
+    dq = frames.quat_multiply(frames.quat_conjugate(q[:-1]), q[1:])
+    np.testing.assert_allclose(2.0 * dq[:, 1:] / np.diff(t)[:, None], 0.5 * (omega[:-1] + omega[1:]), atol=1e-3)
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Gating, re-initialization
+
+
+def test_a_2m_outlier_is_gated(hovering: Estimator) -> None:
+    est = hovering
+    assert est.estimate(T0 + 1.0).health == "ok"
+    before = est.estimate(T0 + 1.0).state
+    q = frames.quat_from_euler(0.0, 0.0, 0.3)
+    assert est.on_mocap(T0 + 0.995, POS + np.array([2.0, 0.0, 0.0]), q) == MocapVerdict.GATED
+    # An attitude outlier alone is gated too.
+    assert est.on_mocap(T0 + 0.996, POS, frames.quat_from_euler(0.0, 0.0, 1.3)) == MocapVerdict.GATED
+    after = est.estimate(T0 + 1.0)
+    assert est.counters["gated"] == 2
+    np.testing.assert_allclose(after.state[0:3], before[0:3], atol=1e-6)
+    np.testing.assert_allclose(after.state[0:3], POS, atol=0.002)
+    feed(est, hover_events(T0 + 1.0, T0 + 1.2, POS, seed=3))
+    assert est.estimate(T0 + 1.2).health == "ok"
+    assert est.counters["gated"] == 2
+
+
+def test_persistent_jump_reinitializes_from_mocap(hovering: Estimator, caplog: pytest.LogCaptureFixture) -> None:
+    est = hovering
+    moved = POS + np.array([2.0, 0.0, 0.0])
+    with caplog.at_level(logging.WARNING, logger="flightstack.estimation.ekf"):
+        verdicts = feed(est, hover_events(T0 + 1.0, T0 + 1.6, moved, seed=4))
+    first_reinit = verdicts.index(MocapVerdict.REINITIALIZED)
+    assert set(verdicts[:first_reinit]) == {MocapVerdict.GATED}
+    # Gated for reinit_after_s (0.3 s at 100 Hz) before re-initializing, then accepted.
+    assert 29 <= first_reinit <= 32
+    assert set(verdicts[first_reinit + 1:]) == {MocapVerdict.ACCEPTED}
+    assert any("RE-INITIALIZING" in r.getMessage() for r in caplog.records)
+    e = est.estimate(T0 + 1.6)
+    assert e.health == "ok"
+    np.testing.assert_allclose(e.state[0:3], moved, atol=0.003)
+    np.testing.assert_allclose(e.state[3:6], 0.0, atol=0.05)
+    assert est.counters["reinitialized"] == 1
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Dropouts
+
+
+@pytest.mark.parametrize("imu", [True, False])
+def test_dropout_then_lost_then_ok(imu: bool) -> None:
+    est = Estimator()
+    feed(est, hover_events(T0, T0 + 1.0, POS, imu=imu))
+    assert est.estimate(T0 + 1.0).health == "ok"
+    # Mocap stops; the IMU (if any) goes on. The control loop asks for an estimate every 10 ms.
+    imu_events = hover_events(T0 + 1.0, T0 + 1.8, POS, imu=imu, mocap=False, seed=5)
+    last_capture = T0 + 0.99
+    health, pos_std = [], []
+    for t in np.arange(T0 + 1.0, T0 + 1.8, 0.01):
+        feed(est, [ev for ev in imu_events if t - 0.01 < ev[0] <= t])
+        e = est.estimate(t)
+        assert e.mocap_age_s == pytest.approx(t - last_capture, abs=1e-6)
+        assert e.mode == (MODE_IMU if imu else MODE_MOCAP_ONLY)
+        expected = "lost" if e.mocap_age_s > 0.5 else "dropout" if e.mocap_age_s > 0.1 else "ok"
+        assert e.health == expected
+        health.append(e.health)
+        pos_std.append(e.pos_std_m[0])
+    assert health.count("ok") >= 9 and health.count("dropout") >= 39 and health.count("lost") >= 29
+    assert np.all(np.diff(pos_std) > 0.0)  # the covariance grows by itself
+    final = est.estimate(T0 + 1.8)
+    assert final.health == "lost"
+    error = np.abs(final.state[0:3] - POS)
+    assert np.all(error < 3.0 * final.pos_std_m)  # the covariance accounts for the drift
+    if imu:
+        assert np.all(error < 0.02)
+    # Mocap comes back at the same place: accepted at once.
+    verdicts = feed(est, hover_events(T0 + 1.8, T0 + 2.0, POS, imu=imu, seed=6))
+    assert set(verdicts) == {MocapVerdict.ACCEPTED}
+    e = est.estimate(T0 + 2.0)
+    assert e.health == "ok"
+    assert e.pos_std_m[0] < 0.002
+
+
+def test_imu_loss_switches_to_mocap_only_and_back(caplog: pytest.LogCaptureFixture) -> None:
+    est = Estimator()
+    feed(est, hover_events(T0, T0 + 1.0, POS))
+    assert est.estimate(T0 + 1.0).mode == MODE_IMU
+    with caplog.at_level(logging.INFO, logger="flightstack.estimation.ekf"):
+        verdicts = feed(est, hover_events(T0 + 1.0, T0 + 1.5, POS, imu=False, seed=7))
+        assert est.estimate(T0 + 1.5).mode == MODE_MOCAP_ONLY
+        assert est.counters["switch_to_mocap_only"] == 1
+        feed(est, hover_events(T0 + 1.5, T0 + 2.0, POS, seed=8))
+    assert set(verdicts) == {MocapVerdict.ACCEPTED}
+    e = est.estimate(T0 + 2.0)
+    assert e.mode == MODE_IMU and e.health == "ok"
+    assert est.counters["switch_to_imu"] == 1
+    messages = [r.getMessage() for r in caplog.records]
+    assert any("mocap-only" in m for m in messages) and any("IMU-driven" in m for m in messages)
+    np.testing.assert_allclose(e.state[0:3], POS, atol=0.003)
+    np.testing.assert_allclose(e.state[3:6], 0.0, atol=0.02)
+
+
+def test_starts_without_imu() -> None:
+    est = Estimator()
+    assert est.estimate(T0).health == "initializing"
+    verdicts = feed(est, hover_events(T0, T0 + 0.5, POS, imu=False))
+    assert verdicts[0] == MocapVerdict.INITIALIZED
+    assert est.estimate(T0 + 0.03).health in ("initializing", "ok")
+    e = est.estimate(T0 + 0.5)
+    assert e.mode == MODE_MOCAP_ONLY and e.health == "ok"
+    np.testing.assert_allclose(e.state[0:3], POS, atol=0.002)
+    np.testing.assert_allclose(frames.quat_to_euler(e.state[6:10])[2], 0.3, atol=0.005)
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Latency and ordering
+
+
+def test_out_of_order_samples_within_the_history_give_the_in_order_result() -> None:
+    events = [e for e in hover_events(T0, T0 + 1.0, POS, latency_s=0.008) if e[0] < T0 + 0.8]
+    in_order = Estimator()
+    feed(in_order, events)
+    # Hold back every 7th mocap sample and deliver it 60 ms later, after newer samples.
+    delayed = []
+    for k, (arrival, kind, args) in enumerate(events):
+        if kind == "mocap" and k % 7 == 0 and k > 20:
+            arrival += 0.06
+        delayed.append((arrival, kind, args))
+    delayed.sort(key=lambda e: e[0])
+    late = Estimator()
+    verdicts = feed(late, delayed)
+    assert late.counters["out_of_order"] > 5
+    assert set(verdicts[1:]) == {MocapVerdict.ACCEPTED}
+    t = T0 + 0.8
+    np.testing.assert_allclose(late.estimate(t).state, in_order.estimate(t).state, atol=1e-9)
+    np.testing.assert_allclose(late.estimate(t).pos_std_m, in_order.estimate(t).pos_std_m, rtol=1e-6)
+
+
+def test_samples_older_than_the_history_are_stale(hovering: Estimator) -> None:
+    est = hovering
+    q = frames.quat_from_euler(0.0, 0.0, 0.3)
+    assert est.on_mocap(T0 + 0.3, POS, q) == MocapVerdict.STALE
+    last_capture = [args[0] for _, kind, args in hover_events(T0, T0 + 1.0, POS) if kind == "mocap"][-1]
+    assert est.on_mocap(last_capture, POS, q) == MocapVerdict.DUPLICATE  # the same frame received twice
+    assert est.counters["stale"] == 1 and est.counters["duplicate"] == 1
+    assert not est.on_imu(T0 + 0.5, [0, 0, -9.81], [0, 0, 0])
+    assert est.counters["imu_out_of_order"] == 1
+
+
+def test_latency_is_compensated() -> None:
+    """A vehicle moving at constant velocity: the estimate at the tick leads the newest capture by the latency."""
+    est = Estimator()
+    vel = np.array([1.0, -0.5, 0.2])
+    rng = np.random.default_rng(9)
+    q = np.array([1.0, 0.0, 0.0, 0.0])
+    events = []
+    for t in np.arange(0.0, 2.0, 0.005):
+        events.append((T0 + t + 0.001, "imu", (T0 + t + 0.001, np.array([0.0, 0.0, -9.81]) + rng.normal(0, 0.05, 3),
+                                               rng.normal(0, 0.005, 3))))
+    for t in np.arange(0.0, 2.0, 0.01):
+        events.append((T0 + t + 0.02, "mocap", (T0 + t, POS + vel * t + rng.normal(0, 5e-4, 3), q)))
+    t_tick = T0 + 2.005  # the newest capture that has arrived is that of T0 + 1.98
+    feed(est, sorted((ev for ev in events if ev[0] <= t_tick), key=lambda e: e[0]))
+    e = est.estimate(t_tick)
+    assert e.mocap_age_s == pytest.approx(0.025, abs=1e-5)
+    np.testing.assert_allclose(e.state[0:3], POS + vel * 2.005, atol=0.002)
+    np.testing.assert_allclose(e.state[3:6], vel, atol=0.01)
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Bad inputs, estimate() robustness, configuration
+
+
+def test_non_finite_and_malformed_inputs_are_rejected(hovering: Estimator) -> None:
+    est = hovering
+    before = est.estimate(T0 + 1.0).state
+    q = frames.quat_from_euler(0.0, 0.0, 0.3)
+    assert est.on_mocap(T0 + 0.995, [math.nan, 0.0, 0.0], q) == MocapVerdict.NON_FINITE
+    assert est.on_mocap(math.inf, POS, q) == MocapVerdict.NON_FINITE
+    assert est.on_mocap(T0 + 0.995, POS, [1.0, 0.0, math.nan, 0.0]) == MocapVerdict.NON_FINITE
+    assert est.on_mocap(T0 + 0.995, POS, [2.0, 0.0, 0.0, 0.0]) == MocapVerdict.NON_UNIT
+    assert est.on_mocap(T0 + 0.995, [1.0, 2.0], q) == MocapVerdict.INVALID
+    assert est.on_mocap("soon", POS, q) == MocapVerdict.INVALID
+    assert not est.on_imu(T0 + 1.1, [0.0, math.nan, -9.81], [0.0, 0.0, 0.0])
+    assert not est.on_imu(T0 + 1.1, [0.0, -9.81], [0.0, 0.0, 0.0])
+    assert est.counters["non_finite"] == 3 and est.counters["non_unit"] == 1 and est.counters["invalid"] == 2
+    assert est.counters["imu_non_finite"] == 1 and est.counters["imu_invalid"] == 1
+    np.testing.assert_array_equal(est.estimate(T0 + 1.0).state, before)
+    assert not est.on_mocap(T0 + 0.995, [math.nan, 0.0, 0.0], q).accepted
+
+
+def test_estimate_never_raises(hovering: Estimator, monkeypatch: pytest.MonkeyPatch) -> None:
+    fresh = Estimator().estimate(T0)
+    assert fresh.health == "initializing" and fresh.mode == "none" and fresh.mocap_age_s == math.inf
+    est = hovering
+    for t in (math.nan, math.inf, -math.inf, 0.0, T0 + 1e6, "garbage"):
+        e = est.estimate(t)  # type: ignore[arg-type]
+        assert np.all(np.isfinite(e.state)), t
+        assert e.health in ("ok", "dropout", "lost")
+    far = est.estimate(T0 + 1e6)
+    assert far.health == "lost" and np.all(np.isfinite(far.pos_std_m))
+    # An internal failure is logged and reported as "lost", not raised into the control loop.
+    monkeypatch.setattr(est, "_predict", lambda *a: 1 / 0)
+    e = est.estimate(T0 + 1.01)
+    assert e.health == "lost"
+    np.testing.assert_allclose(e.state[0:3], POS, atol=0.002)
+
+
+@pytest.mark.parametrize(("key", "value"), [("history_s", -1.0), ("dropout_after_s", math.nan), ("lost_after_s", 0.05),
+                                            ("gate_probability", 1.0), ("init_samples", 0), ("mocap_pos_std_m", 0.0),
+                                            ("imu_timeout_s", "0.1"), ("init_samples", 2.5)])
+def test_config_is_validated(key: str, value: object) -> None:
+    with pytest.raises(ConfigError, match=re.escape(f"estimator.{key}")):
+        EstimatorConfig(**{key: value})

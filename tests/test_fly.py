@@ -1,0 +1,122 @@
+"""End to end: ``flightstack fly`` runs the emulator and one onboard process per vehicle as separate OS processes
+over real UDP; judged on the emulator's ground truth."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from flightstack.comms.mavlink import read_tlog
+from flightstack.fly import FlyConfig, fly
+
+ROOT = Path(__file__).resolve().parents[1]
+VEHICLE_FILE = ROOT / "vehicles" / "voxl2_quad.yaml"
+
+pytestmark = pytest.mark.slow
+
+
+def _mission(path: Path, *, vehicles: list[tuple[list[float], list[float]]], legs: int, obstacles: str = "",
+             duration_s: float = 40.0) -> Path:
+    lines = [
+        f"name: {path.stem}",
+        f"duration_s: {duration_s}",
+        f"vehicle_file: {VEHICLE_FILE}",
+        "arena: {min_m: [-5, -5, 0], max_m: [5, 5, 4]}",
+        "controller: {detection_range_quad_m: auto, detection_range_obstacle_m: auto}",
+        f"reference: {{legs: {legs}, hover_s: 1.0, peak_speed_m_s: 1.0}}",
+        "vehicles:",
+    ]
+    for k, (start, goal) in enumerate(vehicles):
+        lines.append(f"  - {{id: {k}, start_m: {start}, goal_m: {goal}}}")
+    if obstacles:
+        lines += ["obstacles:", obstacles]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def _truth(run_dir: Path) -> tuple[list[str], np.ndarray]:
+    with (run_dir / "emulator" / "ground_truth.csv").open() as stream:
+        reader = csv.reader(stream)
+        header = next(reader)
+        rows = np.array([[float(v) for v in row] for row in reader])
+    return header, rows
+
+
+def test_two_vehicles_swap_in_rate_mode(tmp_path):
+    mission = _mission(tmp_path / "swap.yaml", vehicles=[([-1.5, 0.1, 1.2], [1.5, 0.1, 1.2]),
+                                                         ([1.5, -0.1, 1.4], [-1.5, -0.1, 1.4])], legs=2)
+    summary = fly(FlyConfig(mission_path=mission, out_dir=tmp_path / "run"))
+    run = tmp_path / "run"
+    assert summary["collisions"] == 0 and summary["violations"] == 0, summary["events"]
+    assert summary["all_legs_completed"], summary["legs_completed"]
+    assert summary["processes"] == {"emulator": 0, "v0": 0, "v1": 0}
+    for k in (0, 1):
+        folder = run / f"vehicle{k}"
+        onboard = json.loads((folder / "onboard.json").read_text())
+        assert onboard["exit_reason"] == "landed"
+        phases = [p["phase"] for p in onboard["phases"]]
+        assert phases == ["takeoff", "ready", "mission", "descend", "landing", "landed"]
+        assert onboard["achieved_rate_hz"] > 0 and onboard["latency_ms"]["p99"] is not None
+        assert onboard["neighbour_counters"]["accepted"] > 0
+        with (folder / f"vehicle_{k}.csv").open() as stream:
+            rows = list(csv.DictReader(stream))
+        flying = [r for r in rows if r["phase"] == "mission"]
+        assert flying and all(r["status"] for r in flying)
+        assert any(f"v{1 - k}" in r["neighbours"] for r in flying)  # the other vehicle was in its constraints
+        sent = read_tlog(folder / "px4.tlog")
+        kinds = {m.get_type() for _, m in sent}
+        assert {"SET_ATTITUDE_TARGET", "ODOMETRY", "HEARTBEAT", "COMMAND_LONG", "COMMAND_ACK"} <= kinds
+        # Neighbour traffic never goes to the autopilot: every ODOMETRY on the PX4 link is this vehicle's own.
+        assert all(m.get_srcSystem() == k + 1 for _, m in sent if m.get_type() == "ODOMETRY")
+    header, truth = _truth(run)
+    for k in (0, 1):
+        assert truth[-1, header.index(f"v{k}_armed")] == 0.0
+        assert truth[-1, header.index(f"v{k}_pos_z_m")] < 0.1
+    for name in ("summary.json", "distances.png", "paths.png", "emulator/summary.json", "emulator/vehicle0_api.tlog"):
+        assert (run / name).exists(), name
+
+
+def test_actuator_mode_through_the_legacy_autopilot(tmp_path):
+    mission = _mission(tmp_path / "hop.yaml", vehicles=[([0.0, 0.0, 1.0], [1.5, 0.5, 1.3])], legs=1)
+    summary = fly(FlyConfig(mission_path=mission, out_dir=tmp_path / "run", setpoint_mode="actuator"))
+    assert summary["collisions"] == 0 and summary["all_legs_completed"], summary
+    assert summary["processes"] == {"emulator": 0, "v0": 0}
+    sent = {m.get_type() for _, m in read_tlog(tmp_path / "run" / "vehicle0" / "px4.tlog")}
+    assert "SET_ACTUATOR_CONTROL_TARGET" in sent and "SET_ATTITUDE_TARGET" not in sent
+    emu = json.loads((tmp_path / "run" / "emulator" / "summary.json").read_text())
+    assert emu["vehicle_counters"]["v0"].get("actuator_targets_ignored", 0) == 0
+
+
+def test_killed_onboard_process_fails_safe_and_the_others_fly_on(tmp_path):
+    mission = _mission(tmp_path / "three.yaml", vehicles=[([-1.5, 0.0, 1.2], [1.5, 0.0, 1.2]),
+                                                          ([0.0, -1.5, 1.4], [0.0, 1.5, 1.4]),
+                                                          ([1.2, 1.2, 1.6], [-1.2, -1.2, 1.6])], legs=2)
+    summary = fly(FlyConfig(mission_path=mission, out_dir=tmp_path / "run", kill=((1, 2.0),)))
+    run = tmp_path / "run"
+    assert summary["collisions"] == 0, summary["events"]
+    assert summary["processes"]["v1"] == -9 and summary["processes"]["emulator"] == 0
+    assert summary["processes"]["v0"] == 0 and summary["processes"]["v2"] == 0
+    assert summary["legs_completed"]["v0"] == 2 and summary["legs_completed"]["v2"] == 2
+    header, truth = _truth(run)
+    # v1's autopilot lost its setpoint stream and its vision input: PX4's failsafe landed and disarmed it.
+    assert truth[-1, header.index("v1_armed")] == 0.0
+    assert truth[-1, header.index("v1_pos_z_m")] < 0.1
+    modes = set(truth[:, header.index("v1_main_mode")].astype(int).tolist())
+    assert 4 in modes  # AUTO (land / hold)
+    # The others saw v1 go silent and kept it in their constraints as a growing, then persistent, hazard.
+    for k in (0, 2):
+        with (run / f"vehicle{k}" / f"vehicle_{k}.csv").open() as stream:
+            rows = list(csv.DictReader(stream))
+        assert any(int(r["silent"] or 0) + int(r["hazards"] or 0) > 0 for r in rows)
+
+
+def test_fly_command_line_help():
+    out = subprocess.run([sys.executable, "-m", "flightstack", "fly", "--help"], capture_output=True, text=True,
+                         check=True)
+    assert "--setpoints" in out.stdout and "--kill" in out.stdout
