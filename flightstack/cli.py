@@ -236,6 +236,93 @@ def _cmd_bench_campaign(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---------------------------------------------------------------- lab tools (site, relay, preflight, service, replay)
+def _cmd_mocap_relay(args: argparse.Namespace) -> int:
+    import datetime
+
+    from flightstack.lab.relay import MocapRelay, RelayError
+    from flightstack.lab.site import load_site
+
+    site = load_site(args.site)
+    logging.getLogger("flightstack.lab.relay").setLevel(logging.INFO)
+    try:
+        relay = MocapRelay(site, vehicle_ids=args.vehicles, report_every_s=args.report_every)
+    except RelayError as exc:
+        print(f"flightstack mocap-relay: {exc}", file=sys.stderr)
+        return 2
+    previous = {sig: signal.signal(sig, lambda signum, frame: relay.stop()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        summary = relay.run(duration_s=args.duration)
+    finally:
+        relay.close()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    path = args.summary or Path("runs") / f"mocap-relay-{site.name}-{stamp}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(summary, indent=2) + "\n")
+    for body, b in summary["bodies"].items():
+        lat = b["latency_ms"]
+        print(f"{body} -> {b['destination']}: {b['sent']} poses, {b['rate_hz'] or 0:.1f} Hz, latency median "
+              f"{lat['median'] or math.nan:.1f} ms, p95 {lat['p95'] or math.nan:.1f} ms")
+    print(f"summary: {path}")
+    if summary["error"]:
+        print(f"flightstack mocap-relay: {summary['error']}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _cmd_preflight(args: argparse.Namespace) -> int:
+    from flightstack.config import load_mission
+    from flightstack.lab.preflight import format_report, run_preflight
+    from flightstack.lab.site import load_site
+
+    site = load_site(args.site)
+    mission = load_mission(args.mission) if args.mission is not None else None
+    report = run_preflight(site, args.vehicle, mission, skip=tuple(args.skip), duration_s=args.duration)
+    print(json.dumps(report.as_dict(), indent=2) if args.json else format_report(report))
+    return 0 if report.ok else 1
+
+
+def _cmd_install_service(args: argparse.Namespace) -> int:
+    from flightstack.config import load_mission
+    from flightstack.lab.service import install_commands, onboard_unit, unit_name
+    from flightstack.lab.site import load_site
+
+    site = load_site(args.site)
+    mission = load_mission(args.mission) if args.mission is not None else None
+    text = onboard_unit(site, args.vehicle, mission, user=args.user, flightstack=args.flightstack,
+                        runs_dir=args.runs_dir, missions_dir=args.missions_dir, realtime=not args.no_realtime,
+                        rt_priority=args.rt_priority)
+    name = unit_name(args.vehicle, mission)
+    if args.output is None:
+        print(text, end="")
+        print("\n".join(["# save it as " + name + ", then:", *install_commands(name, name)]), file=sys.stderr)
+        return 0
+    args.output.parent.mkdir(parents=True, exist_ok=True)
+    args.output.write_text(text)
+    print(f"wrote {args.output}; it is not installed. To install and use it:")
+    print("\n".join(f"  {c}" for c in install_commands(name, args.output)))
+    return 0
+
+
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from flightstack.config import load_mission
+    from flightstack.sim.replay import ReplayError, load_run, write_replay
+
+    mission = load_mission(args.mission) if args.mission is not None else None
+    try:
+        result = write_replay(load_run(args.run_dir, mission), args.out or args.run_dir / "replay.gif",
+                              fps=args.fps, speed=args.speed)
+    except ReplayError as exc:
+        print(f"flightstack replay: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {result['path']}: {result['frames']} frames, {result['t_start_s']:.1f}..{result['t_end_s']:.1f} s"
+          f" of run time, {result['violation_frames']} frames with pairs closer than required")
+    return 0
+# ---------------------------------------------------------------- end of lab tools
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``flightstack`` argument parser with all subcommands."""
     parser = argparse.ArgumentParser(prog="flightstack", description=__doc__.splitlines()[0])
@@ -369,6 +456,51 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--workers", type=int, default=1, help="worker processes (one speed each)")
     e.add_argument("--no-progress", action="store_true", help="no progress bar")
     e.set_defaults(func=_cmd_experiment_detection_range)
+    # ------------------------------------------------------------ lab tools (site, relay, preflight, service, replay)
+    p = sub.add_parser("mocap-relay", help="ground PC: read the site's mocap system and send each vehicle its pose "
+                                           "(ATT_POS_MOCAP over UDP)")
+    p.add_argument("--site", type=Path, required=True, help="site YAML file (sites/*.yaml)")
+    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds (default: Ctrl-C)")
+    p.add_argument("--vehicles", type=int, nargs="+", default=None, help="vehicle ids to serve (default: all)")
+    p.add_argument("--report-every", type=float, default=5.0, help="seconds between rate/latency log lines")
+    p.add_argument("--summary", type=Path, default=None,
+                   help="JSON summary file (default runs/mocap-relay-<site>-<time>.json)")
+    p.set_defaults(func=_cmd_mocap_relay)
+
+    p = sub.add_parser("preflight", help="check a vehicle's PX4, mocap, vision fusion, neighbour channel, clock and "
+                                         "CPU headroom before flying in a site")
+    p.add_argument("--site", type=Path, required=True, help="site YAML file")
+    p.add_argument("--vehicle", type=int, required=True, help="the vehicle's id")
+    p.add_argument("--mission", type=Path, default=None, help="mission file (thrust curve, controller, team)")
+    p.add_argument("--duration", type=float, default=None, help="observation window (s; default from the site)")
+    p.add_argument("--skip", action="append", default=[], choices=("cpu", "neighbours"),
+                   help="leave a check out (repeatable)")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.set_defaults(func=_cmd_preflight)
+
+    p = sub.add_parser("install-service", help="write a systemd unit for a vehicle's onboard process (not installed)")
+    p.add_argument("--site", type=Path, required=True, help="site YAML file")
+    p.add_argument("--vehicle", type=int, required=True, help="the vehicle's id")
+    p.add_argument("--mission", type=Path, default=None,
+                   help="mission file (default: a template unit, the mission named by the instance)")
+    p.add_argument("--output", type=Path, default=None, help="unit file to write (default: standard output)")
+    p.add_argument("--user", default=None, help="account the onboard process runs as (default: you)")
+    p.add_argument("--flightstack", type=Path, default=None,
+                   help="the flightstack script (default: this virtual environment's)")
+    p.add_argument("--runs-dir", type=Path, default=None, help="run folders (default /var/lib/flightstack/runs)")
+    p.add_argument("--missions-dir", type=Path, default=None, help="missions folder of a template unit")
+    p.add_argument("--rt-priority", type=int, default=50, help="SCHED_FIFO priority (1..99)")
+    p.add_argument("--no-realtime", action="store_true", help="no real-time scheduling (containers)")
+    p.set_defaults(func=_cmd_install_service)
+
+    p = sub.add_parser("replay", help="animation of a sim or fly run folder (GIF, or MP4 with ffmpeg)")
+    p.add_argument("run_dir", type=Path, help="run folder of flightstack sim or flightstack fly")
+    p.add_argument("--out", type=Path, default=None, help="FILE.gif or FILE.mp4 (default RUN_DIR/replay.gif)")
+    p.add_argument("--fps", type=float, default=10.0, help="frames per second")
+    p.add_argument("--speed", type=float, default=1.0, help="run seconds per animation second")
+    p.add_argument("--mission", type=Path, default=None, help="the run's mission file (exact sizes and ranges)")
+    p.set_defaults(func=_cmd_replay)
+    # ------------------------------------------------------------ end of lab tools
     return parser
 
 

@@ -61,6 +61,8 @@ _API_BASE, _GCS_REMOTE, _API_LOCAL_BASE, _GCS_LOCAL_BASE, _MOCAP_BASE, _NEIGHBOU
     14540, 14550, 14580, 18570, 14640, 14700)
 _PORT_OFFSETS = (0, 1000, 2000, 3000, 4000, 5000, 6000, 7000)
 _GRACE_S = 30.0
+_GOAL_WAIT_S = 10.0  # the onboard process waits at most this long for its final goal (OnboardConfig.goal_wait_s)
+_LOAD_TIMEOUT_S = 60.0
 _STOP_EMULATOR_S = 20.0
 _POLL_S = 0.2
 _PR_SET_PDEATHSIG = 1
@@ -235,7 +237,6 @@ def fly(config: FlyConfig) -> dict[str, Any]:
                          *config.emulator_args]
         if config.setpoint_mode == "actuator":
             emulator_argv.append("--legacy-actuator")
-        start("emulator", emulator_argv, emulator_dir)
         peers = [f"{config.host}:{_NEIGHBOUR_BASE + offset + k}" for k in range(n)]
         for k, entry in enumerate(mission.vehicles):
             folder = run_dir / f"vehicle{entry.id}"
@@ -249,6 +250,10 @@ def fly(config: FlyConfig) -> dict[str, Any]:
                 argv += ["--neighbours", f"peers:bind={own}," + ",".join(p for p in peers if p != own),
                          "--key-file", str(key_path)]
             start(vehicle_name(entry.id), argv, folder, entry.id)
+        # The onboard processes start first: importing and loading the controller takes each a few seconds of
+        # CPU, which would otherwise starve the real-time emulator while the vehicles take off.
+        _wait_until_loaded(children, run_dir, _LOAD_TIMEOUT_S)
+        start("emulator", emulator_argv, emulator_dir)
         interrupted = _supervise(children, ground, config, launch, limit_s, run_dir)
     finally:
         _stop_all(children, ground)
@@ -262,7 +267,7 @@ def _supervise(children: list[_Child], ground: _GroundStation, config: FlyConfig
                run_dir: Path) -> bool:
     """Wait for the mission to end; returns whether it was interrupted (Ctrl-C)."""
     onboard = [c for c in children if c.vehicle_id is not None]
-    emulator = children[0]
+    emulator = next(c for c in children if c.vehicle_id is None)
     kills = dict(config.kill)
     interrupted = False
     stop_sent_s: float | None = None
@@ -325,6 +330,20 @@ def _supervise(children: list[_Child], ground: _GroundStation, config: FlyConfig
     finally:
         if previous is not None:
             signal.signal(signal.SIGINT, previous)
+
+
+def _wait_until_loaded(children: list[_Child], run_dir: Path, timeout_s: float) -> None:
+    """Wait until every onboard process has opened its vehicle table (imports done, controller loaded)."""
+    deadline = time.time() + timeout_s
+    pending = {c.vehicle_id: c for c in children if c.vehicle_id is not None}
+    while pending and time.time() < deadline:
+        for vid, child in list(pending.items()):
+            if (run_dir / f"vehicle{vid}" / f"vehicle_{vid}.csv").exists() or child.process.poll() is not None:
+                del pending[vid]
+        time.sleep(0.1)
+    if pending:
+        log.warning("onboard processes %s not ready after %.0f s; starting the emulator anyway", sorted(pending),
+                    timeout_s)
 
 
 def _mission_t0_from_table(path: Path) -> float | None:
@@ -449,23 +468,25 @@ def summarize_run(run_dir: str | os.PathLike[str], mission: MissionConfig, *, ch
                                    hover_s=ref_cfg.hover_s, start_time_s=t0_world + ref_cfg.start_delay_s)
         pos = truth[:, cols]
         done = 0
-        for k, (_, t_end) in enumerate(ref.leg_windows_s()):
+        windows = ref.leg_windows_s()
+        for k, (t_start, t_end) in enumerate(windows):
+            # Leg k counts once the vehicle reached its end point before the next leg's motion ended (a vehicle
+            # that gave way arrives late, but must not skip the turn), or by the end of the mission for the last.
             end_point = ref.goal_m if k % 2 == 0 else ref.start_m
-            window = (t_truth >= t_end) & (t_truth <= t_end + ref_cfg.hover_s + 1.0)
+            until = windows[k + 1][1] if k + 1 < len(windows) else t_end + _GOAL_WAIT_S
+            window = (t_truth >= t_start) & (t_truth <= until)
             if np.any(window) and np.min(np.linalg.norm(pos[window] - end_point, axis=1)) \
                     <= mission.goal_tolerance_m:
                 done += 1
         legs_completed[name] = done
         if not leg_windows:
             leg_windows = ref.leg_windows_s()
-        after = t_truth >= ref.end_time_s
         dist = np.linalg.norm(pos - ref.final_goal_m, axis=1)
-        at_end = (t_truth >= ref.end_time_s) & (t_truth <= ref.end_time_s + 1.0)
-        reached = bool(np.any(at_end)) and float(np.max(dist[at_end])) <= mission.goal_tolerance_m
-        goals_reached += int(reached)
-        hits = np.flatnonzero(after & (dist <= mission.goal_tolerance_m))
-        time_to_goal.append(float(t_truth[hits[0]] - t0_world) if reached and hits.size else None)
-        goal_distance.append(float(dist[at_end][-1]) if np.any(at_end) else None)
+        waiting = (t_truth >= ref.end_time_s) & (t_truth <= ref.end_time_s + _GOAL_WAIT_S)
+        hits = np.flatnonzero(waiting & (dist <= mission.goal_tolerance_m))
+        goals_reached += int(hits.size > 0)
+        time_to_goal.append(float(t_truth[hits[0]] - t0_world) if hits.size else None)
+        goal_distance.append(float(np.min(dist[waiting])) if np.any(waiting) else None)
 
     solve: list[float] = []
     statuses: dict[str, int] = {}

@@ -52,6 +52,7 @@ from flightstack.bridge.setpoints import (
     SETPOINT_MODES,
     SetpointConverter,
     actuator_message,
+    attitude_message,
     attitude_rate_message,
     body_rates_frd,
     vision_odometry_message,
@@ -132,8 +133,14 @@ class OnboardConfig:
         Height above the floor at which PX4's land mode takes over, m.
     takeoff_speed_m_s : float
         Peak speed of the takeoff and descent references, m/s.
+    goal_wait_s : float
+        After the reference has ended, how long the vehicle may take to reach its final goal (it descends once it
+        has held the goal for a second, or when this time is up), s.
     rate_lookahead_s : float
-        Body-rate setpoint taken this far ahead on the NMPC's plan, s.
+        Body-rate setpoint taken this far ahead on the NMPC's plan, s. PX4's rate loop lags the plan, and the
+        measurement is 10-20 ms old: taken at the plan's start (0 s) the setpoint never tilts the vehicle, at
+        10 ms the loop oscillates, from 30 ms on it tracks within 2 cm even with 20 ms of state delay (measured
+        in ``tests/test_bridge.py::test_rate_setpoints_fly_the_nmpc_plan_through_the_emulated_rate_loop``).
     vision_rate_hz : float
         Largest rate at which mocap poses are forwarded to PX4, Hz.
     imu_rate_hz : float
@@ -160,7 +167,8 @@ class OnboardConfig:
     mocap_lost_action: str = "land"
     land_handover_m: float = 0.3
     takeoff_speed_m_s: float = 0.8
-    rate_lookahead_s: float = 0.02
+    goal_wait_s: float = 10.0
+    rate_lookahead_s: float = 0.05
     vision_rate_hz: float = 50.0
     imu_rate_hz: float = 100.0
     neighbour_rate_hz: float = 50.0
@@ -187,8 +195,8 @@ class OnboardConfig:
         if self.mission.n_vehicles > 1 and self.neighbours is None:
             raise ConfigError("a team mission needs the neighbour channel", key_path="neighbours",
                               allowed=f"e.g. {NEIGHBOUR_MCAST}")
-        for key in ("ready_timeout_s", "land_handover_m", "takeoff_speed_m_s", "vision_rate_hz", "imu_rate_hz",
-                    "neighbour_rate_hz"):
+        for key in ("ready_timeout_s", "land_handover_m", "takeoff_speed_m_s", "goal_wait_s", "vision_rate_hz",
+                    "imu_rate_hz", "neighbour_rate_hz"):
             value = getattr(self, key)
             if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
                 raise ConfigError("out of range", key_path=key, value=value, allowed="a number > 0")
@@ -358,6 +366,7 @@ class Onboard:
         self._mission_t0: float | None = None
         self._ready_since: float | None = None
         self._land_target: Array | None = None
+        self._at_goal_since: float | None = None
         # The estimator needs HIGHRES_IMU; the attitude and position streams PX4 sends a companion by default
         # (ATTITUDE at 100 Hz, ...) are not used in the loop, so they are slowed down to save both sides' CPU.
         self._rate_requests: list[tuple[int, float]] = [
@@ -426,7 +435,9 @@ class Onboard:
         self.px4.tick(now)
         est = self.estimator.estimate(now)
         self._preflight_requests(now)
-        ready = est.health == "ok" and self.converter is not None and not self._stop_requests
+        # A healthy estimate is needed to start the sequence; once it runs, a short mocap dropout does not undo it.
+        healthy = ("ok",) if self.offboard.state in ("wait_autopilot", "preflight") else ("ok", "dropout")
+        ready = est.health in healthy and self.converter is not None and not self._stop_requests
         self.offboard.update(now, ready=ready)
         self._advance_phase(now, est)
         out: ControlOutput | None = None
@@ -435,14 +446,18 @@ class Onboard:
         collective = math.nan
         motors = np.full(4, math.nan)
         if self.offboard.streaming and self.converter is not None:
+            attitude = None
             if self.offboard.flying or self.offboard.state == "landing":
                 out, ref_pos, ref_vel = self._control(now, est)
                 thrusts = out.thrusts_n
                 rates = body_rates_frd(out.predicted_states, self.ctrl_cfg.dt_s, self.config.rate_lookahead_s)
+                attitude = out.attitude_target_wxyz
+                if out.collective_n is not None:
+                    thrusts = np.full(4, out.collective_n / 4.0) if attitude is not None else thrusts
             else:  # idle stream before OFFBOARD and arming: zero rates, zero thrust
                 thrusts = np.zeros(4)
                 rates = np.zeros(3)
-            collective, motors = self._send_setpoint(now, thrusts, rates)
+            collective, motors = self._send_setpoint(now, thrusts, rates, attitude)
         latency_ms = (time.time() - self._last_capture_s) * 1e3 if out is not None else math.nan
         self.latency_ms.add(latency_ms)
         if out is not None:
@@ -528,8 +543,16 @@ class Onboard:
                 self._set_phase("mission", now, f"mission clock starts at {start_at:.3f}")
         elif self.phase == "mission":
             assert self._reference is not None and self._mission_t0 is not None
-            if t >= self._reference.end_time_s + _GOAL_HOLD_S:
+            at_goal = np.linalg.norm(pos - self._reference.final_goal_m) <= self.mission.goal_tolerance_m
+            if t < self._reference.end_time_s or not at_goal:
+                self._at_goal_since = None
+            elif self._at_goal_since is None:
+                self._at_goal_since = now
+            if self._at_goal_since is not None and now - self._at_goal_since >= _GOAL_HOLD_S:
                 self._start_descent(now, pos, "mission complete")
+            elif t >= self._reference.end_time_s + self.config.goal_wait_s:
+                self._start_descent(now, pos, f"not at the goal {self.config.goal_wait_s:g} s after the reference "
+                                              "ended")
             elif now - self._mission_t0 >= self.mission.duration_s:
                 self._start_descent(now, pos, "mission duration limit")
         elif self.phase == "descend":
@@ -591,9 +614,16 @@ class Onboard:
         ref_pos, ref_vel, _ = reference.sample(t)
         return out, ref_pos[0], ref_vel[0]
 
-    def _send_setpoint(self, now: float, thrusts_n: Array, rates_frd: Array) -> tuple[float, Array]:
+    def _send_setpoint(self, now: float, thrusts_n: Array, rates_frd: Array,
+                       attitude_wxyz: Array | None = None) -> tuple[float, Array]:
         assert self.converter is not None
         target = self.px4.status.system_id or self.entry.id + 1
+        if attitude_wxyz is not None and self.config.setpoint_mode == "rate":
+            collective = self.converter.collective(thrusts_n)
+            self.px4.send(attitude_message(self.px4.codec, time_boot_ms=self.px4.time_boot_ms(now),
+                                           target_system=target, q_enu_flu_wxyz=attitude_wxyz, thrust=collective))
+            self.counters["attitude_setpoints"] += 1
+            return collective, np.full(4, math.nan)
         if self.config.setpoint_mode == "actuator":
             motors = self.converter.motor_commands(thrusts_n)
             self.px4.send(actuator_message(self.px4.codec, time_usec=round(now * 1e6), target_system=target,

@@ -306,3 +306,53 @@ def test_px4_link_never_sends_a_forced_disarm(mission, tmp_path):
         link.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, [0.0, 21196.0, 0, 0, 0, 0, 0], time.time())
     link.close()
     assert px4_custom_mode(6) == 393216
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Closed loop without sockets: NMPC -> rate setpoint -> emulated PX4 rate loop -> plant
+
+
+def _fly_through_rate_loop(vehicle, lookahead_s: float, delay_ticks: int) -> tuple[float, float]:
+    """Mean and max tracking error (m) of one back-and-forth leg pair flown through PX4's rate loop."""
+    from flightstack.config import mission_from_dict
+    from flightstack.control.reference import MinimumJerkReference
+    from flightstack.model.quadrotor import QuadrotorPlant
+    from flightstack.sim.run import make_controller
+
+    mission = mission_from_dict({
+        "name": "rate_loop", "duration_s": 20, "vehicle_file": str(VEHICLE_FILE),
+        "arena": {"min_m": [-5, -5, 0], "max_m": [5, 5, 4]},
+        "vehicles": [{"id": 0, "start_m": [-1.5, 0.0, 1.2], "goal_m": [1.5, 0.0, 1.2]}]})
+    entry = mission.vehicles[0]
+    nmpc = make_controller(entry, mission)
+    state = hover_state(entry.start_m, 0.0)
+    plant = QuadrotorPlant(vehicle, state[None, :])
+    conv = SetpointConverter(vehicle, vehicle.thrust_model_factor)
+    ap = _autopilot(vehicle, vehicle.thrust_model_factor,
+                    Setpoint(KIND_BODY_RATE, 0.0, rates_frd=np.zeros(3), thrust=conv.collective([2.45] * 4)))
+    ap.has_taken_off = True
+    ref = MinimumJerkReference(entry.start_m, entry.goal_m, peak_speed_m_s=1.0, a_max_m_s2=2.0, legs=2,
+                               hover_s=1.0, start_time_s=0.5)
+    measured = [state.copy()] * (delay_ticks + 1)
+    errors = []
+    for k in range(int((ref.end_time_s + 1.0) * 100)):
+        t = k * 0.01
+        out = nmpc.step(t, measured[0], ref, [])
+        ap.set_setpoint(Setpoint(KIND_BODY_RATE, t, rates_frd=body_rates_frd(out.predicted_states, 0.1, lookahead_s),
+                                 thrust=conv.collective(out.thrusts_n)))
+        for j in range(10):
+            plant.step(ap.step(t + j * 0.001, plant.state[0], False)[None, :], 0.001)
+        measured = [*measured[1:], plant.state[0].copy()]
+        errors.append(float(np.linalg.norm(plant.state[0, 0:3] - ref.sample(t + 0.01)[0][0])))
+    return float(np.mean(errors)), float(np.max(errors))
+
+
+def test_rate_setpoints_fly_the_nmpc_plan_through_the_emulated_rate_loop(vehicle):
+    from flightstack.onboard import OnboardConfig
+
+    lookahead = OnboardConfig.__dataclass_fields__["rate_lookahead_s"].default
+    mean_m, max_m = _fly_through_rate_loop(vehicle, lookahead, delay_ticks=2)  # 20 ms old state estimates
+    assert mean_m < 0.02 and max_m < 0.05, (mean_m, max_m)
+    # Rates taken at the plan's start never tilt the vehicle: it does not follow at all.
+    mean0, _ = _fly_through_rate_loop(vehicle, 0.0, delay_ticks=0)
+    assert mean0 > 0.5

@@ -35,7 +35,8 @@ from flightstack.config import (
 REPO = Path(__file__).resolve().parents[1]
 MISSIONS = REPO / "missions"
 DEFAULT_VEHICLE = REPO / "vehicles" / "voxl2_quad.yaml"
-SHIPPED_MISSIONS = {"two_swap": 2, "paper_real_world": 3, "crowded": 10, "intruder": 1}  # name -> vehicles
+#: name -> number of vehicles
+SHIPPED_MISSIONS = {"two_swap": 2, "paper_real_world": 3, "crowded": 10, "intruder": 1, "lab_demo": 3}
 
 
 def _bounds_available() -> bool:

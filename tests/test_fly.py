@@ -22,14 +22,14 @@ pytestmark = pytest.mark.slow
 
 
 def _mission(path: Path, *, vehicles: list[tuple[list[float], list[float]]], legs: int, obstacles: str = "",
-             duration_s: float = 40.0) -> Path:
+             duration_s: float = 40.0, speed_m_s: float = 0.6) -> Path:
     lines = [
         f"name: {path.stem}",
         f"duration_s: {duration_s}",
         f"vehicle_file: {VEHICLE_FILE}",
-        "arena: {min_m: [-5, -5, 0], max_m: [5, 5, 4]}",
+        "arena: {min_m: [-4, -3, 0], max_m: [4, 3, 3]}",
         "controller: {detection_range_quad_m: auto, detection_range_obstacle_m: auto}",
-        f"reference: {{legs: {legs}, hover_s: 1.0, peak_speed_m_s: 1.0}}",
+        f"reference: {{legs: {legs}, hover_s: 1.0, peak_speed_m_s: {speed_m_s}}}",
         "vehicles:",
     ]
     for k, (start, goal) in enumerate(vehicles):
@@ -40,6 +40,11 @@ def _mission(path: Path, *, vehicles: list[tuple[list[float], list[float]]], leg
     return path
 
 
+#: Lanes 1.8 m apart, neighbours flying against each other (as in missions/lab_demo.yaml), 2.5 m long.
+LANES = [([-1.25, -1.8, 1.2], [1.25, -1.8, 1.2]), ([1.25, 0.0, 1.4], [-1.25, 0.0, 1.4]),
+         ([-1.25, 1.8, 1.6], [1.25, 1.8, 1.6])]
+
+
 def _truth(run_dir: Path) -> tuple[list[str], np.ndarray]:
     with (run_dir / "emulator" / "ground_truth.csv").open() as stream:
         reader = csv.reader(stream)
@@ -48,9 +53,9 @@ def _truth(run_dir: Path) -> tuple[list[str], np.ndarray]:
     return header, rows
 
 
-def test_two_vehicles_swap_in_rate_mode(tmp_path):
-    mission = _mission(tmp_path / "swap.yaml", vehicles=[([-1.5, 0.1, 1.2], [1.5, 0.1, 1.2]),
-                                                         ([1.5, -0.1, 1.4], [-1.5, -0.1, 1.4])], legs=2)
+def test_two_vehicles_pass_each_other_in_rate_mode(tmp_path):
+    mission = _mission(tmp_path / "pass.yaml", vehicles=LANES[:2], legs=2,
+                       obstacles="  - {name: o1, position_m: [0.0, -0.9, 1.3], radius_m: 0.15, motion: {kind: static}}")
     summary = fly(FlyConfig(mission_path=mission, out_dir=tmp_path / "run"))
     run = tmp_path / "run"
     assert summary["collisions"] == 0 and summary["violations"] == 0, summary["events"]
@@ -94,9 +99,7 @@ def test_actuator_mode_through_the_legacy_autopilot(tmp_path):
 
 
 def test_killed_onboard_process_fails_safe_and_the_others_fly_on(tmp_path):
-    mission = _mission(tmp_path / "three.yaml", vehicles=[([-1.5, 0.0, 1.2], [1.5, 0.0, 1.2]),
-                                                          ([0.0, -1.5, 1.4], [0.0, 1.5, 1.4]),
-                                                          ([1.2, 1.2, 1.6], [-1.2, -1.2, 1.6])], legs=2)
+    mission = _mission(tmp_path / "three.yaml", vehicles=LANES, legs=2)
     summary = fly(FlyConfig(mission_path=mission, out_dir=tmp_path / "run", kill=((1, 2.0),)))
     run = tmp_path / "run"
     assert summary["collisions"] == 0, summary["events"]

@@ -242,8 +242,9 @@ class OffboardStateMachine:
             self._go("flying", now_s)
             return
         if not ready:
-            self._go("preflight", now_s, "no longer ready")
-            return
+            if self._tries == 0 and not self.px4.pending(mav.MAV_CMD_COMPONENT_ARM_DISARM):
+                self._go("preflight", now_s, "no longer ready")
+            return  # an arm command is out: PX4 arms (then we fly) or refuses (then we retry when ready)
         self._retry(now_s, "arming", self.px4.arm)
 
     def _update_flying(self, now_s: float, ready: bool) -> None:

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections import Counter, deque
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -48,8 +48,10 @@ COMMAND_RETRIES = 3
 PARAM_TIMEOUT_S = 0.5
 PARAM_RETRIES = 5
 HEARTBEAT_PERIOD_S = 1.0
-#: Window of the IMU clock mapping (see :meth:`Px4Link._imu_time_s`), s.
-IMU_CLOCK_WINDOW_S = 1.0
+#: How fast the IMU clock offset may creep up (clock drift), s/s, and the backward jump that restarts it, s
+#: (see :meth:`Px4Link._imu_time_s`).
+IMU_CLOCK_DRIFT = 1e-3
+IMU_CLOCK_RESET_S = 1.0
 
 _NOT_AUTOPILOT_TYPES = frozenset({mav.MAV_TYPE_GCS, mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_TYPE_GIMBAL,
                                   mav.MAV_TYPE_ADSB, mav.MAV_TYPE_CAMERA})
@@ -156,7 +158,8 @@ class Px4Link:
         self._params: dict[str, _ParamRequest] = {}
         self._next_heartbeat_s = -math.inf
         self._boot_s: float | None = None
-        self._imu_offsets: deque[tuple[float, float]] = deque()
+        self._imu_offset_s: float | None = None
+        self._imu_offset_at_s = 0.0
 
     # ------------------------------------------------------------------ receiving
     def poll(self, now_s: float) -> None:
@@ -206,17 +209,20 @@ class Px4Link:
 
     def _imu_time_s(self, time_usec: int, arrival_s: float) -> float:
         """An IMU sample's time on our clock: the autopilot's ``time_usec`` plus the smallest arrival-minus-stamp
-        offset over the last ``IMU_CLOCK_WINDOW_S`` (the least-delayed sample of that window).
+        offset seen (the least-delayed sample), allowed to creep up by ``IMU_CLOCK_DRIFT`` per second.
 
-        Samples read in one batch then keep their spacing and order instead of sharing the batch's arrival time;
-        a step of the autopilot's clock against ours (a reboot, a stalled simulator) is followed within the window.
+        Samples read in one batch then keep their spacing and order instead of sharing the batch's arrival time,
+        and a late batch (a busy link, a stalled simulator) keeps its true times. The offset falls at once when a
+        sample arrives sooner than any before (the autopilot's clock jumped forward); a jump back by more than
+        ``IMU_CLOCK_RESET_S`` (a reboot) restarts it.
         """
         offset = arrival_s - time_usec * 1e-6
-        window = self._imu_offsets
-        window.append((arrival_s, offset))
-        while window and window[0][0] < arrival_s - IMU_CLOCK_WINDOW_S:
-            window.popleft()
-        best = min(o for _, o in window)
+        best = self._imu_offset_s
+        if best is None or offset - best > IMU_CLOCK_RESET_S:
+            best = offset
+        else:
+            best = min(offset, best + IMU_CLOCK_DRIFT * max(0.0, arrival_s - self._imu_offset_at_s))
+        self._imu_offset_s, self._imu_offset_at_s = best, arrival_s
         return min(time_usec * 1e-6 + best, arrival_s)
 
     def _on_heartbeat(self, msg: Any, now_s: float) -> None:

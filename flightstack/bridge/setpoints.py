@@ -8,6 +8,8 @@ Two setpoint kinds (see ``notes/px4_mavlink_facts.md`` section 1):
   angular velocity a short ``lookahead_s`` ahead (the plan's thrusts are constant over its first interval, so the
   body rate is linear in time there and is interpolated between nodes 0 and 1), converted FLU -> FRD; the
   collective is the relative thrust that makes the mean motor thrust what the NMPC asked for.
+- While the NMPC's braking fallback flies (its plan has no body rates), an **attitude + thrust** setpoint
+  (``SET_ATTITUDE_TARGET``, ``type_mask = 7``) hands PX4's attitude controller the fallback's attitude.
 - **Actuator** (``SET_ACTUATOR_CONTROL_TARGET``, group 0, controls 0..3 in PX4 motor order): one relative
   thrust per motor, for autopilots that still accept it (PX4 <= v1.13; the emulator with ``--legacy-actuator``).
 
@@ -36,10 +38,12 @@ from flightstack.config import ConfigError, VehicleConfig
 from flightstack.model.motors import rel_thrust_for_thrust
 
 __all__ = [
+    "ATTITUDE_TYPE_MASK",
     "RATE_TYPE_MASK",
     "SETPOINT_MODES",
     "SetpointConverter",
     "actuator_message",
+    "attitude_message",
     "attitude_rate_message",
     "body_rates_frd",
     "vision_odometry_message",
@@ -49,6 +53,8 @@ Array = NDArray[np.float64]
 
 #: ``SET_ATTITUDE_TARGET`` type mask of a body-rate setpoint: attitude ignored (bit 128); rates and thrust used.
 RATE_TYPE_MASK = 128
+#: ``SET_ATTITUDE_TARGET`` type mask of an attitude setpoint: the three body rates ignored (bits 1, 2, 4).
+ATTITUDE_TYPE_MASK = 7
 #: The setpoint kinds the bridge can send.
 SETPOINT_MODES = ("rate", "actuator")
 
@@ -117,6 +123,19 @@ def attitude_rate_message(codec: MavlinkCodec, *, time_boot_ms: int, target_syst
     return codec.mav.set_attitude_target_encode(int(time_boot_ms) & 0xFFFFFFFF, int(target_system), 1,
                                                 RATE_TYPE_MASK, [1.0, 0.0, 0.0, 0.0], float(r[0]), float(r[1]),
                                                 float(r[2]), min(max(float(thrust), 0.0), 1.0))
+
+
+def attitude_message(codec: MavlinkCodec, *, time_boot_ms: int, target_system: int, q_enu_flu_wxyz: ArrayLike,
+                     thrust: float) -> Any:
+    """``SET_ATTITUDE_TARGET`` with an attitude (given FLU -> ENU, sent FRD -> NED) and a normalized thrust.
+
+    Used while the NMPC's braking fallback flies: its plan has no body rates to follow, PX4's attitude controller
+    steers to the fallback's attitude instead.
+    """
+    q = frames.quat_enu_flu_to_ned_frd(q_enu_flu_wxyz)
+    return codec.mav.set_attitude_target_encode(int(time_boot_ms) & 0xFFFFFFFF, int(target_system), 1,
+                                                ATTITUDE_TYPE_MASK, [float(c) for c in q], 0.0, 0.0, 0.0,
+                                                min(max(float(thrust), 0.0), 1.0))
 
 
 def actuator_message(codec: MavlinkCodec, *, time_usec: int, target_system: int, motor_commands: ArrayLike) -> Any:

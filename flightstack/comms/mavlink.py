@@ -483,7 +483,7 @@ class MavlinkLink:
         """The file descriptor to wait on (selectors)."""
         return int(self._port.fd)
 
-    def receive(self, max_reads: int = 64) -> DecodeResult:
+    def receive(self, max_reads: int = 1024) -> DecodeResult:
         """Read and decode whatever is waiting, never blocking.
 
         Returns

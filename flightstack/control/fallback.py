@@ -10,6 +10,7 @@ allocation.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -28,6 +29,25 @@ Array = NDArray[np.float64]
 BRAKING_FRACTION_G = 0.5
 #: Hazards closer than this beyond their required distance push the braking vehicle away (m).
 HAZARD_BUFFER_M = 0.5
+
+
+@dataclass(frozen=True)
+class BrakingCommand:
+    """What the braking controller asks for.
+
+    Attributes
+    ----------
+    thrusts_n : ndarray, shape (4,)
+        Motor thrusts of its own attitude controller, N.
+    q_target_wxyz : ndarray, shape (4,)
+        The attitude it steers to (FLU -> ENU), for autopilots that take attitude setpoints.
+    collective_n : float
+        The total thrust that goes with it, N.
+    """
+
+    thrusts_n: Array
+    q_target_wxyz: Array
+    collective_n: float
 
 
 class BrakingController:
@@ -54,7 +74,12 @@ class BrakingController:
 
     def thrusts(self, state: Array, floor_z_m: float | None = None,
                 hazards: tuple[Array, Array] | None = None) -> Array:
-        """Motor thrusts (N), shape (4,), that brake the vehicle in state ``state`` (13,).
+        """Motor thrusts (N), shape (4,), that brake the vehicle in state ``state`` (13,); see :meth:`command`."""
+        return self.command(state, floor_z_m, hazards).thrusts_n
+
+    def command(self, state: Array, floor_z_m: float | None = None,
+                hazards: tuple[Array, Array] | None = None) -> BrakingCommand:
+        """The braking command for the vehicle in state ``state`` (13,).
 
         Below ``floor_z_m`` (ENU z, m) it also climbs back to it. ``hazards`` (positions (M, 3) ENU m, required
         distances (M,) m) are the entities in the barrier constraints: closer than ``HAZARD_BUFFER_M`` beyond their
@@ -87,4 +112,5 @@ class BrakingController:
         # Project the desired thrust on the current body z axis: no thrust spent while still tilting away.
         collective = float(thrust[0]) * max(0.2, float(rot[:, 2] @ rot_des[:, 2]))
         u = self._alloc_inv @ np.concatenate([[collective], torque])
-        return np.clip(u, self.vehicle.motor_thrust_min_n, self.vehicle.motor_thrust_max_n)
+        return BrakingCommand(np.clip(u, self.vehicle.motor_thrust_min_n, self.vehicle.motor_thrust_max_n),
+                              np.asarray(q_des[0], dtype=float), float(thrust[0]))

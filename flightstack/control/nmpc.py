@@ -182,6 +182,11 @@ class ControlOutput:
         Largest violation of the exact ECBF along the applied plan (m^2, ``max(0, -G / alpha1)``).
     neighbours : tuple of str
         Identifiers of the entities in the constraints.
+    attitude_target_wxyz : ndarray, shape (4,), or None
+        Set by the braking fallback: the attitude (FLU -> ENU) its own attitude controller steers to, for an
+        autopilot that takes attitude setpoints (the plan's body rates mean nothing then).
+    collective_n : float or None
+        The total thrust that goes with ``attitude_target_wxyz``, N.
     """
 
     thrusts_n: Array
@@ -194,6 +199,8 @@ class ControlOutput:
     min_g: float
     max_violation: float
     neighbours: tuple[str, ...] = field(default_factory=tuple)
+    attitude_target_wxyz: Array | None = None
+    collective_n: float | None = None
 
     @property
     def infeasible(self) -> bool:
@@ -922,21 +929,30 @@ class EcbfNmpc:
     # ------------------------------------------------------------------ fallback
     def _fallback_output(self, t_s: float, x0: Array, start: float, why: str) -> ControlOutput:
         """Replay the previous plan while it is fresh, else brake; never raises."""
+        x_safe = np.nan_to_num(x0)
+        predicted = np.tile(x_safe, (self.n + 1, 1))
+        command = None
         if self._u_plan is not None and self._t_plan is not None and t_s - self._t_last_good <= PLAN_REUSE_S \
                 and np.all(np.isfinite(x0)):
             u = self._warm_start(t_s)
             status = "reused"
             thrusts = u[0]
+            # The replayed plan's first interval, so that body-rate setpoints follow it.
+            predicted[1] = quadrotor.rk4_step(self.vehicle, x_safe, np.clip(thrusts, self._umin, self._umax),
+                                              self.dt)
         else:
-            thrusts = self._fallback.thrusts(x0, floor_z_m=None if self._arena is None else float(self._arena[2]),
+            command = self._fallback.command(x0, floor_z_m=None if self._arena is None else float(self._arena[2]),
                                              hazards=self._hazards)
+            thrusts = command.thrusts_n
             status = "braking"
             u = np.tile(thrusts, (self.n, 1))
         self._log(logging.WARNING, "fallback", "NMPC fallback (%s): %s", status, why)
         self._u_plan, self._t_plan = u, t_s
         return ControlOutput(
             thrusts_n=np.clip(np.nan_to_num(thrusts, nan=self._hover_n), self._umin, self._umax),
-            predicted_states=np.tile(np.nan_to_num(x0), (self.n + 1, 1)),
+            predicted_states=predicted,
+            attitude_target_wxyz=None if command is None else command.q_target_wxyz,
+            collective_n=None if command is None else command.collective_n,
             status=status,
             solve_ms=(time.perf_counter() - start) * 1e3,
             sqp_iterations=0,

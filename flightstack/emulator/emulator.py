@@ -121,7 +121,7 @@ class EmulatorConfig:
     imu_noise: ImuNoise = field(default_factory=ImuNoise)
     floor_z_m: float = 0.0
     truth_rate_hz: float = 100.0
-    max_catch_up_s: float = 0.5
+    max_catch_up_s: float = 0.1
     tlogs: bool = True
     origin: GlobalOrigin = field(default_factory=GlobalOrigin)
 
@@ -316,15 +316,15 @@ class Emulator:
             self._thread.join(10.0)
         return self.close()
 
-    def _anchor_mocap_clock(self) -> None:
-        """Make the mocap clock (``epoch_us`` + world time) read the wall clock now, as a real mocap system's does.
+    def _anchor_sensor_clocks(self, unix0_us: int, t0_s: float, given_up_s: float) -> None:
+        """Set the clock of the mocap frames and of the autopilots' telemetry time stamps.
 
-        Called when the loop starts (world time stood still while the emulator was being set up) and after every
-        slip (world time fell behind the wall clock), so that the onboard processes can compare mocap capture
-        times with their own clocks. The autopilots' telemetry clocks move on by the same slips, so that IMU and
-        mocap time stamps stay consistent with each other.
+        Both read ``unix0_us + given_up_s + (world time - t0_s)``: the wall clock when the simulation keeps up,
+        slightly behind it while it catches up, and moved on by every slip (``given_up_s``, the wall time given
+        up so far), so that the mocap capture times stay comparable with the onboard processes' clocks, never run
+        ahead of them, and stay consistent with the IMU time stamps.
         """
-        self.epoch_us = unix_time_us() - round(self.world.time_s * 1e6)
+        self.epoch_us = unix0_us + round((given_up_s - t0_s) * 1e6)
         if self._epoch0_us is None:
             self._epoch0_us = self.epoch_us
         for v in self.vehicles:
@@ -334,8 +334,9 @@ class Emulator:
 
     def _loop(self, duration_s: float | None) -> None:
         wall0 = time.perf_counter()
+        self._unix0_us = unix_time_us()
         t0 = self.world.time_s
-        self._anchor_mocap_clock()
+        self._anchor_sensor_clocks(self._unix0_us, t0, 0.0)
         self._tick_vehicles()
         self.ready.set()
         try:
@@ -360,10 +361,10 @@ class Emulator:
             if due > max_steps:
                 skipped = due - max_steps
                 offset += skipped * dt / cfg.speedup
+                self._anchor_sensor_clocks(self._unix0_us, t0, offset)
                 self.stats["slips"] += 1
                 self.stats["slipped_s"] += skipped * dt
                 due = max_steps
-                self._anchor_mocap_clock()
             self.stats["max_lag_s"] = max(self.stats["max_lag_s"], max(0.0, due - 1) * dt)
             for _ in range(max(0, due)):
                 self._physics_step()

@@ -170,6 +170,24 @@ def numpy_xdot(vehicle: VehicleConfig, state: Array, thrusts_n: Array) -> Array:
     return out
 
 
+def rk4_step(vehicle: VehicleConfig, state: Array, thrusts_n: Array, dt_s: float, substeps: int = 4) -> Array:
+    """One state ``(13,)`` advanced by ``dt_s`` under constant motor thrusts ``(4,)`` (RK4, no motor lag).
+
+    The quaternion is renormalized at the end. Used to predict a replayed plan's first interval.
+    """
+    x = np.asarray(state, dtype=float).copy()
+    u = np.asarray(thrusts_n, dtype=float)
+    h = dt_s / substeps
+    for _ in range(substeps):
+        k1 = numpy_xdot(vehicle, x, u)
+        k2 = numpy_xdot(vehicle, x + 0.5 * h * k1, u)
+        k3 = numpy_xdot(vehicle, x + 0.5 * h * k2, u)
+        k4 = numpy_xdot(vehicle, x + h * k3, u)
+        x = x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+    x[6:10] /= np.linalg.norm(x[6:10])
+    return x
+
+
 @functools.lru_cache(maxsize=32)
 def _rigid_body_constants(vehicle: VehicleConfig) -> tuple[Array, Array, float]:
     """Transposed allocation matrix, principal inertia and inverse mass of a vehicle (computed once per vehicle)."""
