@@ -509,6 +509,7 @@ def summarize_run(run_dir: str | os.PathLike[str], mission: MissionConfig, *, ch
     ctrl = mission.controller
     summary: dict[str, Any] = {
         "mission": mission.name,
+        "mission_file": str(mission.source) if mission.source is not None else None,
         "kind": "fly",
         "setpoint_mode": setpoint_mode,
         "duration_s": emu.get("world_time_s"),

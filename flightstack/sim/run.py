@@ -348,8 +348,9 @@ def run_simulation(
     Returns
     -------
     dict
-        The contents of ``summary.json`` plus ``run_dir`` (the folder, as a string). Keys: ``mission``, ``seed``,
-        ``duration_s`` (simulated), ``duration_limit_s``, ``stop_reason``, ``vehicles`` (count), ``vehicle_ids``,
+        The contents of ``summary.json`` plus ``run_dir`` (the folder, as a string). Keys: ``mission``,
+        ``mission_file``, ``seed``, ``duration_s`` (simulated), ``duration_limit_s``, ``stop_reason``,
+        ``vehicles`` (count), ``vehicle_ids``,
         ``violations``, ``collisions``, ``min_margin_m`` (``None`` without pairs), ``min_distance_m``,
         ``goals_reached``, ``time_to_goal_s`` (per vehicle, mission time, ``None`` if not reached),
         ``goal_distance_m`` (final distance to the goal, m), ``left_arena`` (ids of the vehicles that were outside the
@@ -485,6 +486,7 @@ def _summary(mission: MissionConfig, *, seed: int, limit_s: float, t_end: float,
     min_distance = float(np.min(monitor.min_distance_m, initial=math.inf))
     return {
         "mission": mission.name,
+        "mission_file": str(mission.source) if mission.source is not None else None,
         "seed": int(seed),
         "duration_s": round(float(t_end), 9),
         "duration_limit_s": float(limit_s),
