@@ -320,6 +320,29 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     print(f"wrote {result['path']}: {result['frames']} frames, {result['t_start_s']:.1f}..{result['t_end_s']:.1f} s"
           f" of run time, {result['violation_frames']} frames with pairs closer than required")
     return 0
+def _cmd_fleet(args: argparse.Namespace) -> int:
+    from flightstack.config import load_mission
+    from flightstack.lab.fleet import Fleet, FleetConfig, format_reports, format_table, run_console
+    from flightstack.lab.site import load_site
+
+    site = load_site(args.site)
+    d_s = load_mission(args.mission).controller.safety_distance_quad_m if args.mission is not None else 0.4
+    config = FleetConfig.from_site(site, gcs_port=args.gcs_port, listen_host=args.listen, safety_distance_m=d_s)
+    with Fleet(config) as fleet:
+        missing = fleet.wait_for_vehicles(args.wait, settle_s=1.2)
+        if missing:
+            print(f"flightstack fleet: no heartbeat from vehicle(s) {missing} within {args.wait:g} s",
+                  file=sys.stderr)
+        if args.command is not None:
+            reports = fleet.command(args.command)
+            print(format_reports(reports))
+            return 1 if missing or any(r.sent and not r.accepted for r in reports) else 0
+        if args.once:
+            print(format_table(fleet.rows()))
+            return 1 if missing else 0
+        return run_console(fleet, sys.stdout, keys=sys.stdin)
+
+
 # ---------------------------------------------------------------- end of lab tools
 
 
@@ -500,6 +523,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--speed", type=float, default=1.0, help="run seconds per animation second")
     p.add_argument("--mission", type=Path, default=None, help="the run's mission file (exact sizes and ranges)")
     p.set_defaults(func=_cmd_replay)
+
+    p = sub.add_parser("fleet", help="ground PC: live status of every vehicle over its ground-station MAVLink link, "
+                                     "hold/land/disarm all (q or Ctrl-C lands every vehicle)")
+    p.add_argument("--site", type=Path, required=True, help="site YAML file")
+    p.add_argument("--mission", type=Path, default=None, help="mission file (its d_s for the barrier margin; "
+                                                              "default 0.4 m)")
+    p.add_argument("--once", action="store_true", help="print the table once and exit")
+    p.add_argument("--command", choices=("hold", "land", "disarm"), default=None,
+                   help="send one team command, print each vehicle's result and exit (disarm: landed vehicles only)")
+    p.add_argument("--gcs-port", type=int, default=14550, help="UDP port the vehicles' GCS links send to")
+    p.add_argument("--listen", default=None, help="local address to bind (default: the site's ground address)")
+    p.add_argument("--wait", type=float, default=5.0, help="seconds to wait for every vehicle's heartbeat")
+    p.set_defaults(func=_cmd_fleet)
     # ------------------------------------------------------------ end of lab tools
     return parser
 

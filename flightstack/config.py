@@ -94,6 +94,18 @@ _DETECTION_KEYS = ("detection_range_quad_m", "detection_range_obstacle_m")
 # Errors
 
 
+def require_positive(obj: Any, keys: Sequence[str], *, prefix: str = "") -> None:
+    """Raise :class:`ConfigError` unless each attribute ``keys`` of ``obj`` is a finite number > 0.
+
+    For the ``__post_init__`` of small frozen settings classes outside this module; ``prefix`` is prepended to the
+    key path (``"offboard."``).
+    """
+    for key in keys:
+        value = getattr(obj, key)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+            raise ConfigError("out of range", key_path=f"{prefix}{key}", value=value, allowed="a finite number > 0")
+
+
 def _join(prefix: str, path: str) -> str:
     """Join key paths: ``_join('vehicles[1]', 'start_m') == 'vehicles[1].start_m'``, ``'[0]'`` attaches directly."""
     if not prefix:

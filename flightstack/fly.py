@@ -61,7 +61,6 @@ _API_BASE, _GCS_REMOTE, _API_LOCAL_BASE, _GCS_LOCAL_BASE, _MOCAP_BASE, _NEIGHBOU
     14540, 14550, 14580, 18570, 14640, 14700)
 _PORT_OFFSETS = (0, 1000, 2000, 3000, 4000, 5000, 6000, 7000)
 _GRACE_S = 30.0
-_GOAL_WAIT_S = 10.0  # the onboard process waits at most this long for its final goal (OnboardConfig.goal_wait_s)
 _LOAD_TIMEOUT_S = 60.0
 _STOP_EMULATOR_S = 20.0
 _POLL_S = 0.2
@@ -393,6 +392,43 @@ def _wait(child: _Child, deadline: float) -> None:
 # The summary
 
 
+def _legs_flown(t_s: Array, pos_m: Array, ref: MinimumJerkReference, t0_s: float,
+                tolerance_m: float) -> tuple[int, float | None]:
+    """How many legs a vehicle flew, in order, from its ground-truth track, and when it finished the last one.
+
+    Leg ``k`` counts when the vehicle comes within ``tolerance_m`` of the leg's end point after it finished leg
+    ``k - 1`` (after the mission started for leg 0), whatever the time: a vehicle that gave way arrives late but
+    must not skip a turn.
+
+    Parameters
+    ----------
+    t_s : ndarray, shape (T,)
+        Sample times (world clock), s.
+    pos_m : ndarray, shape (T, 3)
+        Positions, ENU, m.
+    ref : MinimumJerkReference
+        The vehicle's reference (start, goal and number of legs).
+    t0_s : float
+        Mission start on the same clock, s.
+    tolerance_m : float
+
+    Returns
+    -------
+    int, float or None
+        Legs flown, and the mission time at which the last of them ended (``None`` if none).
+    """
+    done, t_last = 0, None
+    since = t0_s
+    for k in range(ref.legs):
+        end_point = ref.goal_m if k % 2 == 0 else ref.start_m
+        hits = np.flatnonzero((t_s >= since) & (np.linalg.norm(pos_m - end_point, axis=1) <= tolerance_m))
+        if not hits.size:
+            break
+        since = float(t_s[hits[0]])
+        done, t_last = k + 1, since - t0_s
+    return done, t_last
+
+
 def _read_csv(path: Path) -> tuple[list[str], Array]:
     with path.open(newline="") as stream:
         reader = csv.reader(stream)
@@ -466,27 +502,13 @@ def summarize_run(run_dir: str | os.PathLike[str], mission: MissionConfig, *, ch
         ref = MinimumJerkReference(entry.start_m, entry.goal_m, peak_speed_m_s=mission.peak_speed_m_s,
                                    a_max_m_s2=mission.controller.a_max_m_s2, legs=ref_cfg.legs,
                                    hover_s=ref_cfg.hover_s, start_time_s=t0_world + ref_cfg.start_delay_s)
-        pos = truth[:, cols]
-        done = 0
-        windows = ref.leg_windows_s()
-        for k, (t_start, t_end) in enumerate(windows):
-            # Leg k counts once the vehicle reached its end point before the next leg's motion ended (a vehicle
-            # that gave way arrives late, but must not skip the turn), or by the end of the mission for the last.
-            end_point = ref.goal_m if k % 2 == 0 else ref.start_m
-            until = windows[k + 1][1] if k + 1 < len(windows) else t_end + _GOAL_WAIT_S
-            window = (t_truth >= t_start) & (t_truth <= until)
-            if np.any(window) and np.min(np.linalg.norm(pos[window] - end_point, axis=1)) \
-                    <= mission.goal_tolerance_m:
-                done += 1
-        legs_completed[name] = done
         if not leg_windows:
             leg_windows = ref.leg_windows_s()
-        dist = np.linalg.norm(pos - ref.final_goal_m, axis=1)
-        waiting = (t_truth >= ref.end_time_s) & (t_truth <= ref.end_time_s + _GOAL_WAIT_S)
-        hits = np.flatnonzero(waiting & (dist <= mission.goal_tolerance_m))
-        goals_reached += int(hits.size > 0)
-        time_to_goal.append(float(t_truth[hits[0]] - t0_world) if hits.size else None)
-        goal_distance.append(float(np.min(dist[waiting])) if np.any(waiting) else None)
+        done, t_done = _legs_flown(t_truth, truth[:, cols], ref, t0_world, mission.goal_tolerance_m)
+        legs_completed[name] = done
+        goals_reached += int(done == ref_cfg.legs)
+        time_to_goal.append(t_done if done == ref_cfg.legs else None)
+        goal_distance.append(float(np.linalg.norm(truth[-1, cols] - ref.final_goal_m)) if len(truth) else None)
 
     solve: list[float] = []
     statuses: dict[str, int] = {}

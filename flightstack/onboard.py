@@ -67,7 +67,7 @@ from flightstack.comms.neighbours import (
     Phase,
     load_signing_key,
 )
-from flightstack.config import ConfigError, MissionConfig, VehicleEntry
+from flightstack.config import ConfigError, MissionConfig, VehicleEntry, require_positive
 from flightstack.control.nmpc import ControlOutput, EcbfNmpc, Other
 from flightstack.control.reference import MinimumJerkReference
 from flightstack.estimation.ekf import Estimate, Estimator, EstimatorConfig
@@ -195,11 +195,8 @@ class OnboardConfig:
         if self.mission.n_vehicles > 1 and self.neighbours is None:
             raise ConfigError("a team mission needs the neighbour channel", key_path="neighbours",
                               allowed=f"e.g. {NEIGHBOUR_MCAST}")
-        for key in ("ready_timeout_s", "land_handover_m", "takeoff_speed_m_s", "goal_wait_s", "vision_rate_hz",
-                    "imu_rate_hz", "neighbour_rate_hz"):
-            value = getattr(self, key)
-            if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-                raise ConfigError("out of range", key_path=key, value=value, allowed="a number > 0")
+        require_positive(self, ("ready_timeout_s", "land_handover_m", "takeoff_speed_m_s", "goal_wait_s",
+                                "vision_rate_hz", "imu_rate_hz", "neighbour_rate_hz"))
         if not 0.0 <= self.rate_lookahead_s <= self.mission.controller.dt_s:
             raise ConfigError("out of range", key_path="rate_lookahead_s", value=self.rate_lookahead_s,
                               allowed=f"0 .. the NMPC step {self.mission.controller.dt_s:g} s")
@@ -653,8 +650,8 @@ class Onboard:
         silent = sum(1 for r in report if r.status is NeighbourStatus.SILENT)
         hazards = sum(1 for r in report if r.status is NeighbourStatus.HAZARD)
         nan4 = [math.nan] * 4
-        row: list[Any] = [t_mission, now, self.phase, self.offboard.state, *est.state, est.health, est.mocap_age_s,
-                          float(np.max(est.pos_std_m)), *ref_pos, *ref_vel,
+        row: list[Any] = [t_mission, f"{now:.6f}", self.phase, self.offboard.state, *est.state, est.health,
+                          est.mocap_age_s, float(np.max(est.pos_std_m)), *ref_pos, *ref_vel,
                           *(out.thrusts_n if out is not None else nan4), *rates, collective, *motors]
         if out is not None:
             row += [out.solve_ms, out.status, out.sqp_iterations, out.n_constraints, out.min_h_m2, out.min_g,

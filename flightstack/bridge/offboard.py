@@ -34,7 +34,7 @@ from dataclasses import dataclass
 
 from flightstack.bridge.px4 import CommandResult, Px4Link
 from flightstack.comms.mavlink import PX4_AUTO_LAND, PX4_AUTO_LOITER, PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD, mav
-from flightstack.config import ConfigError
+from flightstack.config import ConfigError, require_positive
 
 __all__ = ["FINAL_STATES", "OffboardConfig", "OffboardStateMachine"]
 
@@ -71,11 +71,8 @@ class OffboardConfig:
     disarm_after_landed_s: float = 4.0
 
     def __post_init__(self) -> None:
-        for key in ("stream_before_offboard_s", "retry_interval_s", "heartbeat_timeout_s", "link_lost_exit_s",
-                    "disarm_after_landed_s"):
-            value = getattr(self, key)
-            if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-                raise ConfigError("out of range", key_path=f"offboard.{key}", value=value, allowed="a number > 0")
+        require_positive(self, ("stream_before_offboard_s", "retry_interval_s", "heartbeat_timeout_s",
+                                "link_lost_exit_s", "disarm_after_landed_s"), prefix="offboard.")
         if not isinstance(self.attempts, int) or self.attempts < 1:
             raise ConfigError("out of range", key_path="offboard.attempts", value=self.attempts,
                               allowed="an integer >= 1")

@@ -134,9 +134,9 @@ class EstimatorConfig:
     lost_after_s: float = 0.5
     imu_timeout_s: float = 0.1
     imu_latency_s: float = 0.001
-    mocap_pos_std_m: float = 0.001
-    mocap_att_std_rad: float = 0.004
-    gate_probability: float = 0.9999
+    mocap_pos_std_m: float = 0.002
+    mocap_att_std_rad: float = 0.006
+    gate_probability: float = 0.999999
     reinit_after_s: float = 0.3
     init_samples: int = 5
     max_prediction_s: float = 1.0
