@@ -348,6 +348,8 @@ def _cmd_fleet(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``flightstack`` argument parser with all subcommands."""
+    from flightstack.comms import mavlink as ports
+
     parser = argparse.ArgumentParser(prog="flightstack", description=__doc__.splitlines()[0])
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-v info, -vv debug)")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -403,12 +405,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="initial value of an emulated PX4 parameter, e.g. COM_OBL_RC_ACT=4 (repeatable)")
     p.add_argument("--host", default="127.0.0.1", help="address to bind and send to")
-    p.add_argument("--api-port", type=int, default=14540, help="vehicle k's API link sends to this port + k")
-    p.add_argument("--gcs-port", type=int, default=14550, help="ground-station links send to this port")
-    p.add_argument("--api-local-port", type=int, default=14580, help="local API port + k (0: any)")
-    p.add_argument("--gcs-local-port", type=int, default=18570, help="local GCS port + k (0: any)")
-    p.add_argument("--mocap-port", type=int, default=14640, help="vehicle k's mocap frames go to this port + k "
-                                                                 "(0: no mocap)")
+    p.add_argument("--api-port", type=int, default=ports.PORT_API_REMOTE,
+                   help="vehicle k's API link sends to this port + k")
+    p.add_argument("--gcs-port", type=int, default=ports.PORT_GCS, help="ground-station links send to this port")
+    p.add_argument("--api-local-port", type=int, default=ports.PORT_API_LOCAL, help="local API port + k (0: any)")
+    p.add_argument("--gcs-local-port", type=int, default=ports.PORT_GCS_LOCAL, help="local GCS port + k (0: any)")
+    p.add_argument("--mocap-port", type=int, default=ports.PORT_MOCAP,
+                   help="vehicle k's mocap frames go to this port + k (0: no mocap)")
     p.add_argument("--mocap-rate", type=float, default=100.0, help="mocap frames per second")
     p.add_argument("--mocap-latency", type=float, default=0.005, help="mocap latency (s)")
     p.add_argument("--mocap-noise", type=float, default=0.0005, help="mocap position noise (m, std)")
@@ -532,7 +535,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--once", action="store_true", help="print the table once and exit")
     p.add_argument("--command", choices=("hold", "land", "disarm"), default=None,
                    help="send one team command, print each vehicle's result and exit (disarm: landed vehicles only)")
-    p.add_argument("--gcs-port", type=int, default=14550, help="UDP port the vehicles' GCS links send to")
+    p.add_argument("--gcs-port", type=int, default=ports.PORT_GCS, help="UDP port the vehicles' GCS links send to")
     p.add_argument("--listen", default=None, help="local address to bind (default: the site's ground address)")
     p.add_argument("--wait", type=float, default=5.0, help="seconds to wait for every vehicle's heartbeat")
     p.set_defaults(func=_cmd_fleet)

@@ -45,10 +45,21 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from flightstack.comms.mavlink import MavlinkCodec, UdpEndpoint, mav
+from flightstack.comms.mavlink import (
+    PORT_API_LOCAL,
+    PORT_API_REMOTE,
+    PORT_GCS,
+    PORT_GCS_LOCAL,
+    PORT_MOCAP,
+    PORT_NEIGHBOURS,
+    MavlinkCodec,
+    UdpEndpoint,
+    mav,
+)
 from flightstack.config import ConfigError, MissionConfig, load_mission
 from flightstack.control.reference import MinimumJerkReference
-from flightstack.sim.run import default_run_dir, make_controller
+from flightstack.sim.metrics import sample_stats
+from flightstack.sim.run import controller_summary, default_run_dir, make_controller, mission_reference
 from flightstack.sim.world import PairSet, vehicle_name
 
 __all__ = ["FlyConfig", "fly", "summarize_run"]
@@ -58,7 +69,7 @@ log = logging.getLogger(__name__)
 Array = NDArray[np.float64]
 
 _API_BASE, _GCS_REMOTE, _API_LOCAL_BASE, _GCS_LOCAL_BASE, _MOCAP_BASE, _NEIGHBOUR_BASE = (
-    14540, 14550, 14580, 18570, 14640, 14700)
+    PORT_API_REMOTE, PORT_GCS, PORT_API_LOCAL, PORT_GCS_LOCAL, PORT_MOCAP, PORT_NEIGHBOURS)
 _PORT_OFFSETS = (0, 1000, 2000, 3000, 4000, 5000, 6000, 7000)
 _GRACE_S = 30.0
 _LOAD_TIMEOUT_S = 60.0
@@ -444,13 +455,6 @@ def _json_load(path: Path) -> dict[str, Any]:
         return {}
 
 
-def _percentile_stats(values: Sequence[float]) -> dict[str, float | None]:
-    a = np.asarray([v for v in values if math.isfinite(v)], dtype=float)
-    if not a.size:
-        return {"median": None, "p95": None, "max": None}
-    return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)), "max": float(np.max(a))}
-
-
 def summarize_run(run_dir: str | os.PathLike[str], mission: MissionConfig, *, children: Sequence[_Child] = (),
                   setpoint_mode: str = "rate", wall_s: float | None = None,
                   interrupted: bool = False) -> dict[str, Any]:
@@ -499,9 +503,7 @@ def summarize_run(run_dir: str | os.PathLike[str], mission: MissionConfig, *, ch
             goal_distance.append(None)
             continue
         t0_world = float(t0_unix) - epoch_s
-        ref = MinimumJerkReference(entry.start_m, entry.goal_m, peak_speed_m_s=mission.peak_speed_m_s,
-                                   a_max_m_s2=mission.controller.a_max_m_s2, legs=ref_cfg.legs,
-                                   hover_s=ref_cfg.hover_s, start_time_s=t0_world + ref_cfg.start_delay_s)
+        ref = mission_reference(entry, mission, t0_world)
         if not leg_windows:
             leg_windows = ref.leg_windows_s()
         done, t_done = _legs_flown(t_truth, truth[:, cols], ref, t0_world, mission.goal_tolerance_m)
@@ -528,7 +530,6 @@ def summarize_run(run_dir: str | os.PathLike[str], mission: MissionConfig, *, ch
                     solve.append(float(row["solve_ms"]))
 
     exits = {c.name: c.exit_code for c in children}
-    ctrl = mission.controller
     summary: dict[str, Any] = {
         "mission": mission.name,
         "mission_file": str(mission.source) if mission.source is not None else None,
@@ -548,22 +549,14 @@ def summarize_run(run_dir: str | os.PathLike[str], mission: MissionConfig, *, ch
         "legs_total": ref_cfg.legs,
         "legs_completed": legs_completed,
         "all_legs_completed": all(v == ref_cfg.legs for v in legs_completed.values()),
-        "solve_ms": _percentile_stats(solve),
+        "solve_ms": sample_stats(solve),
         "control_steps": len(solve),
         "infeasible_steps": infeasible,
         "status_counts": dict(sorted(statuses.items())),
         "events": emu.get("events", []),
         "pairs": emu.get("pairs", {}),
         "hard_landings": emu.get("hard_landings", []),
-        "controller": {
-            "ecbf": ctrl.ecbf, "rate_hz": ctrl.rate_hz,
-            "detection_range_quad_m": ctrl.detection_range_quad_m if math.isfinite(ctrl.detection_range_quad_m)
-            else None,
-            "detection_range_obstacle_m": ctrl.detection_range_obstacle_m
-            if math.isfinite(ctrl.detection_range_obstacle_m) else None,
-            "safety_distance_quad_m": ctrl.safety_distance_quad_m,
-            "safety_distance_obstacle_m": ctrl.safety_distance_obstacle_m,
-        },
+        "controller": controller_summary(mission.controller),
         "onboard": {vehicle_name(i): {
             "exit_reason": o.get("exit_reason"),
             "achieved_rate_hz": o.get("achieved_rate_hz"),

@@ -57,7 +57,16 @@ from flightstack.bridge.setpoints import (
     body_rates_frd,
     vision_odometry_message,
 )
-from flightstack.comms.mavlink import MavlinkCodec, MavlinkError, MavlinkLink, TlogWriter, mav
+from flightstack.comms.mavlink import (
+    PORT_API_REMOTE,
+    PORT_MOCAP,
+    PORT_NEIGHBOURS,
+    MavlinkCodec,
+    MavlinkError,
+    MavlinkLink,
+    TlogWriter,
+    mav,
+)
 from flightstack.comms.neighbours import (
     NeighbourChannel,
     NeighbourChannelConfig,
@@ -72,7 +81,8 @@ from flightstack.control.nmpc import ControlOutput, EcbfNmpc, Other
 from flightstack.control.reference import MinimumJerkReference
 from flightstack.estimation.ekf import Estimate, Estimator, EstimatorConfig
 from flightstack.estimation.mocap import MocapSourceError, open_mocap_source
-from flightstack.sim.run import make_controller
+from flightstack.sim.metrics import sample_stats
+from flightstack.sim.run import GOAL_HOLD_S, make_controller, mission_reference
 from flightstack.sim.world import vehicle_name
 
 __all__ = ["Onboard", "OnboardConfig", "OnboardError", "default_links"]
@@ -81,13 +91,10 @@ log = logging.getLogger(__name__)
 
 Array = NDArray[np.float64]
 
-#: Default ports of vehicle ``k`` (mission order), matching the emulator and PX4 SITL.
-PX4_BASE_PORT = 14540
-MOCAP_BASE_PORT = 14640
-NEIGHBOUR_MCAST = "mcast:239.255.145.51:14700"
+#: The default neighbour channel.
+NEIGHBOUR_MCAST = f"mcast:239.255.145.51:{PORT_NEIGHBOURS}"
 
 _LOG_FLUSH_S = 1.0
-_GOAL_HOLD_S = 1.0
 _PHASES_FLYING = ("takeoff", "ready", "mission", "descend")
 
 
@@ -97,7 +104,7 @@ class OnboardError(Exception):
 
 def default_links(index: int) -> tuple[str, str]:
     """Default PX4 connection and mocap source of the vehicle at mission index ``index``."""
-    return f"udpin:0.0.0.0:{PX4_BASE_PORT + index}", f"udp:0.0.0.0:{MOCAP_BASE_PORT + index}"
+    return f"udpin:0.0.0.0:{PORT_API_REMOTE + index}", f"udp:0.0.0.0:{PORT_MOCAP + index}"
 
 
 @dataclass(frozen=True)
@@ -223,11 +230,7 @@ class _Percentiles:
             self.values.append(value)
 
     def summary(self) -> dict[str, float | None]:
-        if not self.values:
-            return {"median": None, "p95": None, "p99": None, "max": None, "count": 0}
-        a = np.asarray(self.values)
-        return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)),
-                "p99": float(np.percentile(a, 99)), "max": float(np.max(a)), "count": int(a.size)}
+        return {**sample_stats(self.values, (95, 99)), "count": len(self.values)}
 
 
 _COLUMNS = (
@@ -330,7 +333,7 @@ class Onboard:
         for sample in self.mocap.poll():
             verdict = self.estimator.on_mocap(sample.t_capture_s, sample.pos_enu_m, sample.q_enu_flu_wxyz)
             self.counters["mocap_samples"] += 1
-            if getattr(verdict, "accepted", bool(verdict)):
+            if verdict.accepted:
                 self._last_capture_s = max(self._last_capture_s, sample.t_capture_s)
                 self._forward_vision(now, sample)
         if self.channel is not None and self.table is not None:
@@ -449,8 +452,8 @@ class Onboard:
                 thrusts = out.thrusts_n
                 rates = body_rates_frd(out.predicted_states, self.ctrl_cfg.dt_s, self.config.rate_lookahead_s)
                 attitude = out.attitude_target_wxyz
-                if out.collective_n is not None:
-                    thrusts = np.full(4, out.collective_n / 4.0) if attitude is not None else thrusts
+                if attitude is not None and out.collective_n is not None:  # the braking fallback's attitude
+                    thrusts = np.full(4, out.collective_n / 4.0)
             else:  # idle stream before OFFBOARD and arming: zero rates, zero thrust
                 thrusts = np.zeros(4)
                 rates = np.zeros(3)
@@ -532,11 +535,7 @@ class Onboard:
             start_at = self._team_start(now)
             if start_at is not None and now >= start_at:
                 self._mission_t0 = start_at
-                ref = self.mission.reference
-                self._reference = MinimumJerkReference(
-                    self.entry.start_m, self.entry.goal_m, peak_speed_m_s=self.mission.peak_speed_m_s,
-                    a_max_m_s2=ctrl.a_max_m_s2, legs=ref.legs, hover_s=ref.hover_s,
-                    start_time_s=self._clock(start_at) + ref.start_delay_s)
+                self._reference = mission_reference(self.entry, self.mission, self._clock(start_at))
                 self._set_phase("mission", now, f"mission clock starts at {start_at:.3f}")
         elif self.phase == "mission":
             assert self._reference is not None and self._mission_t0 is not None
@@ -545,7 +544,7 @@ class Onboard:
                 self._at_goal_since = None
             elif self._at_goal_since is None:
                 self._at_goal_since = now
-            if self._at_goal_since is not None and now - self._at_goal_since >= _GOAL_HOLD_S:
+            if self._at_goal_since is not None and now - self._at_goal_since >= GOAL_HOLD_S:
                 self._start_descent(now, pos, "mission complete")
             elif t >= self._reference.end_time_s + self.config.goal_wait_s:
                 self._start_descent(now, pos, f"not at the goal {self.config.goal_wait_s:g} s after the reference "
@@ -587,11 +586,10 @@ class Onboard:
     def _others(self, now: float) -> list[Other]:
         t_mission = 0.0 if self._mission_t0 is None else max(0.0, now - self._mission_t0)
         others = list(self.table.others(now)) if self.table is not None else []
-        for k, obstacle in enumerate(self.mission.obstacles):
-            others.append(Other(pos_enu_m=np.asarray(obstacle.position_at(t_mission), dtype=float),
-                                vel_enu_m_s=np.asarray(obstacle.velocity_at(t_mission), dtype=float),
-                                radius_m=float(obstacle.radius_m), is_quadrotor=False,
-                                ident=obstacle.name or f"obstacle{k}"))
+        others.extend(Other(pos_enu_m=np.asarray(obstacle.position_at(t_mission), dtype=float),
+                            vel_enu_m_s=np.asarray(obstacle.velocity_at(t_mission), dtype=float),
+                            radius_m=float(obstacle.radius_m), is_quadrotor=False, ident=obstacle.name)
+                      for obstacle in self.mission.obstacles)
         return others
 
     def _control(self, now: float, est: Estimate) -> tuple[ControlOutput, Array, Array]:
@@ -714,7 +712,7 @@ class Onboard:
         if hasattr(self, "offboard"):
             try:
                 with (self.out_dir / "onboard.json").open("w") as stream:
-                    json.dump(self.summary(), stream, indent=2, default=_json_default)
+                    json.dump(self.summary(), stream, indent=2, default=str)
                     stream.write("\n")
             except OSError as exc:
                 log.error("%s: cannot write onboard.json: %s", self.name, exc)
@@ -733,15 +731,4 @@ def _fmt(value: Any) -> str:
         return "" if not math.isfinite(value) else format(float(value), ".6g")
     return str(value)
 
-
-def _json_default(value: Any) -> Any:
-    if isinstance(value, np.integer):
-        return int(value)
-    if isinstance(value, np.floating):
-        return float(value) if math.isfinite(value) else None
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if hasattr(value, "__dict__"):
-        return {k: v for k, v in vars(value).items() if not k.startswith("_")}
-    return str(value)
 

@@ -45,6 +45,12 @@ __all__ = [
     "MOCAP_SYSTEM_ID",
     "PARAM_TYPE_FLOAT",
     "PARAM_TYPE_INT32",
+    "PORT_API_LOCAL",
+    "PORT_API_REMOTE",
+    "PORT_GCS",
+    "PORT_GCS_LOCAL",
+    "PORT_MOCAP",
+    "PORT_NEIGHBOURS",
     "PX4_AUTO_LAND",
     "PX4_AUTO_LOITER",
     "PX4_AUTO_READY",
@@ -109,6 +115,20 @@ PX4_AUTO_TAKEOFF = 2
 PX4_AUTO_LOITER = 3
 PX4_AUTO_RTL = 5
 PX4_AUTO_LAND = 6
+
+# UDP port conventions: PX4 SITL's, plus this project's mocap and neighbour ports. Vehicle ``k`` (mission order)
+# adds ``k`` to the per-vehicle ones.
+#: Where an autopilot's onboard/API link sends (MAVSDK and MAVROS listen here), per vehicle.
+PORT_API_REMOTE = 14540
+#: Where ground-station links send (QGroundControl listens here).
+PORT_GCS = 14550
+#: Local ports of the emulated autopilot's API and ground-station links, per vehicle.
+PORT_API_LOCAL = 14580
+PORT_GCS_LOCAL = 18570
+#: Where mocap poses (ATT_POS_MOCAP) are sent to a vehicle's onboard process, per vehicle.
+PORT_MOCAP = 14640
+#: The neighbour channel's port (multicast group or peer list base).
+PORT_NEIGHBOURS = 14700
 
 #: System and component id the motion-capture relay sends ``ATT_POS_MOCAP`` with (not a vehicle's id, not 0,
 #: 245 or 255, which MAVSDK treats specially).

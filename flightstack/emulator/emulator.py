@@ -31,7 +31,17 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from flightstack.comms.mavlink import MavlinkError, TlogWriter, UdpEndpoint, unix_time_us
+from flightstack.comms.mavlink import (
+    PORT_API_LOCAL,
+    PORT_API_REMOTE,
+    PORT_GCS,
+    PORT_GCS_LOCAL,
+    PORT_MOCAP,
+    MavlinkError,
+    TlogWriter,
+    UdpEndpoint,
+    unix_time_us,
+)
 from flightstack.config import (
     ArenaConfig,
     ConfigError,
@@ -107,11 +117,11 @@ class EmulatorConfig:
     """
 
     host: str = "127.0.0.1"
-    api_remote_base_port: int = 14540
-    gcs_remote_port: int = 14550
-    api_local_base_port: int = 14580
-    gcs_local_base_port: int = 18570
-    mocap_base_port: int = 14640
+    api_remote_base_port: int = PORT_API_REMOTE
+    gcs_remote_port: int = PORT_GCS
+    api_local_base_port: int = PORT_API_LOCAL
+    gcs_local_base_port: int = PORT_GCS_LOCAL
+    mocap_base_port: int = PORT_MOCAP
     mocap: MocapConfig = field(default_factory=MocapConfig)
     speedup: float = 1.0
     require_vision: bool = False

@@ -41,6 +41,7 @@ import numpy as np
 
 from flightstack.bridge.px4 import COMMAND_RETRIES, COMMAND_TIMEOUT_S, CommandResult, Px4Link
 from flightstack.comms.mavlink import (
+    PORT_GCS,
     PX4_AUTO_LAND,
     PX4_AUTO_LOITER,
     PX4_MAIN_AUTO,
@@ -67,7 +68,7 @@ log = logging.getLogger(__name__)
 #: Team commands of the console: name -> :class:`Fleet` method.
 ACTIONS = ("hold", "land", "disarm")
 #: Default ground-station port (PX4's GCS link and QGroundControl).
-GCS_PORT = 14550
+GCS_PORT = PORT_GCS
 #: Heartbeats older than this mark a vehicle lost, s (MAVSDK's connection timeout).
 LINK_TIMEOUT_S = 3.0
 #: Neighbour states older than this are not shown, s.

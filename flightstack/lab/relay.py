@@ -27,8 +27,6 @@ from collections import Counter, deque
 from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
-
 from flightstack.comms.mavlink import (
     MOCAP_COMPONENT_ID,
     MOCAP_SYSTEM_ID,
@@ -40,6 +38,7 @@ from flightstack.comms.mavlink import (
 from flightstack.config import ConfigError
 from flightstack.estimation.mocap import MocapSource, MocapSourceError, open_mocap_source
 from flightstack.lab.site import SiteConfig, VehicleSite
+from flightstack.sim.metrics import sample_stats
 
 __all__ = ["MocapRelay", "RelayError"]
 
@@ -51,13 +50,6 @@ _KEEP_LATENCIES = 100_000
 
 class RelayError(Exception):
     """The relay cannot start (mocap system unreachable, address not local)."""
-
-
-def _percentiles_ms(values: Any) -> dict[str, float | None]:
-    a = np.asarray(values, dtype=float)
-    if a.size == 0:
-        return {"median": None, "p95": None, "max": None}
-    return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)), "max": float(np.max(a))}
 
 
 @dataclass
@@ -202,7 +194,7 @@ class MocapRelay:
 
     def _report(self, window_s: float) -> None:
         for body in self._bodies:
-            stats = _percentiles_ms(body.window_latency_ms)
+            stats = sample_stats(body.window_latency_ms)
             if body.window_sent == 0:
                 log.warning("%s: no pose for %.1f s (is the rigid body visible and named %r?)", body.vehicle.body,
                             window_s, body.vehicle.body)
@@ -227,7 +219,7 @@ class MocapRelay:
                 "destination": f"{b.destination[0]}:{b.destination[1]}",
                 "sent": b.sent,
                 "rate_hz": b.sent / duration_s if duration_s > 0 else None,
-                "latency_ms": _percentiles_ms(b.latency_ms),
+                "latency_ms": sample_stats(b.latency_ms),
                 "superseded": b.superseded,
                 "counters": dict(b.source.counters),
             } for b in self._bodies},

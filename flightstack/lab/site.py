@@ -40,6 +40,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from flightstack.comms.mavlink import PORT_MOCAP, PORT_NEIGHBOURS
 from flightstack.config import (
     _NON_NEGATIVE,
     _POSITIVE,
@@ -275,7 +276,7 @@ class NeighboursSite(_Validated):
     transport: str = field(metadata=_rule(_Text(("mcast", "peers"))))
     key_file: Path = field(metadata=_rule(_OptionalPath()))
     group: str = field(default="239.255.145.51", metadata=_rule(_Ipv4(multicast=True)))
-    port: int = field(default=14700, metadata=_rule(_PORT))
+    port: int = field(default=PORT_NEIGHBOURS, metadata=_rule(_PORT))
 
     def _check(self) -> None:
         if self.key_file is None:
@@ -306,7 +307,7 @@ class VehicleSite(_Validated):
     body: str = field(metadata=_rule(_Text()))
     companion: str = field(metadata=_rule(_Ipv4()))
     px4: str = field(metadata=_rule(_Px4Connection()))
-    mocap_port: int = field(default=14640, metadata=_rule(_PORT))
+    mocap_port: int = field(default=PORT_MOCAP, metadata=_rule(_PORT))
     neighbour_port: int | None = field(default=None, metadata=_rule(_Number(integer=True, ge=1, le=65535,
                                                                             none_ok=True)))
 

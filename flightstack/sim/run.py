@@ -34,7 +34,7 @@ from flightstack.config import ConfigError, ControllerConfig, MissionConfig, Veh
 from flightstack.control.nmpc import ControlOutput, EcbfNmpc
 from flightstack.control.reference import MinimumJerkReference
 from flightstack.model.quadrotor import hover_state
-from flightstack.sim.metrics import GoalMonitor, SafetyMonitor
+from flightstack.sim.metrics import GoalMonitor, SafetyMonitor, sample_stats
 from flightstack.sim.world import World
 
 __all__ = [
@@ -42,8 +42,10 @@ __all__ = [
     "MAX_SUMMARY_EVENTS",
     "apply_controller_overrides",
     "build_references",
+    "controller_summary",
     "default_run_dir",
     "make_controller",
+    "mission_reference",
     "run_simulation",
 ]
 
@@ -136,13 +138,28 @@ def build_references(mission: MissionConfig) -> list[MinimumJerkReference]:
     -------
     list of MinimumJerkReference
     """
+    return [mission_reference(entry, mission) for entry in mission.vehicles]
+
+
+def mission_reference(entry: VehicleEntry, mission: MissionConfig, start_time_s: float = 0.0) -> MinimumJerkReference:
+    """One vehicle's mission reference, with mission time zero at ``start_time_s`` on the caller's clock.
+
+    Parameters
+    ----------
+    entry : VehicleEntry
+    mission : MissionConfig
+        Supplies the legs, hover, start delay, peak speed and acceleration limit.
+    start_time_s : float
+        When the mission starts on the caller's clock, s (the first leg begins ``reference.start_delay_s`` later).
+
+    Returns
+    -------
+    MinimumJerkReference
+    """
     ref = mission.reference
-    return [
-        MinimumJerkReference(entry.start_m, entry.goal_m, peak_speed_m_s=mission.peak_speed_m_s,
-                             a_max_m_s2=mission.controller.a_max_m_s2, legs=ref.legs, hover_s=ref.hover_s,
-                             start_time_s=ref.start_delay_s)
-        for entry in mission.vehicles
-    ]
+    return MinimumJerkReference(entry.start_m, entry.goal_m, peak_speed_m_s=mission.peak_speed_m_s,
+                                a_max_m_s2=mission.controller.a_max_m_s2, legs=ref.legs, hover_s=ref.hover_s,
+                                start_time_s=start_time_s + ref.start_delay_s)
 
 
 def make_controller(entry: VehicleEntry, mission: MissionConfig) -> EcbfNmpc:
@@ -477,12 +494,8 @@ def _short(value: float | None) -> str:
 def _summary(mission: MissionConfig, *, seed: int, limit_s: float, t_end: float, stop_reason: str,
              monitor: SafetyMonitor, goals: GoalMonitor, solve_ms: list[float], statuses: Counter[str],
              infeasible: int, build_s: float, wall_s: float, left_arena: NDArray[np.bool_]) -> dict[str, Any]:
-    times = np.asarray(solve_ms, dtype=float)
     ctrl = mission.controller
-    stats = {key: None for key in ("median", "p95", "max")}
-    if times.size:
-        stats = {"median": float(np.median(times)), "p95": float(np.percentile(times, 95)),
-                 "max": float(np.max(times))}
+    stats = sample_stats(solve_ms)
     min_distance = float(np.min(monitor.min_distance_m, initial=math.inf))
     return {
         "mission": mission.name,
@@ -503,24 +516,29 @@ def _summary(mission: MissionConfig, *, seed: int, limit_s: float, t_end: float,
         "goal_distance_m": [float(d) for d in goals.distance_m],
         "left_arena": [entry.id for entry, left in zip(mission.vehicles, left_arena, strict=True) if left],
         "solve_ms": stats,
-        "control_steps": int(times.size),
+        "control_steps": len(solve_ms),
         "infeasible_steps": int(infeasible),
         "status_counts": dict(sorted(statuses.items())),
         "events": [{**event.as_dict(), "t_s": round(event.t_s, 9)} for event in monitor.events[:MAX_SUMMARY_EVENTS]],
         "events_total": len(monitor.events),
         "pairs": monitor.pair_summary(),
-        "controller": {
-            "ecbf": ctrl.ecbf,
-            "rate_hz": ctrl.rate_hz,
-            "detection_range_quad_m": _json_number(ctrl.detection_range_quad_m),
-            "detection_range_obstacle_m": _json_number(ctrl.detection_range_obstacle_m),
-            "safety_distance_quad_m": ctrl.safety_distance_quad_m,
-            "safety_distance_obstacle_m": ctrl.safety_distance_obstacle_m,
-            "max_sqp_iterations": ctrl.max_sqp_iterations,
-        },
+        "controller": controller_summary(ctrl),
         "build_s": float(build_s),
         "wall_s": float(wall_s),
         "realtime_factor": _json_number(t_end / wall_s) if wall_s > 0 else None,
+    }
+
+
+def controller_summary(ctrl: ControllerConfig) -> dict[str, Any]:
+    """The controller settings a run's ``summary.json`` records (infinite ranges as ``None``)."""
+    return {
+        "ecbf": ctrl.ecbf,
+        "rate_hz": ctrl.rate_hz,
+        "detection_range_quad_m": _json_number(ctrl.detection_range_quad_m),
+        "detection_range_obstacle_m": _json_number(ctrl.detection_range_obstacle_m),
+        "safety_distance_quad_m": ctrl.safety_distance_quad_m,
+        "safety_distance_obstacle_m": ctrl.safety_distance_obstacle_m,
+        "max_sqp_iterations": ctrl.max_sqp_iterations,
     }
 
 
