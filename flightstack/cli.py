@@ -104,10 +104,13 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
     log.warning("emulating %d vehicle(s) of %s; run folder %s; Ctrl-C stops", len(emulator.vehicles), mission.name,
                 run_dir)
 
-    def on_sigterm(signum: int, frame: object) -> None:
-        raise KeyboardInterrupt  # SIGTERM stops like Ctrl-C: the run folder is written
+    def on_stop(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt  # SIGINT and SIGTERM stop the loop: the run folder is written
 
-    signal.signal(signal.SIGTERM, on_sigterm)
+    # Both explicitly: a process started in the background by a non-interactive shell inherits SIGINT ignored,
+    # and Python then installs no Ctrl-C handler of its own (such an emulator could only be killed, unwritten).
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, on_stop)
     try:
         summary = emulator.run(duration_s=args.duration)
     except KeyboardInterrupt:

@@ -58,6 +58,7 @@ __all__ = [
     "MAX_FILE_BYTES",
     "MOTION_KINDS",
     "REFERENCE_KINDS",
+    "RELATIVE_VELOCITY_MODES",
     "ArenaConfig",
     "ConfigError",
     "ControllerConfig",
@@ -83,6 +84,7 @@ MOTION_KINDS = ("static", "constant_velocity", "waypoints")
 REFERENCE_KINDS = ("minimum_jerk",)
 #: Allowed ``controller.deadlock`` values (see :mod:`flightstack.control.deadlock`).
 DEADLOCK_MODES = ("right_hand", "off")
+RELATIVE_VELOCITY_MODES = ("conservative", "exact")
 
 _GRAVITY_M_S2 = 9.81  # the same value as flightstack.model.quadrotor (which imports this module)
 _RATIO_TOLERANCE = 1e-9  # how close horizon/dt and control period/plant step must be to an integer
@@ -612,6 +614,9 @@ class ControllerConfig(_Validated):
         ``'off'`` (default): the paper's controller as published; ``'right_hand'``: each vehicle shifts its own
         reference to the right of entities in its way, to break head-on stand-offs without communication
         (:mod:`flightstack.control.deadlock`; under evaluation).
+    relative_velocity : str
+        ``'conservative'`` (default, the paper's ``v~ = -|v_rel| p_rel / |p_rel|``) or ``'exact'`` (the true
+        relative velocity in the barrier's first derivative; :mod:`flightstack.control.ecbf`).
     weights : WeightsConfig
         Cost weights.
     """
@@ -634,6 +639,7 @@ class ControllerConfig(_Validated):
     ecbf_nodes: int | None = field(default=None, metadata=_rule(_Number(integer=True, ge=1, le=1000, none_ok=True)))
     ecbf: bool = field(default=True, metadata=_rule(_Flag()))
     deadlock: str = field(default="off", metadata=_rule(_Text(DEADLOCK_MODES)))
+    relative_velocity: str = field(default="conservative", metadata=_rule(_Text(RELATIVE_VELOCITY_MODES)))
     weights: WeightsConfig = field(default_factory=WeightsConfig, metadata=_rule(_Section(WeightsConfig)))
 
     @property

@@ -171,6 +171,59 @@ def test_an_exception_inside_the_solver_never_reaches_the_loop(monkeypatch: pyte
     assert out.infeasible
 
 
+def test_exact_relative_velocity_matches_the_true_derivative_and_the_paper_head_on() -> None:
+    # Off-axis, the exact form's hdot is the true derivative of h (the conservative one is not).
+    p_i, v_i = np.array([0.0, 0.0, 1.5]), np.array([0.8, 0.5, 0.0])
+    p_j, v_j = np.array([2.0, 1.0, 1.5]), np.array([0.0, -0.7, 0.0])
+    hover = quadrotor.hover_thrust_n(VEHICLE)
+    thrusts = np.full(4, hover + 0.3)
+    dt = 1e-4
+    hs = _barrier_along_trajectory(p_i, v_i, thrusts, p_j, v_j, 2 * dt, dt)
+    state = hover_state(p_i)
+    state[3:6] = v_i
+    acc = numpy_xdot(VEHICLE, state, thrusts)[3:6]
+    exact = ecbf.barrier_terms(np, p_j - p_i, v_j - v_i, acc, 0.8, eps=0.0, conservative=False)
+    paper = ecbf.barrier_terms(np, p_j - p_i, v_j - v_i, acc, 0.8, eps=0.0)
+    assert float(exact.hdot) == pytest.approx((hs[2] - hs[0]) / (2 * dt), rel=1e-3)
+    assert float(exact.hddot) == pytest.approx((hs[2] - 2 * hs[1] + hs[0]) / dt**2, rel=1e-2)
+    assert float(paper.hdot) < float(exact.hdot) - 0.5
+    # Head-on both forms are the same constraint, so the detection-range bounds hold for either.
+    p_rel, v_rel = np.array([3.0, 0.0, 0.0]), np.array([-1.4, 0.0, 0.0])
+    args = (np, p_rel, v_rel, np.array([0.3, 0.0, 0.1]), 0.8, 36.0, 22.0)
+    assert float(ecbf.ecbf_constraint(*args, eps=0.0, conservative=False)) == pytest.approx(
+        float(ecbf.ecbf_constraint(*args, eps=0.0)))
+
+
+def test_exact_barrier_stops_the_vehicle_before_a_static_obstacle_and_lets_it_pass_a_crosser() -> None:
+    """With ``relative_velocity = exact`` the barrier still stops a vehicle in front of an obstacle it flies at,
+    and a teammate crossing well ahead no longer makes the constraint infeasible (the paper's form relaxes)."""
+    exact = replace(CONTROLLER, relative_velocity="exact")
+    ref = MinimumJerkReference([0, 0, 1.5], [6, 0, 1.5], peak_speed_m_s=1.5, a_max_m_s2=2.0)
+    obstacle = Other(np.array([3.0, 0.0, 1.5]), np.zeros(3), 0.3, False, "pillar")
+    required = CONTROLLER.safety_distance_obstacle_m + VEHICLE.radius_m + obstacle.radius_m
+    ctrl = EcbfNmpc(VEHICLE, exact, arena_min_m=[-5, -5, 0], arena_max_m=[10, 5, 4])
+    plant = QuadrotorPlant(VEHICLE, hover_state([0, 0, 1.5])[None, :])
+    closest = math.inf
+    for k in range(800):
+        out = ctrl.step(k * 0.01, plant.state[0], ref, [obstacle])
+        for _ in range(10):
+            plant.step(out.thrusts_n[None, :], 1e-3)
+            closest = min(closest, float(np.linalg.norm(plant.state[0, 0:3] - obstacle.pos_enu_m)))
+    assert closest >= required
+    # A teammate 1.2 m to the side, moving parallel at the ego's speed: no approach at all.
+    state = hover_state([0.0, 0.0, 1.5])
+    state[3] = 1.2
+    mate = Other(np.array([0.0, 1.2, 1.5]), np.array([1.2, 0.0, 0.0]), 0.2, True, "mate")
+    cruise = MinimumJerkReference([0, 0, 1.5], [20, 0, 1.5], peak_speed_m_s=1.2, a_max_m_s2=2.0)
+    statuses = {}
+    for name, config in (("paper", replace(CONTROLLER, detection_range_quad_m=4.0)), ("exact", exact)):
+        ctrl = EcbfNmpc(VEHICLE, config, arena_min_m=[-5, -5, 0], arena_max_m=[30, 5, 4])
+        out = ctrl.step(8.0, state, cruise, [mate])
+        statuses[name] = (out.status, out.min_g)
+    assert statuses["exact"][0] == "ok" and statuses["exact"][1] > 0.0
+    assert statuses["paper"][1] < statuses["exact"][1]
+
+
 def test_barrier_stops_the_vehicle_before_a_static_obstacle() -> None:
     """Flying straight at an obstacle, the ECBF keeps the safety distance (the reference goes through it)."""
     ref = MinimumJerkReference([0, 0, 1.5], [6, 0, 1.5], peak_speed_m_s=1.5, a_max_m_s2=2.0)

@@ -9,6 +9,12 @@ For the ego quadrotor ``i`` and another entity ``j`` (quadrotor or obstacle):
 - ``hddot = 2 |v~|^2 - 2 p_rel . a_i`` (the other entity keeps its velocity: ``a_j = 0``);
 - the constraint ``G = hddot + alpha2 hdot + alpha1 h >= 0``.
 
+``conservative=False`` uses the true relative velocity instead (``hdot = 2 p_rel . v_rel``), the textbook ECBF of
+the double integrator: the same in a head-on approach (the worst case, so the paper's detection-range bounds still
+hold) but it does not treat entities that move side by side or apart as approaching. It is an option beyond the
+paper (``controller.relative_velocity``), meant for dense scenes where the conservative barrier cannot be
+satisfied at all by vehicles that pass each other.
+
 The functions take the array module (``numpy`` or ``casadi``) as an argument so that the NMPC's symbolic constraint
 and the NumPy safety monitor are literally the same expressions. ``eps_m`` smooths the norms at zero so the
 constraint is differentiable when the relative velocity vanishes (it changes ``G`` by less than ``2 eps`` in each
@@ -48,8 +54,8 @@ def _dot(xp: Any, a: Any, b: Any) -> Any:
 
 
 def barrier_terms(xp: Any, p_rel_m: Any, v_rel_m_s: Any, acc_ego_m_s2: Any, required_distance_m: Any,
-                  eps: float = NORM_EPS) -> BarrierTerms:
-    """``h``, ``hdot`` and ``hddot`` of the paper's barrier with the conservative relative velocity.
+                  eps: float = NORM_EPS, conservative: bool = True) -> BarrierTerms:
+    """``h``, ``hdot`` and ``hddot`` of the paper's barrier, by default with the conservative relative velocity.
 
     Parameters
     ----------
@@ -65,6 +71,8 @@ def barrier_terms(xp: Any, p_rel_m: Any, v_rel_m_s: Any, acc_ego_m_s2: Any, requ
         ``D = d_s + r_i + r_j`` (m).
     eps : float
         Norm smoothing.
+    conservative : bool
+        The paper's ``v~`` (default) or the true relative velocity in ``hdot`` (see the module notes).
 
     Returns
     -------
@@ -73,13 +81,13 @@ def barrier_terms(xp: Any, p_rel_m: Any, v_rel_m_s: Any, acc_ego_m_s2: Any, requ
     dist = _norm(xp, p_rel_m, eps)
     speed = _norm(xp, v_rel_m_s, eps)
     h = _dot(xp, p_rel_m, p_rel_m) - required_distance_m * required_distance_m
-    hdot = -2.0 * dist * speed
+    hdot = -2.0 * dist * speed if conservative else 2.0 * _dot(xp, p_rel_m, v_rel_m_s)
     hddot = 2.0 * speed * speed - 2.0 * _dot(xp, p_rel_m, acc_ego_m_s2)
     return BarrierTerms(h=h, hdot=hdot, hddot=hddot)
 
 
 def ecbf_constraint(xp: Any, p_rel_m: Any, v_rel_m_s: Any, acc_ego_m_s2: Any, required_distance_m: Any,
-                    alpha1: float, alpha2: float, eps: float = NORM_EPS) -> Any:
+                    alpha1: float, alpha2: float, eps: float = NORM_EPS, conservative: bool = True) -> Any:
     """``G = hddot + alpha2 hdot + alpha1 h`` (m^2/s^2); the ECBF asks ``G >= 0``. See :func:`barrier_terms`."""
-    t = barrier_terms(xp, p_rel_m, v_rel_m_s, acc_ego_m_s2, required_distance_m, eps)
+    t = barrier_terms(xp, p_rel_m, v_rel_m_s, acc_ego_m_s2, required_distance_m, eps, conservative)
     return t.hddot + alpha2 * t.hdot + alpha1 * t.h

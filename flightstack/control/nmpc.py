@@ -396,7 +396,8 @@ class EcbfNmpc:
         key = "|".join([
             FORMULATION_VERSION, repr(vehicle_key),
             repr((n, self.dt, m, self.ecbf_nodes.tolist(), self.config.alpha1, self.config.alpha2,
-                  self.config.v_max_m_s, RK4_SUBSTEPS, ecbf.NORM_EPS, self._arena is not None)),
+                  self.config.v_max_m_s, RK4_SUBSTEPS, ecbf.NORM_EPS, self._arena is not None,
+                  self.config.relative_velocity)),
             repr(self._q_nodes.tolist()), repr(self._r), _source_digest(),
         ])
         shapes = {
@@ -530,7 +531,8 @@ class EcbfNmpc:
         acc = f(xk, uk)[3:6]
         p_other = prm[0:3] + prm[3:6] * tk
         g_expr = ecbf.ecbf_constraint(ca, p_other - xk[0:3], prm[3:6] - xk[3:6], acc, prm[6],
-                                      self.config.alpha1, self.config.alpha2) / self.config.alpha1
+                                      self.config.alpha1, self.config.alpha2,
+                                      conservative=self.config.relative_velocity == "conservative") / self.config.alpha1
         outs = [g_expr, ca.jacobian(g_expr, ca.vertcat(xk, uk))] if with_gradient else [g_expr]
         g_fun = ca.Function("g_slot", [xk, uk, prm, tk], outs)
         m, nodes = self.m_slots, self.ecbf_nodes
