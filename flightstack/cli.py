@@ -54,10 +54,17 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    from flightstack.control.bench import run_nmpc_benchmark
+    from flightstack.config import load_mission
+    from flightstack.control.bench import DEFAULT_MISSION, run_nmpc_benchmark
+    from flightstack.sim.campaign import override_tag, parse_overrides
+    from flightstack.sim.run import apply_controller_overrides
 
-    report = run_nmpc_benchmark(steps=args.steps, constraint_counts=tuple(args.constraints),
-                                mission_path=args.mission)
+    mission = load_mission(args.mission or DEFAULT_MISSION)
+    variants = {"mission": mission}
+    if args.set:
+        overrides = parse_overrides(args.set)
+        variants[override_tag(overrides)] = apply_controller_overrides(mission, overrides)
+    report = run_nmpc_benchmark(steps=args.steps, constraint_counts=tuple(args.constraints), variants=variants)
     if args.json:
         print(json.dumps(report))
     else:
@@ -215,6 +222,23 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
         print(f"  [{claim['verdict']}] {claim['claim']} ({claim['detail']})")
     print("\n".join(report["files"]))
     return 0 if report["errors"] == 0 else 1
+
+
+def _cmd_campaign_compare(args: argparse.Namespace) -> int:
+    from flightstack.sim.campaign import CampaignError
+    from flightstack.sim.compare import compare_campaigns
+
+    try:
+        report = compare_campaigns(args.baseline, args.feature, args.out, bench_steps=args.bench_steps)
+    except CampaignError as exc:
+        print(f"flightstack campaign-compare: {exc}", file=sys.stderr)
+        return 2
+    print(f"{report['matched_runs']} runs matched; {report['baseline']['overrides']} -> "
+          f"{report['feature']['overrides']}")
+    for check in report["checks"]:
+        print(f"  [{check['verdict']}] {check['claim']} ({check['detail']})")
+    print("\n".join(report["files"]))
+    return 0
 
 
 def _cmd_experiment_detection_range(args: argparse.Namespace) -> int:
@@ -385,6 +409,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--steps", type=int, default=400, help="timed control steps per constraint count")
     b.add_argument("--constraints", type=int, nargs="+", default=[0, 3, 10, 30], help="constraint counts")
     b.add_argument("--mission", type=Path, default=None, help="take controller settings from this mission")
+    b.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="also time the controller with this override, side by side in the same run (repeatable; "
+                        "e.g. relative_velocity=exact)")
     b.add_argument("--json", action="store_true", help="print one JSON object")
     b.set_defaults(func=_cmd_bench)
     b = bench_sub.add_parser("campaign", help="campaign throughput at N = 10: simulated vehicle-seconds per "
@@ -475,6 +502,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--keep-runs", action="store_true", help="keep each run's folder (CSV files) under --out/runs/")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_campaign)
+
+    p = sub.add_parser("campaign-compare", help="two campaigns of the same grid side by side (a controller feature "
+                                                "off and on): violations, goal reach, infeasible steps, solve time")
+    p.add_argument("baseline", type=Path, help="campaign folder of the baseline (e.g. the paper's controller)")
+    p.add_argument("feature", type=Path, help="campaign folder of the same grid with the feature on")
+    p.add_argument("--out", type=Path, default=None, help="Markdown report (default FEATURE/comparison.md)")
+    p.add_argument("--bench-steps", type=int, default=400,
+                   help="steps per constraint count of the side-by-side solve-time benchmark (0: none)")
+    p.set_defaults(func=_cmd_campaign_compare)
 
     p = sub.add_parser("experiment", help="the paper's experiments")
     experiment_sub = p.add_subparsers(dest="experiment", required=True)

@@ -16,6 +16,7 @@ from hypothesis import strategies as st
 from flightstack.cli import main
 from flightstack.config import ConfigError
 from flightstack.sim import campaign as cmp
+from flightstack.sim.compare import compare_campaigns
 from flightstack.sim.run import build_references
 
 PAPER = cmp.GRIDS["paper"]
@@ -164,7 +165,7 @@ def test_read_rows_tolerates_a_truncated_line_and_keeps_one_row_per_key(tmp_path
 # Summary and claims (synthetic rows)
 
 
-def _row(n, n_o, detection, seed, violations, *, goals=None, times=None, status="ok"):
+def _row(n, n_o, detection, seed, violations, *, goals=None, times=None, status="ok", infeasible=5):
     goals = n if goals is None else goals
     if status != "ok":
         return {"key": cmp.run_key(n, n_o, detection, seed), "n_vehicles": n, "n_obstacles": n_o,
@@ -173,7 +174,7 @@ def _row(n, n_o, detection, seed, violations, *, goals=None, times=None, status=
             "seed": seed, "status": "ok", "violations": violations, "violations_quad": violations,
             "violations_obstacle": 0, "collisions": 0, "goals_reached": goals,
             "time_to_goal_s": times if times is not None else [10.0] * goals + [None] * (n - goals),
-            "infeasible_steps": 5, "control_steps": 100, "solve_ms": {"median": 1.0, "p95": 2.0, "max": 3.0},
+            "infeasible_steps": infeasible, "control_steps": 100, "solve_ms": {"median": 1.0, "p95": 2.0, "max": 3.0},
             "sim_s": 20.0, "wall_s": 30.0, "stop_reason": "goals reached", "detection_range_quad_m": None,
             "detection_range_obstacle_m": None}
 
@@ -328,3 +329,48 @@ def test_throughput_benchmark_counts_vehicle_seconds():
         assert p["vehicle_s"] == pytest.approx(2 * 10 * 0.3)
         assert p["vehicle_s_per_wall_s_per_core"] == pytest.approx(p["vehicle_s"] / p["wall_s"] / p["workers"])
     assert "per core" in cmp.format_benchmark(report)
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Two campaigns side by side (flightstack campaign-compare)
+
+
+def _campaign_folder(path, rows, overrides):
+    path.mkdir()
+    with (path / "runs.jsonl").open("w") as stream:
+        for row in rows:
+            stream.write(json.dumps({**row, "overrides": overrides}) + "\n")
+    return path
+
+
+def test_comparison_matches_runs_by_key_and_checks_the_feature(tmp_path):
+    setups = [(3, 0), (5, 5), (10, 20)]
+    base = [_row(n, n_o, d, s, v, goals=n - 1, infeasible=400) for n, n_o in setups for s in (0, 1)
+            for d, v in (("bounds", 2 if n == 10 else 1), ("unlimited", 1))]
+    good = [_row(n, n_o, d, s, 1 if n == 10 and s == 0 and d == "bounds" else 0, infeasible=30)
+            for n, n_o in setups for s in (0, 1) for d in ("bounds", "unlimited")]
+    good.append(_row(3, 0, "bounds", 7, 9))  # only in the feature campaign: not compared
+    a = _campaign_folder(tmp_path / "paper", base, {})
+    b = _campaign_folder(tmp_path / "feature", good, {"relative_velocity": "exact"})
+    report = compare_campaigns(a, b, tmp_path / "cmp.md")
+    assert report["matched_runs"] == len(base) and report["unmatched_runs"] == 1
+    assert [c["verdict"] for c in report["checks"]] == ["holds"] * 4
+    text = (tmp_path / "cmp.md").read_text()
+    assert "paper (no overrides) vs relative_velocity=exact" in text
+    assert "| 10 | 20 | bounds | 2 | 4 -> 1 |" in text
+    assert json.loads((tmp_path / "cmp.json").read_text())["matched_runs"] == len(base)
+
+    # A setup where the feature is not better, unreached goals and too many infeasible steps all fail.
+    bad = [_row(n, n_o, d, s, 1, goals=n - 2, infeasible=100) for n, n_o in setups for s in (0, 1)
+           for d in ("bounds", "unlimited")]
+    c = _campaign_folder(tmp_path / "bad", bad, {"deadlock": "right_hand"})
+    verdicts = {ch["claim"]: ch["verdict"] for ch in compare_campaigns(a, c)["checks"]}
+    assert set(verdicts.values()) == {"does not hold"}, verdicts
+    assert (c / "comparison.md").exists()
+
+
+def test_comparison_needs_common_runs(tmp_path):
+    a = _campaign_folder(tmp_path / "a", [_row(3, 0, "bounds", 0, 0)], {})
+    b = _campaign_folder(tmp_path / "b", [_row(3, 0, "bounds", 1, 0)], {})
+    with pytest.raises(cmp.CampaignError, match="share no finished run"):
+        compare_campaigns(a, b)

@@ -91,7 +91,10 @@ __all__ = [
     "DETECTION_SETTINGS",
     "EXECUTORS",
     "GRIDS",
+    "MANIFEST_FILE",
     "PAPER_CONTROLLER",
+    "RUNS_FILE",
+    "STATUS_OK",
     "THREAD_ENV_VARS",
     "CampaignError",
     "CampaignGrid",
@@ -103,6 +106,7 @@ __all__ = [
     "build_run_mission",
     "check_claims",
     "default_campaign_dir",
+    "detection_order",
     "detection_ranges",
     "execute_run",
     "execute_runs",
@@ -138,9 +142,11 @@ EXECUTORS = ("local", "dask")
 THREAD_ENV_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS",
                    "VECLIB_MAXIMUM_THREADS")
 
-_RUNS_FILE = "runs.jsonl"
-_MANIFEST_FILE = "campaign.json"
-_STATUS_OK = "ok"
+#: Files of a campaign folder: one JSON row per finished run, and the grid with the controller.
+RUNS_FILE = "runs.jsonl"
+MANIFEST_FILE = "campaign.json"
+#: ``status`` of a row whose run finished.
+STATUS_OK = "ok"
 _STATUS_ERROR = "error"
 _DETECTION_KEYS = ("detection_range_quad_m", "detection_range_obstacle_m")
 _TRACEBACK_LINES = 12
@@ -603,7 +609,7 @@ def execute_run(spec: RunSpec, log_level: int = logging.ERROR) -> dict[str, Any]
             run_dir = spec.run_dir or stack.enter_context(tempfile.TemporaryDirectory(prefix="flightstack-run-"))
             summary = run_simulation(mission, out_dir=run_dir, seed=spec.seed, progress=False, plots=False,
                                      stop_at_goal=spec.grid.stop_at_goal)
-        row["status"] = _STATUS_OK
+        row["status"] = STATUS_OK
         row.update(_metrics(summary))
     except Exception as exc:  # a failing run becomes an error row; the campaign goes on
         row["status"] = _STATUS_ERROR
@@ -873,7 +879,7 @@ def read_rows(path: str | os.PathLike[str], *, repair: bool = False) -> list[dic
     by_key: dict[str, dict[str, Any]] = {}
     for row in rows:
         old = by_key.get(row["key"])
-        if old is None or row.get("status") == _STATUS_OK or old.get("status") != _STATUS_OK:
+        if old is None or row.get("status") == STATUS_OK or old.get("status") != STATUS_OK:
             by_key[row["key"]] = row
     unique = list(by_key.values())
     if bad:
@@ -943,9 +949,9 @@ def run_campaign(grid: CampaignGrid, out_dir: str | os.PathLike[str], *, workers
     _check_executor(executor, workers, scheduler)
     overrides = dict(overrides or {})
     out = Path(out_dir)
-    runs_path = out / _RUNS_FILE
+    runs_path = out / RUNS_FILE
     manifest = _manifest(grid, overrides)
-    manifest_path = out / _MANIFEST_FILE
+    manifest_path = out / MANIFEST_FILE
     if runs_path.exists() and runs_path.stat().st_size > 0 and not resume:
         raise CampaignError(f"{runs_path} already has runs: pass --resume to continue that campaign, or choose "
                             "another --out")
@@ -960,7 +966,7 @@ def run_campaign(grid: CampaignGrid, out_dir: str | os.PathLike[str], *, workers
     out.mkdir(parents=True, exist_ok=True)
     manifest_path.write_text(json.dumps(manifest, indent=2) + "\n", encoding="utf-8")
     previous = read_rows(runs_path, repair=True)
-    kept = [row for row in previous if row.get("status") == _STATUS_OK]
+    kept = [row for row in previous if row.get("status") == STATUS_OK]
     if len(kept) < len(previous):  # error rows are retried: drop them so that no key appears twice
         log.info("%s: retrying %d failed run(s)", runs_path, len(previous) - len(kept))
         _write_rows(runs_path, kept)
@@ -1008,7 +1014,8 @@ def _median(values: Sequence[float]) -> float | None:
     return float(statistics.median(values)) if values else None
 
 
-def _detection_order(detections: Iterable[str]) -> list[str]:
+def detection_order(detections: Iterable[str]) -> list[str]:
+    """The distinct detection settings, the paper's first in its order, then any others sorted."""
     seen = list(dict.fromkeys(detections))
     known = [d for d in DETECTION_SETTINGS if d in seen]
     return known + sorted(d for d in seen if d not in known)
@@ -1036,11 +1043,11 @@ def summarise(rows: Iterable[Mapping[str, Any]]) -> list[dict[str, Any]]:
     groups: dict[tuple[int, int, str], list[Mapping[str, Any]]] = defaultdict(list)
     for row in rows:
         groups[(row["n_vehicles"], row["n_obstacles"], row["detection"])].append(row)
-    order = {d: k for k, d in enumerate(_detection_order(d for _, _, d in groups))}
+    order = {d: k for k, d in enumerate(detection_order(d for _, _, d in groups))}
     out = []
     for (n, n_o, detection) in sorted(groups, key=lambda g: (g[0], g[1], order[g[2]])):
         members = groups[(n, n_o, detection)]
-        ok = [r for r in members if r.get("status") == _STATUS_OK]
+        ok = [r for r in members if r.get("status") == STATUS_OK]
         times = [t for r in ok for t in r["time_to_goal_s"] if t is not None]
         steps = sum(r["control_steps"] for r in ok)
         infeasible = sum(r["infeasible_steps"] for r in ok)
@@ -1181,7 +1188,7 @@ def _plot_violations(path: Path, groups: Sequence[Mapping[str, Any]], title: str
 
     counts = sorted({g["n_vehicles"] for g in groups})
     obstacles = sorted({g["n_obstacles"] for g in groups})
-    detections = _detection_order(g["detection"] for g in groups)
+    detections = detection_order(g["detection"] for g in groups)
     fig = _new_figure(3.6 * max(len(counts), 1), 3.4)
     axes: list[Axes] = list(np.atleast_1d(fig.subplots(1, max(len(counts), 1), sharey=True)))
     width = 0.8 / max(len(detections), 1)
@@ -1232,10 +1239,10 @@ def write_report(out_dir: str | os.PathLike[str]) -> dict[str, Any]:
         If the folder has no readable rows.
     """
     out = Path(out_dir)
-    rows = read_rows(out / _RUNS_FILE)
+    rows = read_rows(out / RUNS_FILE)
     if not rows:
-        raise CampaignError(f"{out / _RUNS_FILE}: no runs to report")
-    manifest_path = out / _MANIFEST_FILE
+        raise CampaignError(f"{out / RUNS_FILE}: no runs to report")
+    manifest_path = out / MANIFEST_FILE
     manifest = json.loads(manifest_path.read_text(encoding="utf-8")) if manifest_path.exists() else {}
     grid = manifest.get("grid", {})
     if grid:
@@ -1244,8 +1251,8 @@ def write_report(out_dir: str | os.PathLike[str]) -> dict[str, Any]:
         rows = [row for row in rows if row["key"] in valid]
     groups = summarise(rows)
     claims = check_claims(groups)
-    ok = [r for r in rows if r.get("status") == _STATUS_OK]
-    errors = [r for r in rows if r.get("status") != _STATUS_OK]
+    ok = [r for r in rows if r.get("status") == STATUS_OK]
+    errors = [r for r in rows if r.get("status") != STATUS_OK]
     overrides = manifest.get("overrides") or (rows[0].get("overrides") or {})
     tag = override_tag(overrides)
     name = grid.get("name") or rows[0].get("grid", "campaign")
@@ -1357,7 +1364,7 @@ def benchmark_campaign(*, workers: int = 2, seconds: float = 10.0, n_vehicles: i
             if progress:
                 log.warning("bench: %d worker(s): %s done in %.1f s", count, row["key"], row["wall_s"] or 0.0)
         wall = time.perf_counter() - start
-        ok = [r for r in rows if r["status"] == _STATUS_OK]
+        ok = [r for r in rows if r["status"] == STATUS_OK]
         vehicle_s = sum(r["n_vehicles"] * r["sim_s"] for r in ok)
         passes.append({"workers": count, "wall_s": wall, "vehicle_s": vehicle_s,
                        "vehicle_s_per_wall_s": vehicle_s / wall,
