@@ -254,6 +254,18 @@ def _cmd_experiment_detection_range(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_experiment_lab(args: argparse.Namespace) -> int:
+    from flightstack.sim.experiments import LAB_MISSION, run_lab_experiment
+
+    out = args.out or Path("runs") / "lab-experiment"
+    result = run_lab_experiment(out, mission_path=args.mission or LAB_MISSION, setpoint_modes=args.setpoints)
+    for f in result["flights"]:
+        print(f"{f['setpoint_mode']}: {'ok' if f['ok'] else 'FAILED'}: violations {f['violations']}, collisions "
+              f"{f['collisions']}, legs {f['legs_completed']} of {f['legs_total']}")
+    print("\n".join(result["files"]))
+    return 0 if all(f["ok"] for f in result["flights"]) else 1
+
+
 def _cmd_bench_campaign(args: argparse.Namespace) -> int:
     from flightstack.sim.campaign import benchmark_campaign, format_benchmark
 
@@ -521,6 +533,13 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--workers", type=int, default=1, help="worker processes (one speed each)")
     e.add_argument("--no-progress", action="store_true", help="no progress bar")
     e.set_defaults(func=_cmd_experiment_detection_range)
+    e = experiment_sub.add_parser("lab", help="Fig. 4: the paper's lab mission flown through flightstack fly (rate and "
+                                              "actuator setpoints), closest approaches and distance plots")
+    e.add_argument("--mission", type=Path, default=None, help="mission (default missions/paper_real_world.yaml)")
+    e.add_argument("--setpoints", nargs="+", choices=("rate", "actuator"), default=["rate", "actuator"],
+                   help="setpoint modes to fly, one flight each")
+    e.add_argument("--out", type=Path, default=None, help="output folder (default runs/lab-experiment)")
+    e.set_defaults(func=_cmd_experiment_lab)
     # ------------------------------------------------------------ lab tools (site, relay, preflight, service, replay)
     p = sub.add_parser("mocap-relay", help="ground PC: read the site's mocap system and send each vehicle its pose "
                                            "(ATT_POS_MOCAP over UDP)")

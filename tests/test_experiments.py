@@ -133,3 +133,36 @@ def test_a_range_just_above_the_safety_distance_violates_in_the_real_simulation(
     result = ex._simulate(mission)
     assert result["violations"] >= 1
     assert result["min_margin_m"] < 0.0
+
+
+def test_lab_experiment_flies_each_setpoint_mode_and_tabulates_the_pairs(monkeypatch, tmp_path):
+    """The wiring of ``flightstack experiment lab``: one ``fly`` per mode, judged from its summary (the flights
+    themselves are covered by tests/test_fly.py)."""
+    import flightstack.fly
+
+    flown = []
+
+    def fake_fly(config):
+        flown.append((config.setpoint_mode, config.out_dir, config.mission_path))
+        bad = config.setpoint_mode == "actuator"
+        return {"violations": 1 if bad else 0, "collisions": 0, "all_legs_completed": True,
+                "legs_completed": {"v0": 10, "v1": 10}, "legs_total": 10,
+                "pairs": {"v0-v1": {"kind": "quadrotor", "required_m": 0.8, "min_distance_m": 0.9123,
+                                    "min_margin_m": 0.1123, "violations": 0},
+                          "v0-o1": {"kind": "obstacle", "required_m": 0.55, "min_distance_m": 0.5412,
+                                    "min_margin_m": -0.0088, "violations": 1 if bad else 0}},
+                "onboard": {"v0": {"achieved_rate_hz": 99.9, "loop_dt_ms": {"p99": 14.2},
+                                   "latency_ms": {"median": 12.0, "p99": 30.5}, "exit_reason": "landed"}}}
+
+    monkeypatch.setattr(flightstack.fly, "fly", fake_fly)
+    result = ex.run_lab_experiment(tmp_path, setpoint_modes=("rate", "actuator"))
+    assert [m for m, _, _ in flown] == ["rate", "actuator"]
+    assert [d.name for _, d, _ in flown] == ["fly-rate", "fly-actuator"]
+    assert all(p == ex.LAB_MISSION for _, _, p in flown)
+    assert [f["ok"] for f in result["flights"]] == [True, False]
+    text = (tmp_path / "lab_experiment.md").read_text()
+    assert "## Setpoints: rate (ok)" in text and "## Setpoints: actuator (FAILED)" in text
+    assert "| v0-o1 | obstacle | 0.55 | 0.541 | -0.009 | 1 |" in text
+    assert "| v0 | 99.9 | 14.2 | 12.0 / 30.5 | landed |" in text
+    saved = json.loads((tmp_path / "lab_experiment.json").read_text())
+    assert saved["flights"][1]["violations"] == 1

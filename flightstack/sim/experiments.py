@@ -1,4 +1,12 @@
-"""The paper's detection-range experiment (section V, Fig. 2): the smallest range at which a head-on swap stays safe.
+"""The paper's experiments: the detection-range validation (Fig. 2) and the lab experiment (Fig. 4).
+
+Lab experiment (:func:`run_lab_experiment`, ``flightstack experiment lab``): ``missions/paper_real_world.yaml``
+flown end to end through ``flightstack fly`` (emulator and onboard processes over real sockets), once per setpoint
+mode; each flight's run folder holds the Fig. 4 plot (``distances.png``: every inter-robot and robot-obstacle
+distance over time against ``d_s + 2 r_q = 0.8 m`` and ``d_so + r_q + r_o = 0.55 m``, each leg shaded), and
+``lab_experiment.{md,json}`` tabulate the closest approach of every pair, the legs flown and the loop figures.
+
+Detection-range validation: the smallest range at which a head-on swap stays safe.
 
 Two quadrotors swap positions head-on along x at z = 1.5 m, on lines :data:`LATERAL_OFFSET_M` apart in y (so that
 they do not meet exactly on one line; each start is also moved 1 mm in a seeded random direction by the
@@ -41,6 +49,7 @@ __all__ = [
     "A_MAX_M_S2",
     "CHECKS_ABOVE",
     "EXTRA_TIME_S",
+    "LAB_MISSION",
     "LATERAL_OFFSET_M",
     "MIN_LEG_M",
     "SPEED_FRACTION_AT_DETECTION",
@@ -49,6 +58,7 @@ __all__ = [
     "format_detection_table",
     "plot_detection_range",
     "run_detection_range_experiment",
+    "run_lab_experiment",
     "swap_bounds",
     "swap_leg_length_m",
     "swap_mission",
@@ -75,6 +85,9 @@ EXTRA_TIME_S = 10.0
 CHECKS_ABOVE = 2
 #: Seed of the runs (the 1 mm initial perturbation).
 SEED = 0
+
+#: The paper's lab experiment (relative to the repository root).
+LAB_MISSION = Path(__file__).resolve().parents[2] / "missions" / "paper_real_world.yaml"
 
 _CSV_COLUMNS = ("v_max_m_s", "simulated_min_range_m", "conservative_discrete_m", "non_conservative_discrete_m",
                 "conservative_m", "non_conservative_m", "required_distance_m", "resolution_m", "leg_length_m",
@@ -410,4 +423,80 @@ def format_detection_table(rows: Sequence[dict[str, Any]]) -> str:
                  else "violates with unlimited range")
         lines.append(f"  {r['v_max_m_s']:>6.2f}{found:>11}{r['non_conservative_discrete_m']:>11.2f}"
                      f"{r['conservative_discrete_m']:>10.2f}{r['runs']:>6}  {check}")
+    return "\n".join(lines)
+
+
+def run_lab_experiment(out_dir: str | os.PathLike[str], *, mission_path: str | os.PathLike[str] = LAB_MISSION,
+                       setpoint_modes: Sequence[str] = ("rate", "actuator")) -> dict[str, Any]:
+    """Fly the lab mission through ``flightstack fly`` once per setpoint mode and tabulate the closest approaches.
+
+    Parameters
+    ----------
+    out_dir : str or Path
+        Output folder (created): one ``fly-<mode>`` run folder per flight, ``lab_experiment.md`` and
+        ``lab_experiment.json``.
+    mission_path : str or Path
+        The mission (default the paper's lab experiment).
+    setpoint_modes : sequence of str
+        ``rate`` (attitude-rate setpoints) and/or ``actuator`` (motor setpoints).
+
+    Returns
+    -------
+    dict
+        ``mission``, ``flights`` (per flight: ``setpoint_mode``, ``run_dir``, ``ok``, ``violations``,
+        ``collisions``, ``legs_completed``, ``legs_total``, ``pairs`` and ``onboard`` loop figures) and ``files``.
+    """
+    from flightstack.fly import FlyConfig, fly
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    flights = []
+    for mode in setpoint_modes:
+        run_dir = out / f"fly-{mode}"
+        summary = fly(FlyConfig(mission_path=Path(mission_path), out_dir=run_dir, setpoint_mode=mode))
+        flights.append({
+            "setpoint_mode": mode, "run_dir": str(run_dir),
+            "ok": bool(summary["violations"] == 0 and summary["collisions"] == 0 and summary["all_legs_completed"]),
+            "violations": summary["violations"], "collisions": summary["collisions"],
+            "legs_completed": summary["legs_completed"], "legs_total": summary["legs_total"],
+            "pairs": summary.get("pairs") or {},
+            "onboard": {name: {"achieved_rate_hz": o.get("achieved_rate_hz"),
+                               "loop_dt_p99_ms": (o.get("loop_dt_ms") or {}).get("p99"),
+                               "latency_p50_ms": (o.get("latency_ms") or {}).get("median"),
+                               "latency_p99_ms": (o.get("latency_ms") or {}).get("p99"),
+                               "exit_reason": o.get("exit_reason")}
+                        for name, o in (summary.get("onboard") or {}).items()},
+        })
+    result = {"mission": str(mission_path), "flights": flights}
+    files = [out / "lab_experiment.json", out / "lab_experiment.md"]
+    files[0].write_text(json.dumps(result, indent=2, default=str) + "\n", encoding="utf-8")
+    files[1].write_text(_lab_markdown(result), encoding="utf-8")
+    result["files"] = [str(f) for f in files]
+    return result
+
+
+def _number(value: Any, digits: int = 2) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
+
+
+def _lab_markdown(result: dict[str, Any]) -> str:
+    """``lab_experiment.md``: one section per flight, its pairs' closest approaches and the loop figures."""
+    lines = [f"# Lab experiment (paper Fig. 4): `{Path(result['mission']).name}` through `flightstack fly`", ""]
+    for f in result["flights"]:
+        legs = ", ".join(f"{name} {count}/{f['legs_total']}" for name, count in f["legs_completed"].items())
+        lines += [f"## Setpoints: {f['setpoint_mode']} ({'ok' if f['ok'] else 'FAILED'})", "",
+                  f"- Violations {f['violations']}, collisions {f['collisions']}; legs {legs}.",
+                  f"- Distances over time: `{Path(f['run_dir']).name}/distances.png`.", "",
+                  "| pair | kind | required (m) | closest (m) | margin (m) | violations |", "|---|---|---|---|---|---|"]
+        for name, p in sorted(f["pairs"].items()):
+            lines.append(f"| {name} | {p.get('kind')} | {_number(p.get('required_m'))} | "
+                         f"{_number(p.get('min_distance_m'), 3)} | {_number(p.get('min_margin_m'), 3)} | "
+                         f"{p.get('violations')} |")
+        lines += ["", "| vehicle | loop (Hz) | loop interval p99 (ms) | latency p50 / p99 (ms) | ended |",
+                  "|---|---|---|---|---|"]
+        for name, o in sorted(f["onboard"].items()):
+            lines.append(f"| {name} | {_number(o['achieved_rate_hz'], 1)} | {_number(o['loop_dt_p99_ms'], 1)} | "
+                         f"{_number(o['latency_p50_ms'], 1)} / {_number(o['latency_p99_ms'], 1)} | "
+                         f"{o['exit_reason']} |")
+        lines.append("")
     return "\n".join(lines)
