@@ -103,6 +103,8 @@ QP_ITERATION_LIMIT = 1000
 #: Hard rows screened out of the QP: body rates below this fraction of the limit, arena walls farther than this.
 SCREEN_FRACTION = 0.5
 SCREEN_DISTANCE_M = 1.5
+#: ECBF rows whose smallest value over the step's bounds exceeds their bound by more than this are screened out.
+ECBF_SCREEN_MARGIN = 1e-6
 #: DAQP warm-start flags of an active constraint and of an active lower bound.
 DAQP_ACTIVE = 1
 DAQP_LOWER = 2
@@ -868,12 +870,14 @@ class EcbfNmpc:
 
         Hard rows far from their bounds (tilt below half the limit, body rates below ``SCREEN_FRACTION`` of the
         limit, the arena more than ``SCREEN_DISTANCE_M`` away) cannot become active within one step and are left
-        out of the QP; the rest is solved warm-started from the previous active set of the same layout
-        (``n_active``). If the hard rows cannot be met inside the trust region, the QP is solved once more with the
-        whole thrust range, then without the tilt and body-rate rows, then without the arena rows.
+        out of the QP, and so are the ECBF rows that every thrust step inside the step's bounds satisfies (an exact
+        reduction: most neighbours in range are far from binding); the rest is solved warm-started from the
+        previous active set of the same layout (``n_active``). If the hard rows cannot be met inside the trust
+        region, the QP is solved once more with the whole thrust range (the ECBF rows screened anew for it), then
+        without the tilt and body-rate rows, then without the arena rows.
         """
         nb = H.shape[0]
-        rows = self._screen_rows(bl[nb:], bu[nb:])
+        rows = self._screen_rows(bl[nb:], bu[nb:], A, bl[:self.nu_total], bu[:self.nu_total])
         keep = np.concatenate([np.arange(nb), nb + rows])
         A_k, bu_k, bl_k = A[rows], bu[keep], bl[keep]
         sense = np.zeros(len(keep), dtype=np.int32)
@@ -885,11 +889,14 @@ class EcbfNmpc:
         z, _, exitflag, info = daqp.solve(H, f, A_k, bu_k, bl_k, sense, iter_limit=QP_ITERATION_LIMIT)
         if exitflag == DAQP_EXIT_INFEASIBLE:
             nu = self.nu_total
-            bu_k[:nu] = (self._umax - U).reshape(-1)
-            bl_k[:nu] = (self._umin - U).reshape(-1)
+            bu_d, bl_d = (self._umax - U).reshape(-1), (self._umin - U).reshape(-1)
+            rows = self._screen_rows(bl[nb:], bu[nb:], A, bl_d, bu_d)
+            keep = np.concatenate([np.arange(nb), nb + rows])
+            A_k, bu_k, bl_k = A[rows], bu[keep], bl[keep]
+            bu_k[:nu], bl_k[:nu] = bu_d, bl_d
             self._log(logging.INFO, "trust", "hard constraints unreachable within the trust region: solving over the "
                       "whole thrust range")
-            z, _, exitflag, info = daqp.solve(H, f, A_k, bu_k, bl_k, np.zeros_like(sense),
+            z, _, exitflag, info = daqp.solve(H, f, A_k, bu_k, bl_k, np.zeros(len(keep), dtype=np.int32),
                                               iter_limit=QP_ITERATION_LIMIT)
         n, ns = self.n, self._n_state_rows
         for (first, last), label in (((n, 5 * n), "tilt and body-rate"), ((n, ns), "tilt, body-rate and arena")):
@@ -913,10 +920,20 @@ class EcbfNmpc:
         self._active_set[n_active] = full
         return np.array(z)
 
-    def _screen_rows(self, lower: Array, upper: Array) -> Array:
-        """Indices of the constraint rows to hand to the QP (see :meth:`_solve_qp`)."""
+    def _screen_rows(self, lower: Array, upper: Array, A: Array, step_lower: Array, step_upper: Array) -> Array:
+        """Indices of the constraint rows to hand to the QP (see :meth:`_solve_qp`).
+
+        ``lower``/``upper`` are the rows' bounds, ``A`` the rows (their first ``4 N`` columns act on the thrust
+        step ``d``) and ``step_lower <= d <= step_upper`` the step's bounds.
+        """
         n, ns = self.n, self._n_state_rows
         keep = np.ones(len(lower), dtype=bool)
+        if len(lower) > ns:
+            # ECBF row r: A_r d + w s >= lower_r. Its smallest value over the step's box, with the slack at zero;
+            # a row that holds there holds for every step the QP can take.
+            a = A[ns:, : len(step_lower)]
+            reach = np.minimum(a * step_lower, a * step_upper).sum(axis=1)
+            keep[ns:] = reach < lower[ns:] + ECBF_SCREEN_MARGIN
         # Tilt rows: lower = cos(max_tilt) - cos(tilt); far when the tilt is below half the limit.
         keep[n: 2 * n] = lower[n: 2 * n] > self._cos_tilt - math.cos(0.5 * self.vehicle.max_tilt_rad)
         rate = slice(2 * n, 5 * n)
