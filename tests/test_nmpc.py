@@ -255,6 +255,37 @@ def test_braking_controller_stops_a_fast_vehicle_and_holds_height() -> None:
     assert plant.state[0, 2] > 1.5  # the fall was stopped within 1.5 m
 
 
+def test_braking_filter_keeps_the_barrier_where_it_can_and_minimizes_its_decrease_where_not() -> None:
+    from flightstack.control.fallback import BrakingController, Hazards
+
+    exact = replace(CONTROLLER, relative_velocity="exact")
+    brake = BrakingController(VEHICLE, exact)
+    state = hover_state([0.0, 0.0, 1.5])
+    # A teammate coming in fast from the left side: plain braking (a = -k v = 0 at rest) lets G go negative.
+    mate = Hazards(np.array([[0.0, 1.2, 1.5]]), np.array([[0.0, -1.5, 0.0]]), np.array([0.8]))
+    p_rel, v_rel = mate.pos_enu_m - state[0:3], mate.vel_enu_m_s - state[3:6]
+
+    def worst_g(acc):
+        return float(np.min(ecbf.ecbf_constraint(np, p_rel, v_rel, np.tile(acc, (1, 1)), mate.required_m, 36.0, 22.0,
+                                                 conservative=False)))
+
+    assert worst_g(brake.acceleration(state)) < 0.0
+    acc = brake.acceleration(state, hazards=mate)
+    assert acc[1] < -1.0  # moves away from the teammate (-y)
+    assert np.all(np.abs(acc) <= brake.a_max + 1e-9)
+    assert worst_g(acc) >= worst_g(brake.acceleration(state)) + 1.0
+    # Hemmed in from both sides the barrier cannot be kept: the worst G is maximized (balanced, no sideways push).
+    both = Hazards(np.array([[0.0, 1.0, 1.5], [0.0, -1.0, 1.5]]), np.array([[0.0, -1.5, 0.0], [0.0, 1.5, 0.0]]),
+                   np.array([0.8, 0.8]))
+    acc = brake.acceleration(state, hazards=both)
+    assert abs(acc[1]) < 1e-6
+    # Nothing nearby: the plain braking command.
+    far = Hazards(np.array([[9.0, 0.0, 1.5]]), np.zeros((1, 3)), np.array([0.8]))
+    moving = state.copy()
+    moving[3] = 1.0
+    assert np.allclose(brake.acceleration(moving, hazards=far), brake.acceleration(moving))
+
+
 def test_right_hand_detour_keeps_right_and_passes_behind_crossers() -> None:
     from flightstack.control.deadlock import DETOUR_M, right_hand_offset
 

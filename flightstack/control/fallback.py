@@ -1,11 +1,17 @@
 """Braking fallback: a geometric attitude controller that stops the vehicle when the NMPC cannot be trusted.
 
 It needs nothing but the state estimate and the vehicle parameters, so it also covers a failed or non-finite
-solve. It commands a deceleration ``a = -k_v v`` plus a push away from nearby hazards (horizontal part limited to
-``BRAKING_FRACTION_G`` of g, vertical part to the same, so that stopping a fall always has priority over stopping
-sideways) while holding heading, turns that into an attitude and collective thrust by differential flatness, and
-tracks the attitude with the SO(3) controller of Lee et al. (2010), mixed into motor thrusts by the inverse
-allocation.
+solve. Its nominal command is a deceleration ``a = -k_v v`` (and a climb back above the floor), horizontal part
+limited to ``BRAKING_FRACTION_G`` of g, vertical part to the same, so that stopping a fall always has priority over
+stopping sideways. With hazards (the entities of the barrier constraints, at constant velocity), the acceleration
+is then filtered through the same pairwise ECBFs as the NMPC's, on the point-mass model (``G_j(a) = G_j(0) - 2
+p_rel,j . a``): the acceleration closest to the nominal one, within the same limits, that keeps every ``G_j >= 0``;
+when no such acceleration exists, one shared slack with an exact (L1) penalty makes it the one that maximizes the
+worst ``G_j``, i.e. brakes along the direction of least barrier decrease. A small dense QP (DAQP); should it fail,
+the nominal command stands.
+
+The acceleration becomes an attitude and collective thrust by differential flatness (holding heading), tracked with
+the SO(3) controller of Lee et al. (2010) and mixed into motor thrusts by the inverse allocation.
 """
 
 from __future__ import annotations
@@ -13,10 +19,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+import daqp
 import numpy as np
 from numpy.typing import NDArray
 
 from flightstack import frames
+from flightstack.control import ecbf
 from flightstack.model.flatness import attitude_and_thrust
 from flightstack.model.quadrotor import GRAVITY_M_S2, allocation_matrix
 
@@ -27,8 +35,27 @@ Array = NDArray[np.float64]
 
 #: Largest braking deceleration, horizontal and vertical separately, as a fraction of g.
 BRAKING_FRACTION_G = 0.5
-#: Hazards closer than this beyond their required distance push the braking vehicle away (m).
-HAZARD_BUFFER_M = 0.5
+#: Exact penalty of the barrier filter's slack (per m^2/s^2 of the worst ECBF violation), and the slack's small
+#: quadratic weight (keeps the QP strictly convex).
+FILTER_PENALTY = 1e4
+FILTER_SLACK_QUADRATIC = 1e-3
+
+
+@dataclass(frozen=True)
+class Hazards:
+    """The entities the braking vehicle must keep clear of (those of the NMPC's barrier constraints).
+
+    Attributes
+    ----------
+    pos_enu_m, vel_enu_m_s : ndarray, shape (M, 3)
+        Positions and (constant) velocities, ENU.
+    required_m : ndarray, shape (M,)
+        Required distances ``d_s + r_i + r_j``, m.
+    """
+
+    pos_enu_m: Array
+    vel_enu_m_s: Array
+    required_m: Array
 
 
 @dataclass(frozen=True)
@@ -57,7 +84,8 @@ class BrakingController:
     ----------
     vehicle : VehicleConfig
     controller : ControllerConfig
-        The controller settings (kept for the interface; the braking limit is ``BRAKING_FRACTION_G``).
+        The controller settings: the ECBF gains and form of the barrier filter (the braking limit is
+        ``BRAKING_FRACTION_G``).
     k_vel_1_s, k_att_1_s2, k_rate_1_s : float
         Velocity gain (1/s) and attitude/rate gains (normalized by inertia).
     """
@@ -65,6 +93,7 @@ class BrakingController:
     def __init__(self, vehicle: VehicleConfig, controller: ControllerConfig, *, k_vel_1_s: float = 1.5,
                  k_att_1_s2: float = 150.0, k_rate_1_s: float = 25.0) -> None:
         self.vehicle = vehicle
+        self.config = controller
         self.a_max = BRAKING_FRACTION_G * GRAVITY_M_S2
         self.k_vel = k_vel_1_s
         self.k_att = k_att_1_s2
@@ -72,36 +101,55 @@ class BrakingController:
         self._inertia = np.asarray(vehicle.inertia_kg_m2, dtype=float)
         self._alloc_inv = np.linalg.inv(allocation_matrix(vehicle))
 
-    def thrusts(self, state: Array, floor_z_m: float | None = None,
-                hazards: tuple[Array, Array] | None = None) -> Array:
+    def thrusts(self, state: Array, floor_z_m: float | None = None, hazards: Hazards | None = None) -> Array:
         """Motor thrusts (N), shape (4,), that brake the vehicle in state ``state`` (13,); see :meth:`command`."""
         return self.command(state, floor_z_m, hazards).thrusts_n
 
-    def command(self, state: Array, floor_z_m: float | None = None,
-                hazards: tuple[Array, Array] | None = None) -> BrakingCommand:
-        """The braking command for the vehicle in state ``state`` (13,).
-
-        Below ``floor_z_m`` (ENU z, m) it also climbs back to it. ``hazards`` (positions (M, 3) ENU m, required
-        distances (M,) m) are the entities in the barrier constraints: closer than ``HAZARD_BUFFER_M`` beyond their
-        required distance, each pushes the vehicle straight away from it.
-        """
+    def acceleration(self, state: Array, floor_z_m: float | None = None, hazards: Hazards | None = None) -> Array:
+        """The braking acceleration (ENU, m/s^2), shape (3,), before it becomes an attitude; see :meth:`command`."""
         x = np.nan_to_num(np.asarray(state, dtype=float))
-        v = x[3:6]
-        q = x[6:10]
-        q = q / np.linalg.norm(q) if np.linalg.norm(q) > 1e-6 else np.array([1.0, 0, 0, 0])
-        omega = x[10:13]
-        acc = -self.k_vel * v
+        acc = -self.k_vel * x[3:6]
         if floor_z_m is not None and x[2] < floor_z_m:
             acc[2] += self.k_vel * self.k_vel * (floor_z_m - x[2])
-        if hazards is not None and len(hazards[0]):
-            away = x[0:3] - np.asarray(hazards[0], dtype=float)
-            dist = np.maximum(np.linalg.norm(away, axis=1), 1e-6)
-            push = np.clip(np.asarray(hazards[1]) + HAZARD_BUFFER_M - dist, 0.0, None) / HAZARD_BUFFER_M
-            acc += self.a_max * (push[:, None] * away / dist[:, None]).sum(axis=0)
         horizontal = np.linalg.norm(acc[0:2])
         if horizontal > self.a_max:
             acc[0:2] *= self.a_max / horizontal
         acc[2] = np.clip(acc[2], -self.a_max, self.a_max)
+        if hazards is not None and len(hazards.pos_enu_m):
+            acc = self._barrier_filter(x, acc, hazards)
+        return acc
+
+    def _barrier_filter(self, x: Array, nominal: Array, hazards: Hazards) -> Array:
+        """``min |a - nominal|^2 + P s`` s.t. ``G_j(0) - 2 p_rel,j . a + s >= 0``, ``|a_i| <= a_max``, ``s >= 0``."""
+        cfg = self.config
+        p_rel = np.asarray(hazards.pos_enu_m, dtype=float) - x[0:3]
+        v_rel = np.asarray(hazards.vel_enu_m_s, dtype=float) - x[3:6]
+        g0 = ecbf.ecbf_constraint(np, p_rel, v_rel, np.zeros_like(p_rel), np.asarray(hazards.required_m, dtype=float),
+                                  cfg.alpha1, cfg.alpha2, conservative=cfg.relative_velocity == "conservative")
+        if not np.all(np.isfinite(g0)) or not np.all(np.isfinite(p_rel)):
+            return nominal
+        m = len(g0)
+        H = np.diag([1.0, 1.0, 1.0, FILTER_SLACK_QUADRATIC])
+        f = np.array([-nominal[0], -nominal[1], -nominal[2], FILTER_PENALTY])
+        A = np.hstack([-2.0 * p_rel, np.ones((m, 1))])
+        upper = np.concatenate([np.full(3, self.a_max), [1e30], np.full(m, 1e30)])
+        lower = np.concatenate([np.full(3, -self.a_max), [0.0], -g0])
+        z, _, exitflag, _ = daqp.solve(H, f, A, upper, lower, np.zeros(4 + m, dtype=np.int32))
+        if exitflag < 1 or not np.all(np.isfinite(z)):
+            return nominal
+        return np.asarray(z[:3], dtype=float)
+
+    def command(self, state: Array, floor_z_m: float | None = None, hazards: Hazards | None = None) -> BrakingCommand:
+        """The braking command for the vehicle in state ``state`` (13,).
+
+        Below ``floor_z_m`` (ENU z, m) it also climbs back to it. ``hazards`` are the entities in the barrier
+        constraints; the braking acceleration keeps their ECBFs where it can (see the module notes).
+        """
+        x = np.nan_to_num(np.asarray(state, dtype=float))
+        q = x[6:10]
+        q = q / np.linalg.norm(q) if np.linalg.norm(q) > 1e-6 else np.array([1.0, 0, 0, 0])
+        omega = x[10:13]
+        acc = self.acceleration(x, floor_z_m, hazards)
         yaw = float(frames.quat_to_euler(q)[2])
         q_des, thrust = attitude_and_thrust(acc[None, :], yaw, self.vehicle.mass_kg)
         rot = frames.quat_to_rotmat(q)

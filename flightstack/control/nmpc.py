@@ -63,7 +63,7 @@ from numpy.typing import ArrayLike, NDArray
 from flightstack.control import ecbf
 from flightstack.control.codegen import build_function
 from flightstack.control.deadlock import right_hand_offset
-from flightstack.control.fallback import BrakingController
+from flightstack.control.fallback import BrakingController, Hazards
 from flightstack.model import quadrotor
 from flightstack.model.flatness import flat_attitude
 
@@ -339,7 +339,7 @@ class EcbfNmpc:
         self._t_last_good: float = -math.inf
         self._trust_n = TRUST_INIT_N
         self._no_slots = np.zeros((SLOT_PARAMS, self.m_slots))
-        self._hazards: tuple[Array, Array] = (np.zeros((0, 3)), np.zeros(0))
+        self._hazards = Hazards(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0))
         self._active_set: dict[int, Array] = {}
         self._log_state: dict[str, tuple[float, int]] = {}
 
@@ -659,7 +659,8 @@ class EcbfNmpc:
         except Exception as exc:
             self._log(logging.ERROR, "slots", "neighbour list unusable: %s", exc, exc_info=True)
             slots, chosen = self._no_slots, []
-        self._hazards = (slots[0:3, : len(chosen)].T.copy(), slots[6, : len(chosen)].copy())
+        n_c = len(chosen)
+        self._hazards = Hazards(slots[0:3, :n_c].T.copy(), slots[3:6, :n_c].T.copy(), slots[6, :n_c].copy())
         cos_tilt = 1.0 - 2.0 * (x0[7] ** 2 + x0[8] ** 2)
         below_floor = self._arena is not None and x0[2] < self._arena[2] - ARENA_MARGIN_M
         if cos_tilt < self._cos_recover or np.max(np.abs(x0[10:13])) > RECOVERY_RATE_FACTOR * self._rate_max \
@@ -671,7 +672,6 @@ class EcbfNmpc:
         try:
             ref = self._reference(t_s, reference)
             if chosen and self.config.deadlock == "right_hand":
-                n_c = len(chosen)
                 ref[0:3, :] += right_hand_offset(x0[0:3], ref[0:3, -1] - x0[0:3], slots[0:3, :n_c].T,
                                                  slots[6, :n_c])[:, None]
             result = self._solve(t_s, x0, ref, slots, len(chosen))
