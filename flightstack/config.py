@@ -357,6 +357,13 @@ class _Text(_Rule):
         return "a text string"
 
     def check(self, value: Any, path: str) -> Any:
+        if isinstance(value, bool):
+            # YAML 1.1 reads a bare off/on (and no/yes) as a boolean: take it back as the word it was meant to be.
+            word = "on" if value else "off"
+            if word in self.choices:
+                return word
+            raise self.error("wrong type: bool, not text (YAML reads bare on/off/yes/no as booleans: quote it)",
+                             value, path)
         if not isinstance(value, str):
             raise self.error(f"wrong type: {type(value).__name__}, not text", value, path)
         if not value.strip() and not self.empty_ok:

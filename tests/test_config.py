@@ -346,6 +346,14 @@ def test_number_written_as_text_gets_a_hint(folder: Path) -> None:
     assert err.key_path == "duration_s" and "1.0e1" in str(err)
 
 
+def test_bare_off_is_the_word_not_a_boolean(folder: Path) -> None:
+    text = _write(folder, _mission_dict()).read_text().replace("controller:\n", "controller:\n  deadlock: off\n")
+    assert load_mission(_write(folder, text)).controller.deadlock == "off"
+    text = text.replace("deadlock: off", "relative_velocity: yes")
+    err = _mission_error(folder, text)
+    assert err.key_path == "controller.relative_velocity" and "quote it" in str(err)
+
+
 def test_bool_is_not_a_number(folder: Path) -> None:
     err = _vehicle_error(folder, {"mass_kg": True})
     assert "vehicle.yaml: mass_kg:" in str(err) and "true/false is not a number" in str(err)
