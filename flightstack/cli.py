@@ -78,6 +78,7 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
     from flightstack.config import load_mission, load_vehicle
     from flightstack.emulator.emulator import Emulator, EmulatorConfig, EmulatorError, default_run_dir, line_mission
     from flightstack.emulator.mocap import MocapConfig
+    from flightstack.faults.spec import parse_faults
 
     if (args.mission is None) == (args.count is None):
         print("flightstack emulate: give a MISSION file or --count N (not both)", file=sys.stderr)
@@ -100,6 +101,7 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
         api_local_base_port=args.api_local_port, gcs_local_base_port=args.gcs_local_port,
         mocap_base_port=args.mocap_port, speedup=args.speedup, require_vision=args.require_vision,
         legacy_actuator=args.legacy_actuator, seed=args.seed, param_overrides=overrides,
+        faults=parse_faults(args.fault),
         mocap=MocapConfig(rate_hz=args.mocap_rate, latency_s=args.mocap_latency, pos_noise_m=args.mocap_noise,
                           dropout=args.mocap_dropout))
     run_dir = args.out or default_run_dir(mission)
@@ -129,6 +131,7 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
 
 def _cmd_onboard(args: argparse.Namespace) -> int:
     from flightstack.config import load_mission
+    from flightstack.faults.spec import parse_faults
     from flightstack.onboard import Onboard, OnboardConfig, OnboardError, default_links
 
     mission = load_mission(args.mission)
@@ -139,8 +142,10 @@ def _cmd_onboard(args: argparse.Namespace) -> int:
     config = OnboardConfig(mission=mission, vehicle_id=args.vehicle, px4=args.px4 or px4_default,
                            mocap=args.mocap or mocap_default, mocap_body=args.mocap_body or "",
                            neighbours=args.neighbours, key_file=args.key_file, out_dir=out,
-                           setpoint_mode=args.setpoints, start_at_unix_s=args.start_at,
-                           mocap_lost_action=args.mocap_lost, time_limit_s=args.time_limit)
+                           setpoint_mode=args.setpoints, start_at_unix_s=args.start_at, start=args.start,
+                           start_wait_s=args.start_wait,
+                           mocap_lost_action=args.mocap_lost, time_limit_s=args.time_limit,
+                           faults=parse_faults(args.fault))
     out.mkdir(parents=True, exist_ok=True)
     handler = logging.FileHandler(out / "onboard.log")
     handler.setLevel(logging.INFO)
@@ -160,6 +165,7 @@ def _cmd_onboard(args: argparse.Namespace) -> int:
 
 
 def _cmd_fly(args: argparse.Namespace) -> int:
+    from flightstack.faults.spec import parse_faults
     from flightstack.fly import FlyConfig, fly
 
     kills = []
@@ -172,7 +178,8 @@ def _cmd_fly(args: argparse.Namespace) -> int:
             return 2
     summary = fly(FlyConfig(mission_path=args.mission, out_dir=args.out, setpoint_mode=args.setpoints,
                             time_limit_s=args.time_limit, seed=args.seed, kill=tuple(kills),
-                            emulator_args=tuple(args.emulator_arg), onboard_args=tuple(args.onboard_arg)))
+                            faults=parse_faults(args.fault), emulator_args=tuple(args.emulator_arg),
+                            onboard_args=tuple(args.onboard_arg)))
     keys = ("mission", "setpoint_mode", "violations", "collisions", "min_margin_m", "goals_reached", "legs_total",
             "legs_completed", "all_legs_completed", "infeasible_steps", "solve_ms", "processes", "run_dir")
     print(json.dumps({k: summary.get(k) for k in keys}, indent=2))
@@ -385,6 +392,72 @@ def _cmd_fleet(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------- end of lab tools
 
 
+# ---------------------------------------------------------------- fault injection and fuzzing (netem, fuzz)
+def _cmd_netem(args: argparse.Namespace) -> int:
+    import threading
+
+    from flightstack.comms.netem import ImpairmentConfig, ImpairmentProxy, NetemError, parse_address
+
+    config = ImpairmentConfig(loss=args.loss, delay_s=args.delay * 1e-3, jitter_s=args.jitter * 1e-3,
+                              duplicate=args.duplicate, reorder=args.reorder, corrupt=args.corrupt, seed=args.seed)
+    listen, forward = parse_address(args.listen, "--listen"), parse_address(args.forward, "--forward")
+    logging.getLogger("flightstack.comms.netem").setLevel(logging.INFO)
+    try:
+        proxy = ImpairmentProxy(listen, forward, config, stats_every_s=args.stats_every)
+    except NetemError as exc:
+        print(f"flightstack netem: {exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    previous = {sig: signal.signal(sig, lambda signum, frame: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        proxy.run(stop)
+    finally:
+        proxy.close()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return 0
+
+
+def _cmd_fuzz(args: argparse.Namespace) -> int:
+    try:
+        from flightstack import fuzz
+    except ImportError as exc:  # hypothesis is a test extra
+        print(f"flightstack fuzz: {exc}; install the test extra (pip install 'flightstack[test]')", file=sys.stderr)
+        return 2
+    names = list(fuzz.TARGETS) if args.target == "all" else [args.target]
+    if not set(names) <= set(fuzz.TARGETS):
+        print(f"flightstack fuzz: unknown target {args.target!r}; targets: all, {', '.join(fuzz.TARGETS)}",
+              file=sys.stderr)
+        return 2
+    reports = [fuzz.run_target(name, seconds=args.seconds / len(names), seed=args.seed) for name in names]
+    print(fuzz.format_reports(reports))
+    return 1 if any(r.findings for r in reports) else 0
+
+
+# ---------------------------------------------------------------- end of fault injection and fuzzing
+
+
+def _cmd_faults(args: argparse.Namespace) -> int:
+    from flightstack.faults import scenarios
+
+    chosen = scenarios.select(args.only)
+    if args.list:
+        for scenario in chosen:
+            print(f"{scenario.name:28s} {scenario.group:18s} {'; '.join(scenario.faults) or '-'}")
+        return 0
+
+    def report(result: dict) -> None:
+        print(f"{result['name']}: {'pass' if result['passed'] else 'FAIL'} ({result['wall_s']:.0f} s): "
+              f"{result['happened']}" + ("" if result["passed"] else f"\n    failures: {result['failures']}"),
+              flush=True)
+
+    results = scenarios.run_scenarios(chosen, args.out, on_result=report)
+    if args.doc is not None:
+        scenarios.write_report(args.doc, args.out)
+        print(f"wrote {args.doc}")
+    return 0 if all(r["passed"] for r in results) else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``flightstack`` argument parser with all subcommands."""
     from flightstack.comms import mavlink as ports
@@ -460,6 +533,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mocap-dropout", type=float, default=0.0, help="probability that a mocap frame is lost")
     p.add_argument("--duration", type=float, default=None, help="stop after this many world seconds")
     p.add_argument("--seed", type=int, default=0, help="seed of the sensor and mocap noise")
+    p.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help="debug: inject a fault, e.g. mocap-dropout:vehicle=0,at_s=9,for_s=1 (repeatable; see "
+                        "flightstack.faults.spec)")
     p.add_argument("--out", type=Path, default=None, help="run folder (default runs/emulate-<mission>-<time>)")
     p.set_defaults(func=_cmd_emulate)
 
@@ -478,9 +554,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="attitude rate + thrust (current PX4) or per-motor actuator setpoints (PX4 <= 1.13)")
     p.add_argument("--start-at", type=float, default=None, help="Unix time the mission starts (default: when the "
                                                                 "whole team hovers at its starts)")
+    p.add_argument("--start", choices=("auto", "operator"), default="auto",
+                   help="who starts the mission once the team hovers at its starts: auto (by itself) or operator "
+                        "(the signed team start of `flightstack fleet`, key s)")
+    p.add_argument("--start-wait", type=float, default=120.0,
+                   help="with --start operator: seconds a ready vehicle waits for the team start before it lands")
     p.add_argument("--mocap-lost", choices=("land", "hold"), default="land",
                    help="what PX4 is asked to do when the state estimate is lost in flight")
     p.add_argument("--time-limit", type=float, default=None, help="wall-clock limit of the process (s)")
+    p.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help="debug: inject a fault on the mission clock, e.g. qp-fail:vehicle=0,at_s=5 (repeatable; see "
+                        "flightstack.faults.spec)")
     p.add_argument("--out", type=Path, default=None, help="run folder (default runs/onboard-<mission>-vehicle<id>)")
     p.set_defaults(func=_cmd_onboard)
 
@@ -491,7 +575,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--time-limit", type=float, default=None, help="wall-clock limit (s; default duration + 90)")
     p.add_argument("--seed", type=int, default=0, help="seed of the emulator's sensor noise")
     p.add_argument("--kill", action="append", default=[], metavar="ID@SECONDS",
-                   help="fault injection: SIGKILL vehicle ID's onboard process this long into its mission")
+                   help="fault injection: SIGKILL vehicle ID's onboard process this long into its mission (the same "
+                        "as --fault kill:vehicle=ID,at_s=SECONDS)")
+    p.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help="fault injection, e.g. neighbours:loss=0.3,delay_s=0.1 or mocap-dropout:vehicle=0,at_s=9,"
+                        "for_s=1 (repeatable; kinds and options: flightstack.faults.spec)")
     p.add_argument("--emulator-arg", action="append", default=[], help="extra argument for the emulator")
     p.add_argument("--onboard-arg", action="append", default=[], help="extra argument for every onboard process")
     p.set_defaults(func=_cmd_fly)
@@ -586,18 +674,54 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_replay)
 
     p = sub.add_parser("fleet", help="ground PC: live status of every vehicle over its ground-station MAVLink link, "
-                                     "hold/land/disarm all (q or Ctrl-C lands every vehicle)")
+                                     "start/hold/land/disarm all (q or Ctrl-C lands every vehicle)")
     p.add_argument("--site", type=Path, required=True, help="site YAML file")
     p.add_argument("--mission", type=Path, default=None, help="mission file (its d_s for the barrier margin; "
                                                               "default 0.4 m)")
     p.add_argument("--once", action="store_true", help="print the table once and exit")
-    p.add_argument("--command", choices=("hold", "land", "disarm"), default=None,
-                   help="send one team command, print each vehicle's result and exit (disarm: landed vehicles only)")
+    p.add_argument("--command", choices=("hold", "land", "disarm", "start"), default=None,
+                   help="send one team command, print each vehicle's result and exit (disarm: landed vehicles only; "
+                        "start: the team start of vehicles flown with --start operator)")
     p.add_argument("--gcs-port", type=int, default=ports.PORT_GCS, help="UDP port the vehicles' GCS links send to")
     p.add_argument("--listen", default=None, help="local address to bind (default: the site's ground address)")
     p.add_argument("--wait", type=float, default=5.0, help="seconds to wait for every vehicle's heartbeat")
     p.set_defaults(func=_cmd_fleet)
     # ------------------------------------------------------------ end of lab tools
+    # ------------------------------------------------------------ fault injection and fuzzing (netem, fuzz)
+    p = sub.add_parser("netem", help="UDP relay that loses, delays, duplicates, reorders and corrupts datagrams in "
+                                     "both directions (a portable stand-in for the kernel's netem)")
+    p.add_argument("--listen", required=True, metavar="HOST:PORT", help="address the clients send to")
+    p.add_argument("--forward", required=True, metavar="HOST:PORT", help="where their datagrams go; replies go "
+                                                                          "back to the last client")
+    p.add_argument("--loss", type=float, default=0.0, metavar="P", help="probability a datagram is dropped")
+    p.add_argument("--delay", type=float, default=0.0, metavar="MS", help="delay (ms)")
+    p.add_argument("--jitter", type=float, default=0.0, metavar="MS",
+                   help="uniform jitter around the delay, +- this (ms); never reorders")
+    p.add_argument("--duplicate", type=float, default=0.0, metavar="P", help="probability a datagram is sent twice")
+    p.add_argument("--reorder", type=float, default=0.0, metavar="P",
+                   help="probability a datagram swaps places with the next one")
+    p.add_argument("--corrupt", type=float, default=0.0, metavar="P", help="probability one byte is changed")
+    p.add_argument("--seed", type=int, default=0, help="seed of the random fates")
+    p.add_argument("--stats-every", type=float, default=10.0, metavar="S", help="seconds between counter lines")
+    p.set_defaults(func=_cmd_netem)
+
+    p = sub.add_parser("fuzz", help="fuzz every parser of network input (emulator, PX4 link, neighbour channel, "
+                                    "mocap) with hypothesis; prints examples and findings per target")
+    p.add_argument("--target", default="all", metavar="NAME|all",
+                   help="emulator, px4, neighbours, mocap or all (default)")
+    p.add_argument("--seconds", type=float, default=60.0, metavar="S",
+                   help="total fuzzing time, shared equally by the targets")
+    p.add_argument("--seed", type=int, default=0, help="first hypothesis seed (each run of 50 examples takes the next)")
+    p.set_defaults(func=_cmd_fuzz)
+    # ------------------------------------------------------------ end of fault injection and fuzzing
+    p = sub.add_parser("faults", help="the fault scenarios of docs/reliability.md: one real fly run each, judged on "
+                                      "its run folder")
+    p.add_argument("--out", type=Path, default=Path("runs") / "faults", help="run folders (default runs/faults)")
+    p.add_argument("--only", nargs="+", default=None, metavar="NAME", help="run only these scenarios")
+    p.add_argument("--doc", type=Path, default=None,
+                   help="write the markdown table of every verdict in --out here, e.g. docs/reliability.md")
+    p.add_argument("--list", action="store_true", help="list the scenarios and exit")
+    p.set_defaults(func=_cmd_faults)
     return parser
 
 

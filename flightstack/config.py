@@ -43,6 +43,7 @@ import numbers
 import operator
 import os
 import re
+import reprlib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -117,8 +118,16 @@ def _join(prefix: str, path: str) -> str:
     return f"{prefix}{path}" if path.startswith("[") else f"{prefix}.{path}"
 
 
+# Bounded repr of offending values: a YAML alias bomb ("billion laughs") in one value would make repr() build
+# gigabytes of text; reprlib shows a few levels and items only.
+_VALUE_REPR = reprlib.Repr()
+_VALUE_REPR.maxlevel = 3
+_VALUE_REPR.maxlist = _VALUE_REPR.maxtuple = _VALUE_REPR.maxdict = _VALUE_REPR.maxset = 12
+_VALUE_REPR.maxstring = _VALUE_REPR.maxother = 100
+
+
 def _short_repr(value: Any, limit: int = 100) -> str:
-    text = repr(value)
+    text = _VALUE_REPR.repr(value)
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
@@ -1223,8 +1232,12 @@ def _read_yaml(path: Path) -> Any:
         data = yaml.safe_load(text)
     except yaml.MarkedYAMLError as exc:
         raise _yaml_error(exc, path) from None
+    except yaml.reader.ReaderError as exc:  # a control character; its str() spans two lines
+        line = text.count("\n", 0, exc.position) + 1
+        raise ConfigError(f"character #x{exc.character:04x} not allowed at line {line}", file=path,
+                          allowed="printable text only (no NUL or other control characters)") from None
     except yaml.YAMLError as exc:
-        raise ConfigError(f"YAML error: {exc}", file=path) from None
+        raise ConfigError(f"YAML error: {' '.join(str(exc).split())}", file=path) from None
     except RecursionError:
         raise ConfigError("YAML nested too deeply", file=path) from None
     if data is None:

@@ -20,6 +20,12 @@ The orchestrator
 5. writes ``summary.json`` (the form of ``flightstack sim``'s, judged on the emulator's ground truth, plus the
    legs completed, the onboard loop figures and the process exit codes) and the plots.
 
+Fault injection (``--fault SPEC``, :mod:`flightstack.faults`): each fault goes to the layer that injects it, the
+emulator (mocap, pilot, autopilot faults), one onboard process (controller faults), or the orchestrator itself
+(impairment proxies on the neighbour channel, a mocap stream or a PX4 link, hostile senders, ``kill -9``); after a
+killed emulator the orchestrator waits for the onboard processes to notice and stop by themselves. Without faults
+the wiring is the plain one.
+
 Run folder: ``emulator/`` (its log, ``.tlog`` of every link, ``ground_truth.csv``, ``distances.csv``, its
 ``summary.json``), ``vehicle<id>/`` (``onboard.log``, ``console.log``, ``px4.tlog``, ``neighbours.tlog``,
 ``vehicle_<id>.csv``, ``onboard.json``), ``summary.json``, ``distances.png``, ``paths.png``.
@@ -37,7 +43,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -58,11 +64,13 @@ from flightstack.comms.mavlink import (
 )
 from flightstack.config import ConfigError, MissionConfig, load_mission
 from flightstack.control.reference import MinimumJerkReference
+from flightstack.faults.network import FlyFaults, PortPlan, emulator_faults_args, onboard_faults_args
+from flightstack.faults.spec import FaultSpec, check_faults
 from flightstack.sim.metrics import sample_stats
 from flightstack.sim.run import controller_summary, default_run_dir, make_controller, mission_reference
 from flightstack.sim.world import PairSet, vehicle_name
 
-__all__ = ["FlyConfig", "fly", "summarize_run"]
+__all__ = ["FlyConfig", "fly", "mission_t0_from_table", "summarize_run"]
 
 log = logging.getLogger(__name__)
 
@@ -96,7 +104,10 @@ class FlyConfig:
         Seed of the emulator's sensor noise.
     kill : tuple of (int, float)
         Fault injection: ``(vehicle id, t)`` sends SIGKILL to that vehicle's onboard process ``t`` seconds after
-        its mission started (read from its table).
+        its mission started (read from its table); the same as a ``kill`` fault.
+    faults : tuple of FaultSpec
+        Fault injection (``--fault``, :mod:`flightstack.faults.spec`): each goes to the layer that injects it
+        (the emulator, a vehicle's onboard process, or this orchestrator: :mod:`flightstack.faults.network`).
     emulator_args, onboard_args : tuple of str
         Extra command-line arguments for the children.
     host : str
@@ -109,6 +120,7 @@ class FlyConfig:
     time_limit_s: float | None = None
     seed: int = 0
     kill: tuple[tuple[int, float], ...] = ()
+    faults: tuple[FaultSpec, ...] = ()
     emulator_args: tuple[str, ...] = ()
     onboard_args: tuple[str, ...] = ()
     host: str = "127.0.0.1"
@@ -123,6 +135,7 @@ class _Child:
     vehicle_id: int | None = None
     exit_code: int | None = None
     killed: bool = False
+    killed_s: float = math.inf
 
 
 def _ports_free(host: str, ports: Sequence[int]) -> bool:
@@ -211,6 +224,10 @@ def fly(config: FlyConfig) -> dict[str, Any]:
     run_dir.mkdir(parents=True, exist_ok=True)
     n = mission.n_vehicles
     offset = _port_offset(config.host, n)
+    faults = tuple(config.faults) + tuple(FaultSpec("kill", (("vehicle", vid), ("at_s", t))) for vid, t in config.kill)
+    check_faults(faults, vehicle_ids=[e.id for e in mission.vehicles])
+    injector = FlyFaults([f for f in faults if f.layer == "fly"], mission,
+                         PortPlan(config.host, _API_BASE + offset, _MOCAP_BASE + offset, _NEIGHBOUR_BASE + offset))
     key_path = run_dir / "team.key"
     fd = os.open(key_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
     with os.fdopen(fd, "w") as stream:
@@ -244,41 +261,40 @@ def fly(config: FlyConfig) -> dict[str, Any]:
                          "--gcs-port", str(_GCS_REMOTE + offset), "--api-local-port", str(_API_LOCAL_BASE + offset),
                          "--gcs-local-port", str(_GCS_LOCAL_BASE + offset),
                          "--mocap-port", str(_MOCAP_BASE + offset), "--seed", str(config.seed),
-                         *config.emulator_args]
+                         *emulator_faults_args(faults), *config.emulator_args]
         if config.setpoint_mode == "actuator":
             emulator_argv.append("--legacy-actuator")
-        peers = [f"{config.host}:{_NEIGHBOUR_BASE + offset + k}" for k in range(n)]
+        injector.start()
         for k, entry in enumerate(mission.vehicles):
             folder = run_dir / f"vehicle{entry.id}"
             argv = [*python, "onboard", "--mission", str(config.mission_path), "--vehicle", str(entry.id),
-                    "--px4", f"udpin:{config.host}:{_API_BASE + offset + k}",
-                    "--mocap", f"udp:{config.host}:{_MOCAP_BASE + offset + k}",
+                    "--px4", injector.px4_connection(k), "--mocap", injector.mocap_source(k),
                     "--out", str(folder), "--setpoints", config.setpoint_mode,
-                    "--time-limit", f"{limit_s:.1f}", *config.onboard_args]
+                    "--time-limit", f"{limit_s:.1f}", *onboard_faults_args(faults, entry.id), *config.onboard_args]
             if n > 1:
-                own = peers[k]
-                argv += ["--neighbours", f"peers:bind={own}," + ",".join(p for p in peers if p != own),
-                         "--key-file", str(key_path)]
+                argv += ["--neighbours", injector.neighbour_channel(k), "--key-file", str(key_path)]
             start(vehicle_name(entry.id), argv, folder, entry.id)
         # The onboard processes start first: importing and loading the controller takes each a few seconds of
         # CPU, which would otherwise starve the real-time emulator while the vehicles take off.
         _wait_until_loaded(children, run_dir, _LOAD_TIMEOUT_S)
         start("emulator", emulator_argv, emulator_dir)
-        interrupted = _supervise(children, ground, config, launch, limit_s, run_dir)
+        interrupted = _supervise(children, ground, injector, launch, limit_s, run_dir)
     finally:
         _stop_all(children, ground)
+        fault_report = injector.close()
     summary = summarize_run(run_dir, mission, children=children, setpoint_mode=config.setpoint_mode,
-                            wall_s=time.time() - launch, interrupted=interrupted)
+                            wall_s=time.time() - launch, interrupted=interrupted,
+                            faults=fault_report if faults else None)
     summary["run_dir"] = str(run_dir)
     return summary
 
 
-def _supervise(children: list[_Child], ground: _GroundStation, config: FlyConfig, launch: float, limit_s: float,
+def _supervise(children: list[_Child], ground: _GroundStation, injector: FlyFaults, launch: float, limit_s: float,
                run_dir: Path) -> bool:
     """Wait for the mission to end; returns whether it was interrupted (Ctrl-C)."""
     onboard = [c for c in children if c.vehicle_id is not None]
     emulator = next(c for c in children if c.vehicle_id is None)
-    kills = dict(config.kill)
+    t0: dict[int, float | None] = {c.vehicle_id: None for c in onboard if c.vehicle_id is not None}
     interrupted = False
     stop_sent_s: float | None = None
     previous = signal.getsignal(signal.SIGINT)
@@ -303,18 +319,20 @@ def _supervise(children: list[_Child], ground: _GroundStation, config: FlyConfig
                     child.exit_code = child.process.returncode
                     log.log(logging.INFO if child.exit_code == 0 else logging.WARNING, "%s exited with %d",
                             child.name, child.exit_code)
-            if emulator.exit_code is not None:
+            if emulator.exit_code is not None and not emulator.killed:
                 log.error("the emulator ended (exit %s): stopping", emulator.exit_code)
                 return interrupted
-            for child in onboard:
-                t_kill = kills.get(child.vehicle_id)  # type: ignore[arg-type]
-                if t_kill is not None and child.exit_code is None and not child.killed:
-                    t0 = _mission_t0_from_table(run_dir / f"vehicle{child.vehicle_id}" /
-                                                f"vehicle_{child.vehicle_id}.csv")
-                    if t0 is not None and now - t0 >= t_kill:
-                        log.warning("fault injection: SIGKILL to %s at mission time %.1f s", child.name, now - t0)
-                        child.process.kill()
-                        child.killed = True
+            if injector.timed:
+                for vid, known in t0.items():
+                    if known is None:
+                        t0[vid] = mission_t0_from_table(run_dir / f"vehicle{vid}" / f"vehicle_{vid}.csv")
+            for target in injector.poll(now, t0):
+                child = next(c for c in children if c.vehicle_id == target)
+                if child.exit_code is None and not child.killed:
+                    log.warning("fault injection: SIGKILL to %s", child.name)
+                    child.process.kill()
+                    child.killed = True
+                    child.killed_s = now
             if flags["sigint"] and stop_sent_s is None:
                 interrupted = True
                 stop_sent_s = now
@@ -330,6 +348,13 @@ def _supervise(children: list[_Child], ground: _GroundStation, config: FlyConfig
                     if child.exit_code is None:
                         child.process.send_signal(signal.SIGINT)
             all_ended = all(c.exit_code is not None for c in onboard)
+            if emulator.killed:  # no autopilot is left to report: the onboard processes must stop by themselves
+                if all_ended:
+                    return interrupted
+                if now - emulator.killed_s > _GRACE_S:
+                    log.error("onboard processes still running %.0f s after the emulator was killed", _GRACE_S)
+                    return interrupted
+                continue
             if all_ended and (not ground.any_armed or (stop_sent_s is not None and now - stop_sent_s > _GRACE_S)):
                 return interrupted
             if all_ended and ground.any_armed and now - launch >= limit_s + _GRACE_S:
@@ -356,8 +381,19 @@ def _wait_until_loaded(children: list[_Child], run_dir: Path, timeout_s: float) 
                     timeout_s)
 
 
-def _mission_t0_from_table(path: Path) -> float | None:
-    """Unix time the vehicle's mission started, from the first ``mission`` row of its table (``None`` before)."""
+def mission_t0_from_table(path: Path) -> float | None:
+    """Unix time a vehicle's mission started, from the first ``mission`` row of its table.
+
+    Parameters
+    ----------
+    path : Path
+        The onboard process's ``vehicle_<id>.csv`` (it may still be written).
+
+    Returns
+    -------
+    float or None
+        Unix s; ``None`` if the mission has not started (or the table cannot be read).
+    """
     try:
         with path.open(newline="") as stream:
             reader = csv.reader(stream)
@@ -457,7 +493,7 @@ def _json_load(path: Path) -> dict[str, Any]:
 
 def summarize_run(run_dir: str | os.PathLike[str], mission: MissionConfig, *, children: Sequence[_Child] = (),
                   setpoint_mode: str = "rate", wall_s: float | None = None,
-                  interrupted: bool = False) -> dict[str, Any]:
+                  interrupted: bool = False, faults: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """Judge a ``fly`` run folder on the emulator's ground truth and write ``summary.json`` and the plots.
 
     Parameters
@@ -472,6 +508,9 @@ def summarize_run(run_dir: str | os.PathLike[str], mission: MissionConfig, *, ch
         Wall time of the whole run.
     interrupted : bool
         Whether the run was stopped by Ctrl-C.
+    faults : mapping, optional
+        What the orchestrator's fault injection did (:meth:`flightstack.faults.network.FlyFaults.close`); with
+        the emulator's fault events it becomes the summary's ``faults`` (absent in runs without faults).
 
     Returns
     -------
@@ -569,6 +608,8 @@ def summarize_run(run_dir: str | os.PathLike[str], mission: MissionConfig, *, ch
         "processes": exits,
         "wall_s": wall_s,
     }
+    if faults is not None or "faults" in emu:
+        summary["faults"] = {**(faults or {}), "emulator": emu.get("faults", [])}
     with (run_dir / "summary.json").open("w") as stream:
         json.dump(summary, stream, indent=2, default=lambda v: None)
         stream.write("\n")

@@ -16,8 +16,9 @@ missions):
 
 Flight phases: ``idle`` (on the ground, until the autopilot is armed in OFFBOARD) -> ``takeoff`` (a minimum-jerk
 climb from where the vehicle stands to its mission start) -> ``ready`` (hovering at the start until the team
-starts: at ``--start-at`` if given, else when every vehicle of the mission is ready or flying, or after
-``ready_timeout_s``) -> ``mission`` (the mission's reference, back and forth) -> ``descend`` (down to
+starts: at ``--start-at`` if given; with ``--start operator`` at the instant of the ground console's signed team
+start (:mod:`flightstack.comms.team_start`); else, ``--start auto``, when every vehicle of the mission is ready or
+flying, or after ``ready_timeout_s``) -> ``mission`` (the mission's reference, back and forth) -> ``descend`` (down to
 ``land_handover_m`` above the floor) -> ``landing`` (PX4's land mode, which lands and disarms) -> ``landed``.
 ``released`` means the autopilot was taken over (pilot, ground station, failsafe) and the stack stopped
 commanding; ``failsafe`` means the stack itself handed over because its state estimate was lost (mocap dropout
@@ -76,11 +77,14 @@ from flightstack.comms.neighbours import (
     Phase,
     load_signing_key,
 )
+from flightstack.comms.team_start import START_MODES, StartListener
 from flightstack.config import ConfigError, MissionConfig, VehicleEntry, require_positive
 from flightstack.control.nmpc import ControlOutput, EcbfNmpc, Other
 from flightstack.control.reference import MinimumJerkReference
 from flightstack.estimation.ekf import Estimate, Estimator, EstimatorConfig
 from flightstack.estimation.mocap import MocapSourceError, open_mocap_source
+from flightstack.faults.onboard import OnboardFaults
+from flightstack.faults.spec import FaultSpec, check_faults
 from flightstack.sim.metrics import sample_stats
 from flightstack.sim.run import GOAL_HOLD_S, make_controller, mission_reference
 from flightstack.sim.world import vehicle_name
@@ -131,7 +135,13 @@ class OnboardConfig:
     setpoint_mode : str
         ``"rate"`` (attitude rate + collective thrust) or ``"actuator"`` (per-motor commands).
     start_at_unix_s : float or None
-        When the mission starts (Unix time); ``None``: when the team is ready.
+        When the mission starts (Unix time); ``None``: as ``start`` says.
+    start : str
+        ``"auto"``: the mission starts when the whole team is ready; ``"operator"``: a ready vehicle hovers until
+        the ground console's team start (it needs the neighbour channel, and excludes ``start_at_unix_s``).
+    start_wait_s : float
+        With ``start="operator"``: how long a ready vehicle waits for the team start before it descends and lands,
+        s; the default time limit grows by as much.
     ready_timeout_s : float
         Start anyway this long after being ready if some vehicles never are, s.
     mocap_lost_action : str
@@ -158,6 +168,9 @@ class OnboardConfig:
         Wall-clock limit of the whole process, s (default: the mission's duration + 60 s).
     estimator : EstimatorConfig
     offboard : OffboardConfig
+    faults : tuple of FaultSpec
+        Debug fault injection (``--fault``, onboard kinds of :mod:`flightstack.faults.spec`, injected by
+        :class:`flightstack.faults.onboard.OnboardFaults`); empty in normal runs.
     """
 
     mission: MissionConfig
@@ -170,6 +183,8 @@ class OnboardConfig:
     key_file: Path | None = None
     setpoint_mode: str = "rate"
     start_at_unix_s: float | None = None
+    start: str = "auto"
+    start_wait_s: float = 120.0
     ready_timeout_s: float = 30.0
     mocap_lost_action: str = "land"
     land_handover_m: float = 0.3
@@ -182,6 +197,7 @@ class OnboardConfig:
     time_limit_s: float | None = None
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     offboard: OffboardConfig = field(default_factory=OffboardConfig)
+    faults: tuple[FaultSpec, ...] = ()
 
     def __post_init__(self) -> None:
         try:
@@ -199,14 +215,22 @@ class OnboardConfig:
         if self.neighbours is not None and self.key_file is None:
             raise ConfigError("the neighbour channel is signed: a key file is needed", key_path="key_file",
                               allowed="a file with the team's 32-byte key")
+        if self.start not in START_MODES:
+            raise ConfigError("unknown start mode", key_path="start", value=self.start,
+                              allowed=" or ".join(START_MODES))
+        if self.start == "operator" and (self.neighbours is None or self.start_at_unix_s is not None):
+            raise ConfigError("an operator start comes over the neighbour channel and sets the start time",
+                              key_path="start", value=self.start,
+                              allowed="--neighbours without --start-at, or --start auto")
         if self.mission.n_vehicles > 1 and self.neighbours is None:
             raise ConfigError("a team mission needs the neighbour channel", key_path="neighbours",
                               allowed=f"e.g. {NEIGHBOUR_MCAST}")
-        require_positive(self, ("ready_timeout_s", "land_handover_m", "takeoff_speed_m_s", "goal_wait_s",
-                                "vision_rate_hz", "imu_rate_hz", "neighbour_rate_hz"))
+        require_positive(self, ("ready_timeout_s", "start_wait_s", "land_handover_m", "takeoff_speed_m_s",
+                                "goal_wait_s", "vision_rate_hz", "imu_rate_hz", "neighbour_rate_hz"))
         if not 0.0 <= self.rate_lookahead_s <= self.mission.controller.dt_s:
             raise ConfigError("out of range", key_path="rate_lookahead_s", value=self.rate_lookahead_s,
                               allowed=f"0 .. the NMPC step {self.mission.controller.dt_s:g} s")
+        check_faults(self.faults, vehicle_ids=[self.vehicle_id], layer="onboard")
 
     @property
     def entry(self) -> VehicleEntry:
@@ -307,6 +331,8 @@ class Onboard:
             self._opened.append(self.channel)
             self.table = NeighbourTable(own_id=self.entry.id, v_max_m_s=self.ctrl_cfg.v_max_m_s,
                                         allowed_ids=[e.id for e in self.mission.vehicles])
+        self.starts = StartListener(self.entry.id, mode=config.start)
+        self.faults = OnboardFaults(config.faults, self.entry.id, self.counters) if config.faults else None
         build_start = time.perf_counter()
         self.nmpc: EcbfNmpc = make_controller(self.entry, self.mission)
         self.build_s = time.perf_counter() - build_start
@@ -339,6 +365,10 @@ class Onboard:
         if self.channel is not None and self.table is not None:
             for state in self.channel.poll(now_s=now):
                 self.table.update(state, now)
+            for msg, sender in self.channel.take_commands():
+                answer = self.starts.handle(msg, now, Phase(self.phase), self._mission_t0)
+                if answer is not None:
+                    self.channel.send_message(answer.message(self.channel.codec, msg), sender, now)
 
     def _forward_vision(self, now: float, sample: Any) -> None:
         if self.px4.status.system_id is None or now - self._last_vision_s < 1.0 / self.config.vision_rate_hz:
@@ -356,7 +386,8 @@ class Onboard:
         """Fly the mission; returns 0 after a normal landing, 1 otherwise (see ``onboard.json``)."""
         self._install_signals()
         self._epoch = time.time()
-        limit = self.config.time_limit_s if self.config.time_limit_s is not None else self.mission.duration_s + 60.0
+        limit = self.config.time_limit_s if self.config.time_limit_s is not None else self.mission.duration_s + 60.0 \
+            + (self.config.start_wait_s if self.config.start == "operator" else 0.0)
         self._deadline = self._epoch + limit
         self._last_capture_s = -math.inf
         self._last_vision_s = -math.inf
@@ -434,6 +465,8 @@ class Onboard:
         self._read_inputs(now)
         self.px4.tick(now)
         est = self.estimator.estimate(now)
+        if self.faults is not None:
+            est = self.faults.estimate(self._mission_time(now), est)
         self._preflight_requests(now)
         # A healthy estimate is needed to start the sequence; once it runs, a short mocap dropout does not undo it.
         healthy = ("ok",) if self.offboard.state in ("wait_autopilot", "preflight") else ("ok", "dropout")
@@ -492,6 +525,10 @@ class Onboard:
         """The NMPC's clock: seconds since the process started."""
         return now - self._epoch
 
+    def _mission_time(self, now: float) -> float | None:
+        """Seconds since the vehicle's mission started (``None`` before)."""
+        return None if self._mission_t0 is None else now - self._mission_t0
+
     def _advance_phase(self, now: float, est: Estimate) -> None:
         off = self.offboard
         t = self._clock(now)
@@ -537,6 +574,9 @@ class Onboard:
                 self._mission_t0 = start_at
                 self._reference = mission_reference(self.entry, self.mission, self._clock(start_at))
                 self._set_phase("mission", now, f"mission clock starts at {start_at:.3f}")
+            elif self.config.start == "operator" and start_at is None \
+                    and now - self._ready_since >= self.config.start_wait_s:
+                self._start_descent(now, pos, f"no team start within {self.config.start_wait_s:g} s")
         elif self.phase == "mission":
             assert self._reference is not None and self._mission_t0 is not None
             at_goal = np.linalg.norm(pos - self._reference.final_goal_m) <= self.mission.goal_tolerance_m
@@ -568,6 +608,8 @@ class Onboard:
     def _team_start(self, now: float) -> float | None:
         if self.config.start_at_unix_s is not None:
             return self.config.start_at_unix_s
+        if self.config.start == "operator":
+            return self.starts.scheduled_unix_s
         assert self._ready_since is not None
         if self.table is None:
             return now
@@ -604,6 +646,8 @@ class Onboard:
             self.nmpc.lower_floor(float(self._land_target[2]) - 0.1)
         else:
             self.nmpc.lower_floor(None)
+        if self.faults is not None:
+            self.faults.arm_controller(self.nmpc, self._mission_time(now))
         out = self.nmpc.step(t, est.state, reference, self._others(now))
         self.counters[f"status_{out.status}"] += 1
         ref_pos, ref_vel, _ = reference.sample(t)
@@ -701,6 +745,8 @@ class Onboard:
             "link": {"rx_bytes": self.px4.link.rx_bytes, "tx_packets": self.px4.link.tx_packets},
             "estimator_counters": dict(getattr(self.estimator, "counters", {})),
             "neighbour_counters": dict(self.channel.counters) if self.channel is not None else {},
+            "start": self.config.start,
+            "start_counters": dict(self.starts.counters) if hasattr(self, "starts") else {},
             "neighbours": [r.as_row() for r in self.table.report(time.time())] if self.table is not None else [],
         }
 

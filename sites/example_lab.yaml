@@ -11,6 +11,10 @@ ground:
   # IPv4 address of the ground PC on the lab network (fixed lease). It runs `flightstack mocap-relay` (the relay
   # sends from this address) and QGroundControl. Find it with `ip -4 addr` on the ground PC.
   address: 192.168.10.2
+  # Who starts a team mission once every vehicle hovers at its start: operator (the vehicles wait for the team start
+  # that `flightstack fleet` sends, key s) or auto (they start by themselves when all are ready; the default).
+  # A vehicle flying alone always starts by itself.
+  start: operator
 
 mocap:
   # How the companions get their pose. relay: the ground PC reads the mocap system and sends each vehicle its own

@@ -52,6 +52,9 @@ HEARTBEAT_PERIOD_S = 1.0
 #: (see :meth:`Px4Link._imu_time_s`).
 IMU_CLOCK_DRIFT = 1e-3
 IMU_CLOCK_RESET_S = 1.0
+#: Most parameters kept in ``AutopilotStatus.params`` (PX4 has about 1500): PARAM_VALUEs of further names are
+#: dropped (counted ``params_dropped``), so that a flood of them cannot grow the table without bound.
+MAX_PARAMS = 4096
 
 _NOT_AUTOPILOT_TYPES = frozenset({mav.MAV_TYPE_GCS, mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_TYPE_GIMBAL,
                                   mav.MAV_TYPE_ADSB, mav.MAV_TYPE_CAMERA})
@@ -199,6 +202,9 @@ class Px4Link:
             self.status.landed_state = int(msg.landed_state)
         elif kind == "PARAM_VALUE":
             name = param_id_text(msg.param_id)
+            if name not in self.status.params and len(self.status.params) >= MAX_PARAMS:
+                self.counters["params_dropped"] += 1
+                return
             value = param_from_wire(float(msg.param_value), int(msg.param_type))
             self.status.params[name] = value
             if self._params.pop(name, None) is not None:

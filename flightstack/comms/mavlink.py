@@ -455,9 +455,9 @@ class MavlinkLink:
     Parameters
     ----------
     connection : str
-        pymavlink connection string: ``udpin:HOST:PORT`` (listen; replies go to whoever sent), ``udpout:HOST:PORT``
-        (send there), ``udpbcast:``, ``mcast:``, ``tcp:HOST:PORT``, ``tcpin:HOST:PORT`` or a serial device
-        ``/dev/ttyS1,921600`` (device and baud rate).
+        pymavlink connection string: ``udpin:HOST:PORT`` (listen; packets go to the :attr:`MAX_UDP_PEERS` senders
+        of MAVLink heard most recently), ``udpout:HOST:PORT`` (send there), ``udpbcast:``, ``mcast:``,
+        ``tcp:HOST:PORT``, ``tcpin:HOST:PORT`` or a serial device ``/dev/ttyS1,921600`` (device and baud rate).
     codec : MavlinkCodec
         Encoder and decoder (its ids are ours on this link).
     tlog : TlogWriter or None
@@ -475,6 +475,9 @@ class MavlinkLink:
     serial and TCP links. ``mavutil`` is imported on first use, with ``MAVLINK20`` set so its own (unused) parser
     is MAVLink 2.
     """
+
+    #: Most peers a listening UDP link (``udpin:``) sends to: the most recently heard senders of MAVLink.
+    MAX_UDP_PEERS = 4
 
     def __init__(self, connection: str, codec: MavlinkCodec, *, tlog: TlogWriter | None = None) -> None:
         text = str(connection).strip()
@@ -498,6 +501,10 @@ class MavlinkLink:
         self.rx_bytes = 0
         self.tx_packets = 0
         self.read_errors = 0
+        #: Senders not taken as peers of a listening UDP link: their datagram held no MAVLink message, or they
+        #: were the least recently heard of more than :attr:`MAX_UDP_PEERS`.
+        self.ignored_senders = 0
+        self._udp_server = bool(getattr(self._port, "udp_server", False)) and hasattr(self._port, "clients")
 
     def fileno(self) -> int:
         """The file descriptor to wait on (selectors)."""
@@ -513,6 +520,7 @@ class MavlinkLink:
         """
         total = DecodeResult()
         for _ in range(max_reads):
+            known = set(self._port.clients) if self._udp_server else None
             try:
                 data = self._port.recv(4096)
             except OSError as exc:  # a closed peer (ECONNRESET), a vanished serial adapter
@@ -526,6 +534,8 @@ class MavlinkLink:
             if self.tlog is not None:
                 self.tlog.write(data)
             part = self.codec.decode(data) if self.datagrams else self.codec.decode_stream(data)
+            if known is not None:
+                self._keep_peers(known, bool(part.messages))
             total.messages.extend(part.messages)
             total.bad += part.bad
             total.unknown += part.unknown
@@ -533,6 +543,24 @@ class MavlinkLink:
             if not self.datagrams and len(data) < 4096:
                 break
         return total
+
+    def _keep_peers(self, known: set[tuple[str, int]], valid: bool) -> None:
+        """Bound the peers of a listening UDP link (pymavlink's ``mavudp.clients``, every one of which gets every
+        packet sent): a new sender counts only if its datagram held a MAVLink message, and only the
+        :attr:`MAX_UDP_PEERS` most recently heard are kept. Without this, every address that ever sent a byte would
+        receive every setpoint for the rest of the flight, and a flood of senders would stall the loop."""
+        clients: set[tuple[str, int]] = self._port.clients
+        alive: dict[tuple[str, int], float] = self._port.clients_last_alive
+        if not valid:
+            for sender in clients - known:
+                clients.discard(sender)
+                alive.pop(sender, None)
+                self.ignored_senders += 1
+        while len(clients) > self.MAX_UDP_PEERS:
+            oldest = min(clients, key=lambda address: alive.get(address, -math.inf))
+            clients.discard(oldest)
+            alive.pop(oldest, None)
+            self.ignored_senders += 1
 
     def send(self, msg: Any) -> bytes:
         """Encode ``msg`` with the codec and send it; returns the packet (send errors are absorbed by pymavlink)."""

@@ -27,6 +27,11 @@ own would need a custom dialect that standard tools cannot decode. With two stan
 MAVProxy or ``mavlogdump`` read the state from a capture or a ``.tlog``. A datagram whose ``ODOMETRY`` has no
 companion is still used, with the channel's ``default_radius_m`` (counted ``no_companion``).
 
+The channel also carries the ground console's signed team start (``COMMAND_LONG``) and the vehicles' answers
+(``COMMAND_ACK``, sent back to the start's sender with :meth:`NeighbourChannel.send_message`); the channel verifies
+them like the states and keeps them for :meth:`NeighbourChannel.take_commands`. Their meaning is
+:mod:`flightstack.comms.team_start`'s.
+
 Keep neighbour traffic away from the autopilot: PX4 fuses every VISION ``ODOMETRY`` it receives as the vehicle's own
 pose without looking at the sender's system id, so the neighbour channel has its own port and never shares a PX4
 link.
@@ -64,7 +69,7 @@ import math
 import os
 import socket
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -122,6 +127,9 @@ _UNKNOWN_QUATERNION = (math.nan, 0.0, 0.0, 0.0)
 _COVARIANCE_LEN = 21
 _LINEAR_DIAGONAL = (0, 6, 11)  # x, y, z variances in a row-major 6x6 upper triangle
 _ANGULAR_DIAGONAL = (15, 18, 20)
+#: Verified messages the channel keeps for :meth:`NeighbourChannel.take_commands` (at most ``_MAX_COMMANDS``).
+_COMMAND_TYPES = frozenset({"COMMAND_LONG", "COMMAND_ACK"})
+_MAX_COMMANDS = 64
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -650,6 +658,9 @@ class NeighbourChannel:
         The team's 32-byte signing key (:func:`load_signing_key`).
     tlog : TlogWriter, optional
         Receives every packet sent and every accepted packet received.
+    component_id : int, optional
+        Source component of the packets sent (the ground console's channel sends as
+        ``MAV_COMP_ID_MISSIONPLANNER``).
 
     Raises
     ------
@@ -667,22 +678,24 @@ class NeighbourChannel:
         ``replayed``, ``too_old``, ``future``, ``malformed`` (also a datagram with bytes that are not a complete
         packet, e.g. truncated), ``undecodable`` (accepted but not a message of the dialect). States: ``states``,
         ``no_companion``, ``bad_state``, ``unknown_phase``, ``future_state`` (state time beyond
-        ``future_tolerance_s``), ``ignored`` (other accepted messages).
+        ``future_tolerance_s``), ``ignored`` (other accepted messages). ``commands``: accepted ``COMMAND_LONG``
+        and ``COMMAND_ACK`` messages (kept for :meth:`take_commands`).
     verifier : SignatureVerifier
         The incoming signature check (``verifier.stream_count`` is the stream table's size).
     """
 
-    def __init__(self, config: NeighbourChannelConfig, own_id: int, key: bytes, tlog: TlogWriter | None = None
-                 ) -> None:
+    def __init__(self, config: NeighbourChannelConfig, own_id: int, key: bytes, tlog: TlogWriter | None = None,
+                 *, component_id: int = COMPONENT_ID) -> None:
         _check_numbers((("own_id", own_id, lambda v: 0 <= v <= MAX_VEHICLE_ID, f"0..{MAX_VEHICLE_ID}"),),
                        integer=("own_id",))
         self.config = config
         self.own_id = int(own_id)
         self.system_id = self.own_id + 1
-        self.codec = SigningCodec(self.system_id, COMPONENT_ID, key, link_id=config.link_id)
+        self.codec = SigningCodec(self.system_id, component_id, key, link_id=config.link_id)
         self.verifier = SignatureVerifier(key, max_streams=config.max_streams, max_ahead_s=config.future_tolerance_s)
         self.tlog = tlog
         self.counters: Counter[str] = Counter()
+        self.commands: deque[tuple[Any, tuple[str, int]]] = deque(maxlen=_MAX_COMMANDS)
         self._reported: set[str] = set()
         if config.transport == "mcast":
             self.endpoint: UdpEndpoint = _MulticastEndpoint(config.group, config.port, config.iface)
@@ -731,6 +744,31 @@ class NeighbourChannel:
                 self.tlog.write(packet, round(now_s * 1e6))
         return all(sent)
 
+    def send_message(self, msg: Any, address: tuple[str, int], now_s: float | None = None) -> bool:
+        """Sign one message with the channel's identity and send it to one address (a command or its answer).
+
+        Returns
+        -------
+        bool
+            Whether it could be sent (a failure is counted ``send_errors``, never raised).
+        """
+        now_s = time.time() if now_s is None else now_s
+        packet = self.codec.encode(msg, now_s)
+        sent = self.endpoint.send(packet, address)
+        self.counters["tx_messages"] += 1
+        if not sent:
+            self.counters["send_errors"] += 1
+        if self.tlog is not None:
+            self.tlog.write(packet, round(now_s * 1e6))
+        return sent
+
+    def take_commands(self) -> list[tuple[Any, tuple[str, int]]]:
+        """The verified ``COMMAND_LONG`` and ``COMMAND_ACK`` messages received by :meth:`poll` since the last call,
+        each with its sender's address, oldest first (the newest 64 are kept)."""
+        taken = list(self.commands)
+        self.commands.clear()
+        return taken
+
     def poll(self, now_s: float | None = None) -> list[NeighbourState]:
         """Read every waiting datagram (at most ``max_datagrams_per_poll``) without blocking.
 
@@ -776,6 +814,11 @@ class NeighbourChannel:
             messages.extend(decoded)
             if self.tlog is not None:
                 self.tlog.write(packet, round(now_s * 1e6))
+        commands = [msg for msg in messages if msg.get_type() in _COMMAND_TYPES]
+        if commands:
+            counters["commands"] += len(commands)
+            self.commands.extend((msg, sender) for msg in commands)
+            messages = [msg for msg in messages if msg.get_type() not in _COMMAND_TYPES]
         states = decode_states(messages, default_radius_m=self.config.default_radius_m, counters=counters)
         fresh = [s for s in states if s.t_s <= now_s + self.config.future_tolerance_s]
         if len(fresh) < len(states):

@@ -50,11 +50,13 @@ from flightstack.config import (
     VehicleEntry,
 )
 from flightstack.emulator.autopilot import Autopilot
+from flightstack.emulator.faults import VehicleFaults, faults_by_vehicle
 from flightstack.emulator.mocap import MocapConfig, MocapPublisher
 from flightstack.emulator.params import ParameterError, ParameterStore, default_param_specs, hover_collective
 from flightstack.emulator.physics import GroundedWorld, ground_states
 from flightstack.emulator.telemetry import ImuNoise
 from flightstack.emulator.vehicle import API_LINK_RATES_HZ, GCS_LINK_RATES_HZ, EmulatedVehicle, GlobalOrigin, Link
+from flightstack.faults.spec import FaultSpec, check_faults
 from flightstack.sim import run as sim_run
 from flightstack.sim.metrics import SafetyMonitor
 from flightstack.sim.world import World
@@ -68,6 +70,7 @@ Array = NDArray[np.float64]
 #: Spacing of the vehicles of ``flightstack emulate --count N``, m.
 COUNT_SPACING_M = 1.5
 _REPORT_EVERY_S = 10.0
+_TRUTH_FLUSH_S = 1.0
 
 
 class EmulatorError(Exception):
@@ -114,6 +117,9 @@ class EmulatorConfig:
         Write ``.tlog`` files.
     origin : GlobalOrigin
         Earth position of the local origin (HOME_POSITION).
+    faults : tuple of FaultSpec
+        Fault injection (``--fault``; emulator kinds of :mod:`flightstack.faults.spec`, injected by
+        :mod:`flightstack.emulator.faults`); empty in normal runs.
     """
 
     host: str = "127.0.0.1"
@@ -134,6 +140,7 @@ class EmulatorConfig:
     max_catch_up_s: float = 0.1
     tlogs: bool = True
     origin: GlobalOrigin = field(default_factory=GlobalOrigin)
+    faults: tuple[FaultSpec, ...] = ()
 
     def __post_init__(self) -> None:
         for key in ("api_remote_base_port", "gcs_remote_port", "api_local_base_port", "gcs_local_base_port",
@@ -146,6 +153,8 @@ class EmulatorConfig:
             if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= low:
                 raise ConfigError("out of range", key_path=key, value=value, allowed=f"a finite number > {low:g}")
         object.__setattr__(self, "param_overrides", dict(self.param_overrides))
+        object.__setattr__(self, "faults", tuple(self.faults))
+        check_faults(self.faults, layer="emulator")
 
 
 def line_mission(count: int, vehicle: VehicleConfig, *, spacing_m: float = COUNT_SPACING_M,
@@ -202,7 +211,9 @@ class Emulator:
     Notes
     -----
     Use :meth:`run` in the foreground (the CLI), or :meth:`start` / :meth:`stop` to run it in a background thread
-    (tests). :meth:`close` (called by :meth:`run` and :meth:`stop`) writes the ground truth and the summary.
+    (tests). The ground truth is written as it is recorded (flushed every second of world time, so a killed
+    emulator loses at most that); :meth:`close` (called by :meth:`run` and :meth:`stop`) writes the rest and the
+    summary.
     """
 
     def __init__(self, mission: MissionConfig, config: EmulatorConfig | None = None, *,
@@ -233,12 +244,20 @@ class Emulator:
         self._truth_every = max(1, round(1.0 / (cfg.truth_rate_hz * self.world.plant_dt_s)))
         self.stats: dict[str, Any] = {"steps": 0, "slipped_s": 0.0, "slips": 0, "wall_s": 0.0, "world_s": 0.0,
                                       "achieved_rate_hz": 0.0, "real_time_factor": 0.0, "max_lag_s": 0.0}
+        ids = [e.id for e in mission.vehicles]
+        check_faults(cfg.faults, vehicle_ids=ids, layer="emulator")
         try:
             for k, entry in enumerate(mission.vehicles):
                 self.vehicles.append(self._make_vehicle(k, entry))
         except (MavlinkError, ParameterError) as exc:
             self._close_sockets()
             raise EmulatorError(str(exc)) from None
+        self._faults = [VehicleFaults(self.vehicles[k], specs, lambda vid: self.ground.states[ids.index(vid)])
+                        for k, specs in sorted(faults_by_vehicle(cfg.faults, ids).items())]
+        for faults in self._faults:
+            if faults.vehicle.mocap is not None:
+                faults.vehicle.mocap.frame_filter = faults.mocap_frame
+        self._open_truth()
         self.ready = threading.Event()
 
     # ------------------------------------------------------------------ construction
@@ -407,6 +426,8 @@ class Emulator:
         ground = self.ground
         t = world.time_s
         states = ground.states
+        for faults in self._faults:
+            faults.update(t)
         for i, v in enumerate(self.vehicles):
             world.set_vehicle_command(i, v.autopilot.step(t, states[i], bool(ground.on_ground[i])))
         ground.step()
@@ -451,6 +472,8 @@ class Emulator:
                               world.obstacle_positions().reshape(-1)])
         self._truth_rows.append(row)
         self._distance_rows.append(np.concatenate([[world.time_s], world.pair_distances()]))
+        if len(self._truth_rows) * self._truth_every * world.plant_dt_s >= _TRUTH_FLUSH_S:
+            self._flush_truth()
 
     def _close_sockets(self) -> None:
         for v in self.vehicles:
@@ -458,20 +481,24 @@ class Emulator:
         self.selector.close()
 
     def close(self) -> dict[str, Any]:
-        """Close every socket and log, write ``ground_truth.csv``, ``distances.csv`` and ``summary.json``."""
+        """Close every socket and log, finish ``ground_truth.csv`` and ``distances.csv``, write ``summary.json``."""
         if self._closed:
             return self._summary
         self._closed = True
         self._record_truth()
         self._close_sockets()
-        self._write_truth()
+        self._flush_truth()
+        for stream in self._truth_files:
+            stream.close()
         self._summary = self.summary()
         with (self.run_dir / "summary.json").open("w") as stream:
             json.dump(self._summary, stream, indent=2, allow_nan=False, default=_json_default)
             stream.write("\n")
         return self._summary
 
-    def _write_truth(self) -> None:
+    def _open_truth(self) -> None:
+        """Open ``ground_truth.csv`` and ``distances.csv`` and write their headers; the rows follow every
+        ``_TRUTH_FLUSH_S`` of world time (a killed emulator loses at most that much)."""
         axes = ("x", "y", "z")
         header = ["t_s"]
         for name in self.world.vehicle_names:
@@ -481,20 +508,28 @@ class Emulator:
             header += [f"{name}_armed", f"{name}_main_mode", f"{name}_sub_mode", f"{name}_landed"]
         for name in self.world.obstacle_names:
             header += [f"{name}_pos_{a}_m" for a in axes]
-        with (self.run_dir / "ground_truth.csv").open("w", newline="") as stream:
-            writer = csv.writer(stream)
-            writer.writerow(header)
-            writer.writerows([format(v, ".9g") for v in row] for row in self._truth_rows)
-        with (self.run_dir / "distances.csv").open("w", newline="") as stream:
-            writer = csv.writer(stream)
-            writer.writerow(["t_s", *[f"{name}_m" for name in self.world.pairs.names]])
-            writer.writerows([format(v, ".9g") for v in row] for row in self._distance_rows)
+        try:
+            self._truth_files = [(self.run_dir / name).open("w", newline="")
+                                 for name in ("ground_truth.csv", "distances.csv")]
+        except OSError as exc:
+            self._close_sockets()
+            raise EmulatorError(f"cannot write the ground truth in {self.run_dir}: {exc.strerror or exc}") from None
+        self._truth_writers = [csv.writer(stream) for stream in self._truth_files]
+        self._truth_writers[0].writerow(header)
+        self._truth_writers[1].writerow(["t_s", *[f"{name}_m" for name in self.world.pairs.names]])
+
+    def _flush_truth(self) -> None:
+        for writer, stream, rows in zip(self._truth_writers, self._truth_files, (self._truth_rows, self._distance_rows),
+                                        strict=True):
+            writer.writerows([format(v, ".9g") for v in row] for row in rows)
+            stream.flush()
+            rows.clear()
 
     def summary(self) -> dict[str, Any]:
         """Ground-truth safety results, loop statistics and per-vehicle counters (JSON-ready)."""
         safety = self.safety
         margin = safety.min_margin_m
-        return {
+        out: dict[str, Any] = {
             "mission": self.mission.name,
             "vehicles": len(self.vehicles),
             "world_time_s": self.world.time_s,
@@ -515,6 +550,9 @@ class Emulator:
                        "legacy_actuator": self.config.legacy_actuator, "seed": self.config.seed,
                        "mocap": asdict(self.config.mocap)},
         }
+        if self._faults:
+            out["faults"] = [{"vehicle": f.vehicle.name, **event} for f in self._faults for event in f.events]
+        return out
 
 
 def _json_default(value: Any) -> Any:

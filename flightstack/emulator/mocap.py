@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -89,6 +90,13 @@ class MocapPublisher:
         Noise and dropout source.
     tlog : TlogWriter or None
         Log of the frames sent.
+
+    Attributes
+    ----------
+    frame_filter : callable or None
+        Fault injection (:mod:`flightstack.emulator.faults`): ``frame_filter(t_s, pos_enu_m, q_wxyz, time_usec)``
+        returns the frame to send instead, or ``None`` to drop it (counted in ``dropped``); ``None`` (the default):
+        frames go out as captured.
     """
 
     def __init__(self, config: MocapConfig, endpoint: UdpEndpoint, destination: tuple[str, int], *, epoch_us: int,
@@ -107,6 +115,7 @@ class MocapPublisher:
         self.captured = 0
         self.dropped = 0
         self.sent = 0
+        self.frame_filter: Callable[[float, Array, Array, int], tuple[Array, Array, int] | None] | None = None
 
     def tick(self, t_s: float, state: Array) -> None:
         """Capture a frame if one is due at world time ``t_s`` and send the frames whose latency has passed."""
@@ -134,6 +143,12 @@ class MocapPublisher:
             if angle > 0.0:
                 q = frames.quat_multiply(q, frames.quat_from_axis_angle(small, angle))
         time_usec = self.epoch_us + round(t_s * 1e6)
+        if self.frame_filter is not None:
+            frame = self.frame_filter(t_s, pos, q, time_usec)
+            if frame is None:
+                self.dropped += 1
+                return
+            pos, q, time_usec = frame
         packet = encode_mocap_pose(self.codec, time_usec, pos, q)
         delay_s = cfg.latency_s + (self.rng.uniform(0.0, cfg.latency_jitter_s) if cfg.latency_jitter_s > 0 else 0.0)
         self._last_delivery_s = max(t_s + delay_s, self._last_delivery_s)

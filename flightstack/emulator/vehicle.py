@@ -196,6 +196,10 @@ class EmulatedVehicle:
         self.slipped_s = 0.0
         self._hb_version = -1
         self._warned: set[str] = set()
+        #: Fault injection (:meth:`reboot`): the autopilot is booting until this world time (silent, motors off),
+        #: and its clock counts from this world time.
+        self.booting_until_s = -math.inf
+        self.boot_world_s = 0.0
         self._handlers = {
             "HEARTBEAT": self._on_heartbeat,
             "COMMAND_LONG": self._on_command,
@@ -221,6 +225,9 @@ class EmulatedVehicle:
         self.now_s = now_s
         if link.tlog is not None:
             link.tlog.write(data)
+        if now_s < self.booting_until_s:
+            self.counters["rx_while_booting"] += 1
+            return
         result = self.codec.decode(data)
         self.counters["rx_datagrams"] += 1
         self.counters["rx_bad"] += result.bad
@@ -629,7 +636,8 @@ class EmulatedVehicle:
     def _build(self, name: str) -> Any | None:
         """The message ``name`` as of now, or ``None`` if PX4 would not send it (e.g. no position estimate)."""
         t, state, codec = self.now_s, self.state, self.codec
-        stamp_s = t + self.slipped_s  # the autopilot's clock keeps running while the simulation slips
+        # The autopilot's clock counts from its boot and keeps running while the simulation slips.
+        stamp_s = t - self.boot_world_s + self.slipped_s
         if name == "HEARTBEAT":
             return self.heartbeat()
         if name == "SYS_STATUS":
@@ -672,6 +680,10 @@ class EmulatedVehicle:
         self.now_s = now_s
         self.state = state
         self.acc_enu_m_s2 = acc_enu_m_s2
+        if now_s < self.booting_until_s:  # a booting autopilot says nothing; the lab's mocap goes on
+            if self.mocap is not None:
+                self.mocap.tick(now_s, state)
+            return
         ap = self.autopilot
         if ap.version != self._hb_version:
             self._hb_version = ap.version
@@ -694,6 +706,36 @@ class EmulatedVehicle:
                         self._send_all(link, msg)
         if self.mocap is not None:
             self.mocap.tick(now_s, state)
+
+    def reboot(self, now_s: float, boot_s: float) -> None:
+        """Fault injection: the autopilot restarts now, as after a watchdog reset or a brown-out.
+
+        For ``boot_s`` it sends nothing, ignores every datagram (counted ``rx_while_booting``) and its motors are
+        off (in flight the vehicle falls); then it is back with the parameters it had, disarmed, in hold, with no
+        setpoint, no fused vision, the default stream rates and its clock (``time_boot_ms``, ``time_usec``)
+        restarted. The mocap stream, the lab's, is not affected.
+
+        Parameters
+        ----------
+        now_s : float
+            World time, s.
+        boot_s : float
+            Boot time, s.
+        """
+        old = self.autopilot
+        yaw = float(frames.quat_to_euler(self.state[6:10])[2])
+        self.autopilot = Autopilot(old.vehicle, self.params, home_enu_m=self.state[0:3].copy(), home_yaw_rad=yaw,
+                                   plant_dt_s=old.plant_dt_s)
+        self.autopilot.state = self.state.copy()
+        self.booting_until_s = self.boot_world_s = now_s + boot_s
+        for link in self.links:
+            link.peers.clear()
+            link.intervals_s.clear()
+            link.next_due_s.clear()
+            for name, rate in link.default_rates_hz.items():
+                link.set_rate(name, rate, self.booting_until_s)
+        self.counters["reboots"] += 1
+        log.warning("%s: autopilot reboot at world time %.3f s (back after %.1f s)", self.name, now_s, boot_s)
 
     def close(self) -> None:
         """Close the sockets and the logs."""

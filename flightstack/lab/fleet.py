@@ -13,6 +13,11 @@ forwarded.
 
 Commands (each returns one :class:`CommandReport` per vehicle):
 
+- :meth:`Fleet.start_mission`: the team start of vehicles flown with ``flightstack onboard --start operator``
+  (they hover at their mission starts, phase ``ready``, until it comes): one signed ``MAV_CMD_MISSION_START``
+  carrying the instant at which every vehicle starts its mission reference, sent on the neighbour channel (to the
+  multicast group, or with ``peers`` to every companion's neighbour address; never to PX4), repeated until every
+  vehicle has answered that it flies the mission (:mod:`flightstack.comms.team_start`);
 - :meth:`Fleet.hold_all`: AUTO.LOITER (Hold) for every armed vehicle;
 - :meth:`Fleet.land_all`: AUTO.LAND for every armed vehicle (also the emergency action of ``q`` and Ctrl-C);
 - :meth:`Fleet.disarm_landed`: a normal disarm (never forced) of the armed vehicles that report being on the
@@ -21,7 +26,8 @@ Commands (each returns one :class:`CommandReport` per vehicle):
 With the team key the console also listens to the signed neighbour channel (multicast transport only: with
 ``peers`` the ground PC is not one of the peers) for each vehicle's phase, estimator quality and broadcast rate (the
 onboard loop sends one state per control step), and the distances between the vehicles: the closest neighbour and
-the barrier margin, distance minus the required ``d_s + r_i + r_j``.
+the barrier margin, distance minus the required ``d_s + r_i + r_j``. The team start needs the key too; its
+answers come back to the console's own socket on both transports.
 
 Times are ``time.time()`` seconds.
 """
@@ -57,6 +63,7 @@ from flightstack.comms.neighbours import (
     NeighbourState,
     load_signing_key,
 )
+from flightstack.comms.team_start import MAX_LEAD_S, STALE_AFTER_S, START_COMMAND, StartAck, decode_ack, encode_start
 from flightstack.config import ConfigError
 from flightstack.lab.site import SiteConfig
 
@@ -66,7 +73,7 @@ __all__ = ["ACTIONS", "CommandReport", "Fleet", "FleetConfig", "VehicleRow", "fo
 log = logging.getLogger(__name__)
 
 #: Team commands of the console: name -> :class:`Fleet` method.
-ACTIONS = ("hold", "land", "disarm")
+ACTIONS = ("start", "hold", "land", "disarm")
 #: Default ground-station port (PX4's GCS link and QGroundControl).
 GCS_PORT = PORT_GCS
 #: Heartbeats older than this mark a vehicle lost, s (MAVSDK's connection timeout).
@@ -79,6 +86,12 @@ _HEARTBEAT_PERIOD_S = 1.0
 #: Longest wait for one command's outcome: the first send and every retry time out, plus a margin, s.
 _COMMAND_WAIT_S = COMMAND_TIMEOUT_S * (COMMAND_RETRIES + 2)
 _POLL_PERIOD_S = 0.02
+#: The team start's instant is this far ahead of the command, s: room for repetitions before it.
+START_LEAD_S = 1.0
+#: Repetition period of the team start, s.
+START_RETRY_S = 0.1
+#: How long after the start instant (and its stale limit) the console waits for the answers ``mission``, s.
+START_CONFIRM_S = 1.0
 _MODE_NAMES = {(1, 0): "MANUAL", (2, 0): "ALTCTL", (3, 0): "POSCTL", (4, 1): "READY", (4, 2): "TAKEOFF",
                (4, 3): "HOLD", (4, 4): "MISSION", (4, 5): "RTL", (4, 6): "LAND", (5, 0): "ACRO", (6, 0): "OFFBOARD",
                (7, 0): "STABILIZED"}
@@ -106,7 +119,10 @@ class FleetConfig:
     neighbours : NeighbourChannelConfig or None
         The neighbour channel to listen to (``None``: no neighbour columns).
     key : bytes or None
-        The team's signing key (needed with ``neighbours``).
+        The team's signing key (needed with ``neighbours`` and ``start_to``).
+    start_to : tuple of (str, int)
+        Where the team start is sent: the neighbour channel's multicast group, or every companion's neighbour
+        address (``peers``); empty: no team start.
     safety_distance_m : float
         ``d_s`` between quadrotors, m (surface to surface; the paper's 0.4 m).
     gcs_system_id : int
@@ -123,6 +139,7 @@ class FleetConfig:
     remotes: dict[int, tuple[str, int]] = field(default_factory=dict)
     neighbours: NeighbourChannelConfig | None = None
     key: bytes | None = field(default=None, repr=False)
+    start_to: tuple[tuple[str, int], ...] = ()
     safety_distance_m: float = 0.4
     gcs_system_id: int = 250
 
@@ -143,11 +160,21 @@ class FleetConfig:
         if self.neighbours is not None and self.key is None:
             raise ConfigError("the neighbour channel needs the team key", key_path="key",
                               allowed="the site's neighbours.key_file")
+        start_to = tuple((str(host), int(port)) for host, port in self.start_to)
+        object.__setattr__(self, "start_to", start_to)
+        if start_to and self.key is None:
+            raise ConfigError("the team start is signed: it needs the team key", key_path="key",
+                              allowed="the site's neighbours.key_file")
+        for i, (host, port) in enumerate(start_to):
+            if not host or not 1 <= port <= 65535:
+                raise ConfigError("not an address", key_path=f"start_to[{i}]", value=(host, port),
+                                  allowed="(host, port 1..65535)")
 
     @classmethod
     def from_site(cls, site: SiteConfig, *, gcs_port: int = GCS_PORT, listen_host: str | None = None,
                   companion_gcs_port: int = GCS_PORT, safety_distance_m: float = 0.4) -> FleetConfig:
-        """The console of a lab: every vehicle of the site, the ground address, the multicast neighbour channel.
+        """The console of a lab: every vehicle of the site, the ground address, the multicast neighbour channel,
+        the team start to the multicast group or to every companion's neighbour address (``peers``).
 
         Parameters
         ----------
@@ -171,18 +198,21 @@ class FleetConfig:
             If the key file cannot be read or a value is invalid.
         """
         channel = site.neighbours
-        neighbours, key = None, None
-        if channel is not None and channel.transport == "mcast":
-            neighbours = NeighbourChannelConfig(transport="mcast", group=channel.group, port=channel.port,
-                                                iface=site.ground.address)
+        neighbours, key, start_to = None, None, ()
+        if channel is not None:
             key = load_signing_key(channel.key_file)
-        elif channel is not None:
-            log.warning("neighbour channel transport %r: the ground PC is not a peer, no phases or distances shown",
-                        channel.transport)
+            if channel.transport == "mcast":
+                neighbours = NeighbourChannelConfig(transport="mcast", group=channel.group, port=channel.port,
+                                                    iface=site.ground.address)
+                start_to = ((channel.group, channel.port),)
+            else:
+                log.warning("neighbour channel transport %r: the ground PC is not a peer, no phases or distances "
+                            "shown (the team start goes to every companion)", channel.transport)
+                start_to = tuple((v.companion, v.neighbour_port or channel.port) for v in site.vehicles)
         return cls(vehicle_ids=tuple(v.id for v in site.vehicles),
                    listen=(listen_host or site.ground.address, gcs_port),
                    remotes={v.id: (v.companion, companion_gcs_port) for v in site.vehicles},
-                   neighbours=neighbours, key=key, safety_distance_m=safety_distance_m)
+                   neighbours=neighbours, key=key, start_to=start_to, safety_distance_m=safety_distance_m)
 
 
 @dataclass(frozen=True)
@@ -245,13 +275,16 @@ class CommandReport:
     ----------
     vehicle_id : int
     action : str
-        ``hold``, ``land`` or ``disarm``.
+        One of :data:`ACTIONS`.
     sent : bool
         Whether a command was sent.
     result : CommandResult or None
-        Its acknowledgement (``result.result is None``: none came after the retries).
+        Its acknowledgement (``result.result is None``: none came after the retries); for ``start``, the vehicle's
+        last answer and how often the start was sent.
     message : str
         Human-readable outcome.
+    phase : str or None
+        For ``start``: the vehicle's phase in its last answer (else as its neighbour state says, if known).
     """
 
     vehicle_id: int
@@ -259,11 +292,13 @@ class CommandReport:
     sent: bool
     result: CommandResult | None
     message: str
+    phase: str | None = None
 
     @property
     def accepted(self) -> bool:
-        """Whether the vehicle accepted the command."""
-        return self.result is not None and self.result.accepted
+        """Whether the vehicle accepted the command (``start``: and answered that it flies the mission)."""
+        accepted = self.result is not None and self.result.accepted
+        return accepted and self.phase == "mission" if self.action == "start" else accepted
 
 
 class _RoutedLink:
@@ -303,6 +338,7 @@ class _Vehicle:
     position_ok: bool | None = None
     state: NeighbourState | None = None
     state_times: deque[float] = field(default_factory=lambda: deque(maxlen=512))
+    start_ack: StartAck | None = None
 
 
 class Fleet:
@@ -327,13 +363,20 @@ class Fleet:
             link = _RoutedLink(self.endpoint, self.codec, config.remotes.get(vid))
             self.vehicles[vid] = _Vehicle(vid, link, Px4Link(link, target_system=vid + 1))  # type: ignore[arg-type]
         self.channel: NeighbourChannel | None = None
-        if config.neighbours is not None:
-            assert config.key is not None  # checked by the config
-            try:
+        self.commander: NeighbourChannel | None = None
+        try:
+            if config.neighbours is not None:
+                assert config.key is not None  # checked by the config
                 self.channel = NeighbourChannel(config.neighbours, MAX_VEHICLE_ID, config.key)
-            except Exception:
-                self.endpoint.close()
-                raise
+            if config.start_to:
+                assert config.key is not None  # checked by the config
+                # The console's own socket: it sends the team start and receives the answers (sent back to it).
+                self.commander = NeighbourChannel(
+                    NeighbourChannelConfig(transport="peers", bind=(config.listen[0], 0), peers=config.start_to),
+                    config.gcs_system_id - 1, config.key, component_id=mav.MAV_COMP_ID_MISSIONPLANNER)
+        except Exception:
+            self.close()
+            raise
         self.foreign = 0
         self._next_heartbeat_s = -math.inf
 
@@ -373,6 +416,14 @@ class Fleet:
                 if vehicle is not None and (vehicle.state is None or state.t_s > vehicle.state.t_s):
                     vehicle.state = state
                     vehicle.state_times.append(state.t_s)
+            self.channel.take_commands()  # team starts (ours, looped back by the group) are not for the console
+        if self.commander is not None:
+            self.commander.poll(now_s)
+            for msg, _ in self.commander.take_commands():
+                ack = decode_ack(msg)
+                vehicle = self.vehicles.get(ack.vehicle_id) if ack is not None else None
+                if vehicle is not None:
+                    vehicle.start_ack = ack
 
     @staticmethod
     def _note(vehicle: _Vehicle, msg: Any) -> None:
@@ -437,6 +488,79 @@ class Fleet:
         return (len(times) - 1) / (times[-1] - times[0])
 
     # ------------------------------------------------------------------ commands
+    def start_mission(self, *, lead_s: float = START_LEAD_S) -> list[CommandReport]:
+        """The team start: every vehicle hovering ready (``--start operator``) starts its mission reference at the
+        same instant, ``lead_s`` from now; waits for the answers.
+
+        The signed start goes to every address of ``config.start_to`` and is repeated every
+        :data:`START_RETRY_S` until every vehicle has answered that it flies the mission, or has refused, or
+        until :data:`START_CONFIRM_S` after the instant's stale limit.
+
+        Parameters
+        ----------
+        lead_s : float
+            How far ahead the start instant is, s (0 < lead_s <= :data:`~flightstack.comms.team_start.MAX_LEAD_S`).
+
+        Returns
+        -------
+        list of CommandReport
+            One per vehicle, in id order; ``accepted`` when it flies the mission.
+        """
+        if not 0.0 < lead_s <= MAX_LEAD_S:
+            raise ConfigError("out of range", key_path="lead_s", value=lead_s,
+                              allowed=f"0 < lead_s <= {MAX_LEAD_S:g} s")
+        if self.commander is None:
+            return [CommandReport(vid, "start", False, None, "not sent: no team start without the neighbour channel's "
+                                                              "key (the site's neighbours section)")
+                    for vid in sorted(self.vehicles)]
+        self.poll()  # answers to an earlier start are not answers to this one
+        for vehicle in self.vehicles.values():
+            vehicle.start_ack = None
+        now_s = time.time()
+        start_s = now_s + lead_s
+        deadline = start_s + STALE_AFTER_S + START_CONFIRM_S
+        attempts, next_send_s = 0, now_s
+        log.info("team start at %.3f (in %.2f s) to %s", start_s, lead_s,
+                 ", ".join(f"{h}:{p}" for h, p in self.config.start_to))
+        while now_s < deadline and not all(_start_settled(v.start_ack) for v in self.vehicles.values()):
+            if now_s >= next_send_s:
+                msg = encode_start(self.commander.codec, start_s, attempt=attempts)
+                for destination in self.commander.destinations:
+                    self.commander.send_message(msg, destination, now_s)
+                attempts += 1
+                next_send_s = now_s + START_RETRY_S
+            time.sleep(_POLL_PERIOD_S)
+            self.poll()
+            now_s = time.time()
+        reports = [self._start_report(vehicle, start_s, attempts) for _, vehicle in sorted(self.vehicles.items())]
+        for report in reports:
+            log.info("start vehicle %d: %s", report.vehicle_id, report.message)
+        return reports
+
+    @staticmethod
+    def _start_report(vehicle: _Vehicle, start_s: float, attempts: int) -> CommandReport:
+        ack = vehicle.start_ack
+        if ack is None:
+            phase = vehicle.state.phase.value if vehicle.state is not None else None
+            return CommandReport(vehicle.vehicle_id, "start", True, CommandResult(START_COMMAND, None, attempts),
+                                 "no answer" + (f" (its neighbour state says phase {phase})" if phase else ""), phase)
+        phase = ack.phase.value
+        if ack.started:
+            message = f"started: mission clock from {start_s:.3f}" if ack.holds(start_s) else \
+                "already flying the mission (started by an earlier start)"
+        elif ack.result == mav.MAV_RESULT_ACCEPTED:
+            message = f"accepted, but still in phase {phase} when the console stopped waiting"
+        elif ack.result == mav.MAV_RESULT_TEMPORARILY_REJECTED:
+            message = f"refused: not ready (phase {phase})"
+        elif ack.result == mav.MAV_RESULT_UNSUPPORTED:
+            message = "refused: it starts by itself (onboard --start auto)"
+        elif ack.phase.value == "ready":
+            message = "refused: the start instant is stale or too far ahead on its clock (check the clocks)"
+        else:
+            message = f"refused: past its start (phase {phase})"
+        return CommandReport(vehicle.vehicle_id, "start", True, CommandResult(START_COMMAND, ack.result, attempts),
+                             message, phase)
+
     def hold_all(self) -> list[CommandReport]:
         """AUTO.LOITER (Hold) for every armed vehicle; waits for the acknowledgements."""
         return self._run("hold", lambda v: self._needs_armed(v),
@@ -505,7 +629,8 @@ class Fleet:
         """Run a team command by name (:data:`ACTIONS`)."""
         if action not in ACTIONS:
             raise ConfigError("unknown fleet command", key_path="command", value=action, allowed=", ".join(ACTIONS))
-        return {"hold": self.hold_all, "land": self.land_all, "disarm": self.disarm_landed}[action]()
+        return {"start": self.start_mission, "hold": self.hold_all, "land": self.land_all,
+                "disarm": self.disarm_landed}[action]()
 
     def wait_for_vehicles(self, timeout_s: float, *, settle_s: float = 0.0) -> list[int]:
         """Poll until every vehicle has been heard from or ``timeout_s`` has passed, then ``settle_s`` more (for
@@ -530,14 +655,20 @@ class Fleet:
     def close(self) -> None:
         """Close the sockets."""
         self.endpoint.close()
-        if self.channel is not None:
-            self.channel.close()
+        for channel in (self.channel, self.commander):
+            if channel is not None:
+                channel.close()
 
     def __enter__(self) -> Fleet:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _start_settled(ack: StartAck | None) -> bool:
+    """Whether a vehicle's answer to the team start is final: it flies the mission, or refused for good."""
+    return ack is not None and (ack.started or ack.result in (mav.MAV_RESULT_DENIED, mav.MAV_RESULT_UNSUPPORTED))
 
 
 def _result_name(result: int) -> str:
@@ -576,8 +707,8 @@ def format_reports(reports: Sequence[CommandReport]) -> str:
     return "\n".join(f"{r.action} vehicle {r.vehicle_id}: {r.message}" for r in reports)
 
 
-_KEYS = {"h": "hold", "l": "land", "d": "disarm"}
-_HELP = "keys: h hold all | l land all | d disarm landed | q or Ctrl-C: EMERGENCY LAND ALL and quit"
+_KEYS = {"s": "start", "h": "hold", "l": "land", "d": "disarm"}
+_HELP = "keys: s start mission | h hold all | l land all | d disarm landed | q or Ctrl-C: EMERGENCY LAND ALL and quit"
 
 
 def run_console(fleet: Fleet, out: TextIO, *, refresh_hz: float = 4.0, keys: TextIO | None = None) -> int:

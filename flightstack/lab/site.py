@@ -9,7 +9,7 @@ signing key, the clock synchronization the stack expects and the ground PC. The 
 Site files (top-level keys; unknown keys anywhere are errors)::
 
     name: example_lab
-    ground: {address: 192.168.10.2}
+    ground: {address: 192.168.10.2, start: operator}
     mocap: {kind: relay, system: vicon, host: 192.168.10.3, up_axis: z, latency_s: 0.004, rate_hz: 100}
     clock: {max_offset_s: 0.005, expected_latency_s: 0.006}
     neighbours: {transport: mcast, group: 239.255.145.51, port: 14700, key_file: team.key}
@@ -41,6 +41,7 @@ from pathlib import Path
 from typing import Any
 
 from flightstack.comms.mavlink import PORT_MOCAP, PORT_NEIGHBOURS
+from flightstack.comms.team_start import START_MODES
 from flightstack.config import (
     _NON_NEGATIVE,
     _POSITIVE,
@@ -185,9 +186,14 @@ class GroundSite(_Validated):
     ----------
     address : str
         Its IPv4 address on the lab network; the mocap relay sends from it.
+    start : str
+        Who starts a team mission once every vehicle hovers at its start: ``operator`` (the team start of
+        ``flightstack fleet``, key ``s``; ``flightstack onboard --start operator``) or ``auto`` (by itself). A
+        vehicle flying alone has no neighbour channel to hear a team start on and always starts by itself.
     """
 
     address: str = field(metadata=_rule(_Ipv4()))
+    start: str = field(default="auto", metadata=_rule(_Text(START_MODES)))
 
 
 @dataclass(frozen=True)
@@ -526,7 +532,8 @@ def onboard_settings(site: SiteConfig, mission: MissionConfig, vehicle_id: int, 
     Returns
     -------
     dict
-        ``mission``, ``vehicle_id``, ``px4``, ``mocap``, ``mocap_body``, ``neighbours``, ``key_file``, ``out_dir``.
+        ``mission``, ``vehicle_id``, ``px4``, ``mocap``, ``mocap_body``, ``neighbours``, ``key_file``, ``start``,
+        ``out_dir``.
 
     Raises
     ------
@@ -543,12 +550,14 @@ def onboard_settings(site: SiteConfig, mission: MissionConfig, vehicle_id: int, 
 
 
 def _links(site: SiteConfig, vehicle_id: int, team_ids: Sequence[int]) -> dict[str, Any]:
-    """``px4``, ``mocap``, ``mocap_body``, ``neighbours`` and ``key_file`` of a vehicle flying with ``team_ids``."""
+    """``px4``, ``mocap``, ``mocap_body``, ``neighbours``, ``key_file`` and ``start`` of a vehicle flying with
+    ``team_ids``."""
     vehicle = site.vehicle(vehicle_id)
     spec = neighbour_spec(site, vehicle_id, team_ids)
     return {"px4": vehicle.px4, "mocap": mocap_source_spec(site, vehicle_id), "mocap_body": vehicle.body,
             "neighbours": spec,
-            "key_file": site.neighbours.key_file if spec is not None and site.neighbours is not None else None}
+            "key_file": site.neighbours.key_file if spec is not None and site.neighbours is not None else None,
+            "start": site.ground.start if spec is not None else "auto"}
 
 
 def onboard_argv(site: SiteConfig, vehicle_id: int, *, mission_path: str | os.PathLike[str],
@@ -566,6 +575,8 @@ def onboard_argv(site: SiteConfig, vehicle_id: int, *, mission_path: str | os.Pa
             "--mocap", links["mocap"], "--mocap-body", links["mocap_body"]]
     if links["neighbours"] is not None:
         args += ["--neighbours", links["neighbours"], "--key-file", str(links["key_file"])]
+    if links["start"] != "auto":
+        args += ["--start", links["start"]]
     if out_dir is not None:
         args += ["--out", str(out_dir)]
     return args

@@ -1,0 +1,87 @@
+"""Fault injection in the onboard process (``flightstack onboard --fault SPEC``, a debug option).
+
+Two faults of the controller's inputs and of its solver, on the vehicle's mission clock (seconds since its mission
+started; nothing happens before):
+
+- ``nan-estimate``: the state estimate handed to the phase logic, the controller and the neighbour broadcast is NaN
+  (the estimator itself is untouched and recovers nothing: the fault is in what leaves it);
+- ``qp-fail``: every QP the NMPC solves fails, exactly as when DAQP returns an error, so the NMPC's own failure
+  handling (the previous plan replayed, then the braking fallback) is what is exercised.
+
+``for_s = 0`` makes either fault last one control step. Each control step with a fault counts
+``fault_<kind>_steps`` in the process's counters (``onboard.json``) and the first one of each fault is logged.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from collections import Counter
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from flightstack.control.nmpc import EcbfNmpc
+from flightstack.estimation.ekf import Estimate
+from flightstack.faults.spec import FaultSpec, check_faults
+
+__all__ = ["OnboardFaults"]
+
+log = logging.getLogger(__name__)
+
+
+def _failed_qp(*args: Any, **kwargs: Any) -> None:
+    """What the NMPC's QP solve returns when DAQP fails."""
+    return None
+
+
+class OnboardFaults:
+    """The onboard faults of one vehicle.
+
+    Parameters
+    ----------
+    faults : sequence of FaultSpec
+        Onboard faults of this vehicle.
+    vehicle_id : int
+    counters : Counter
+        Where the injected steps are counted (the process's counters).
+
+    Raises
+    ------
+    ConfigError
+        If a fault is not an onboard fault of this vehicle.
+    """
+
+    def __init__(self, faults: Sequence[FaultSpec], vehicle_id: int, counters: Counter[str]) -> None:
+        check_faults(faults, vehicle_ids=[vehicle_id], layer="onboard")
+        self.faults = tuple(faults)
+        self.counters = counters
+        self._steps: list[int] = [0] * len(self.faults)
+
+    def _on(self, kind: str, t_mission_s: float | None) -> bool:
+        """Whether a fault of ``kind`` acts in this control step (counts and logs it)."""
+        hit = False
+        for i, spec in enumerate(self.faults):
+            if spec.kind != kind or t_mission_s is None or t_mission_s < (spec.at_s or 0.0):
+                continue
+            if (spec.for_s == 0.0 and self._steps[i] == 0) or spec.active(t_mission_s):
+                if self._steps[i] == 0:
+                    log.warning("fault injection: %s from mission time %.3f s", spec, t_mission_s)
+                self._steps[i] += 1
+                self.counters[f"fault_{kind}_steps"] += 1
+                hit = True
+        return hit
+
+    def estimate(self, t_mission_s: float | None, estimate: Estimate) -> Estimate:
+        """The estimate as the faulty estimator hands it over (NaN state during ``nan-estimate``)."""
+        if not self._on("nan-estimate", t_mission_s):
+            return estimate
+        return dataclasses.replace(estimate, state=np.full_like(estimate.state, np.nan))
+
+    def arm_controller(self, nmpc: EcbfNmpc, t_mission_s: float | None) -> None:
+        """Before the control step: make every QP of this step fail during ``qp-fail`` (and work otherwise)."""
+        if self._on("qp-fail", t_mission_s):
+            nmpc._solve_qp = _failed_qp  # type: ignore[method-assign]
+        elif "_solve_qp" in vars(nmpc):
+            del nmpc._solve_qp
