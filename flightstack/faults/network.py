@@ -19,6 +19,7 @@ from __future__ import annotations
 import logging
 import random
 import selectors
+import socket
 import threading
 import time
 from collections import Counter, deque
@@ -32,7 +33,6 @@ from flightstack.comms.mavlink import MavlinkCodec, SigningCodec, UdpEndpoint
 from flightstack.comms.neighbours import COMPONENT_ID, NeighbourState, encode_state
 from flightstack.comms.netem import ImpairmentConfig, ImpairmentProxy
 from flightstack.config import MissionConfig
-from flightstack.emulator.testing import free_udp_port
 from flightstack.faults.spec import FaultSpec, check_faults
 
 __all__ = ["FlyFaults", "PortPlan", "emulator_faults_args", "onboard_faults_args"]
@@ -45,6 +45,32 @@ _ATTACK_POLL_S = 0.01
 _OVERSIZED_BYTES = 1600
 _SEED_STRIDE = 7919
 
+
+
+#: Ports handed out for later binding come from below the kernel's ephemeral range (Linux: 32768-60999) and above the
+#: ports of `fly` (its bases plus offsets up to 7000 stay below 22000), so that no
+#: socket bound to port 0 meanwhile (the emulator's, a proxy's, the ground station's) can take one first.
+_UNCLAIMED_PORTS = (24000, 32000)
+
+
+def unclaimed_udp_port(host: str, rng: random.Random | None = None) -> int:
+    """A UDP port on ``host`` that is free now and outside the ephemeral range (see ``_UNCLAIMED_PORTS``).
+
+    Raises
+    ------
+    OSError
+        If no free port is found in 200 tries.
+    """
+    rng = rng or random.Random()
+    for _ in range(200):
+        port = rng.randrange(*_UNCLAIMED_PORTS)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            try:
+                sock.bind((host, port))
+            except OSError:
+                continue
+            return port
+    raise OSError(f"no free UDP port in {_UNCLAIMED_PORTS[0]}..{_UNCLAIMED_PORTS[1]} on {host}")
 
 @dataclass(frozen=True)
 class PortPlan:
@@ -138,7 +164,7 @@ class _Attacker:
         self.impersonate = impersonate
         self.lure_m = lure_m
         self.period_s = 1.0 / float(spec.get("rate_hz"))
-        self.address = (host, free_udp_port(host))
+        self.address = (host, unclaimed_udp_port(host))
         self.endpoint: UdpEndpoint | None = None
         self.rng = random.Random(seed)
         self.enabled = threading.Event()
@@ -274,7 +300,7 @@ class FlyFaults:
                                                                                   self._mocap)):
                 specs = [s for s in self.faults if s.kind == kind and s.vehicle == vid]
                 if specs:
-                    table[k] = free_udp_port(host)
+                    table[k] = unclaimed_udp_port(host)
                     self._links.append(_Link(f"{kind} v{vid}", (host, base + k), (host, table[k]), specs,
                                              len(self._links)))
         for j, sender in enumerate(ids):
@@ -282,7 +308,7 @@ class FlyFaults:
                 specs = [s for s in self.faults if s.kind == "neighbours" and sender != receiver
                          and s.get("from") in (None, sender) and s.get("to") in (None, receiver)]
                 if specs:
-                    listen = (host, free_udp_port(host))
+                    listen = (host, unclaimed_udp_port(host))
                     self._links.append(_Link(f"neighbours v{sender}->v{receiver}", listen,
                                              (host, ports.neighbour_base + k), specs, len(self._links)))
                     self._neighbour_dest[(j, k)] = listen
