@@ -194,22 +194,10 @@ def test_exact_relative_velocity_matches_the_true_derivative_and_the_paper_head_
         float(ecbf.ecbf_constraint(*args, eps=0.0)))
 
 
-def test_exact_barrier_stops_the_vehicle_before_a_static_obstacle_and_lets_it_pass_a_crosser() -> None:
-    """With ``relative_velocity = exact`` the barrier still stops a vehicle in front of an obstacle it flies at,
-    and a teammate crossing well ahead no longer makes the constraint infeasible (the paper's form relaxes)."""
+def test_exact_barrier_lets_a_vehicle_fly_beside_a_teammate() -> None:
+    """With ``relative_velocity = exact`` a teammate moving alongside no longer makes the constraint infeasible (the
+    paper's form counts it as approaching); stopping before an obstacle is tested for both forms below."""
     exact = replace(CONTROLLER, relative_velocity="exact")
-    ref = MinimumJerkReference([0, 0, 1.5], [6, 0, 1.5], peak_speed_m_s=1.5, a_max_m_s2=2.0)
-    obstacle = Other(np.array([3.0, 0.0, 1.5]), np.zeros(3), 0.3, False, "pillar")
-    required = CONTROLLER.safety_distance_obstacle_m + VEHICLE.radius_m + obstacle.radius_m
-    ctrl = EcbfNmpc(VEHICLE, exact, arena_min_m=[-5, -5, 0], arena_max_m=[10, 5, 4])
-    plant = QuadrotorPlant(VEHICLE, hover_state([0, 0, 1.5])[None, :])
-    closest = math.inf
-    for k in range(800):
-        out = ctrl.step(k * 0.01, plant.state[0], ref, [obstacle])
-        for _ in range(10):
-            plant.step(out.thrusts_n[None, :], 1e-3)
-            closest = min(closest, float(np.linalg.norm(plant.state[0, 0:3] - obstacle.pos_enu_m)))
-    assert closest >= required
     # A teammate 1.2 m to the side, moving parallel at the ego's speed: no approach at all.
     state = hover_state([0.0, 0.0, 1.5])
     state[3] = 1.2
@@ -224,11 +212,13 @@ def test_exact_barrier_stops_the_vehicle_before_a_static_obstacle_and_lets_it_pa
     assert statuses["paper"][1] < statuses["exact"][1]
 
 
-def test_barrier_stops_the_vehicle_before_a_static_obstacle() -> None:
+@pytest.mark.parametrize("relative_velocity", ["conservative", "exact"])
+def test_barrier_stops_the_vehicle_before_a_static_obstacle(relative_velocity: str) -> None:
     """Flying straight at an obstacle, the ECBF keeps the safety distance (the reference goes through it)."""
     ref = MinimumJerkReference([0, 0, 1.5], [6, 0, 1.5], peak_speed_m_s=1.5, a_max_m_s2=2.0)
     obstacle = Other(np.array([3.0, 0.0, 1.5]), np.zeros(3), 0.3, False, "pillar")
-    ctrl = EcbfNmpc(VEHICLE, CONTROLLER, arena_min_m=[-5, -5, 0], arena_max_m=[10, 5, 4])
+    ctrl = EcbfNmpc(VEHICLE, replace(CONTROLLER, relative_velocity=relative_velocity), arena_min_m=[-5, -5, 0],
+                    arena_max_m=[10, 5, 4])
     plant = QuadrotorPlant(VEHICLE, hover_state([0, 0, 1.5])[None, :])
     required = CONTROLLER.safety_distance_obstacle_m + VEHICLE.radius_m + obstacle.radius_m
     closest = math.inf
