@@ -84,7 +84,7 @@ MOTION_KINDS = ("static", "constant_velocity", "waypoints")
 #: Allowed ``reference.kind`` values.
 REFERENCE_KINDS = ("minimum_jerk",)
 #: Allowed ``controller.deadlock`` values (see :mod:`flightstack.control.deadlock`).
-DEADLOCK_MODES = ("right_hand", "off")
+DEADLOCK_MODES = ("detect", "right_hand", "off")
 RELATIVE_VELOCITY_MODES = ("conservative", "exact")
 
 _GRAVITY_M_S2 = 9.81  # the same value as flightstack.model.quadrotor (which imports this module)
@@ -628,8 +628,9 @@ class ControllerConfig(_Validated):
         ``False`` removes the barrier constraints (tests use it to show that the barrier keeps vehicles apart).
     deadlock : str
         ``'off'`` (default): the paper's controller as published; ``'right_hand'``: each vehicle shifts its own
-        reference to the right of entities in its way, to break head-on stand-offs without communication
-        (:mod:`flightstack.control.deadlock`; under evaluation).
+        reference to the right of entities in its way, to break head-on stand-offs without communication;
+        ``'detect'``: the same shift, only while the vehicle is detected as stuck (slow, behind its reference, a
+        barrier close) (:mod:`flightstack.control.deadlock`).
     relative_velocity : str
         ``'conservative'`` (default, the paper's ``v~ = -|v_rel| p_rel / |p_rel|``) or ``'exact'`` (the true
         relative velocity in the barrier's first derivative; :mod:`flightstack.control.ecbf`).

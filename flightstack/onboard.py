@@ -56,6 +56,7 @@ from flightstack.bridge.setpoints import (
     attitude_message,
     attitude_rate_message,
     body_rates_frd,
+    setpoint_thrusts,
     vision_odometry_message,
 )
 from flightstack.comms.mavlink import (
@@ -482,11 +483,9 @@ class Onboard:
             attitude = None
             if self.offboard.flying or self.offboard.state == "landing":
                 out, ref_pos, ref_vel = self._control(now, est)
-                thrusts = out.thrusts_n
                 rates = body_rates_frd(out.predicted_states, self.ctrl_cfg.dt_s, self.config.rate_lookahead_s)
-                attitude = out.attitude_target_wxyz
-                if attitude is not None and out.collective_n is not None:  # the braking fallback's attitude
-                    thrusts = np.full(4, out.collective_n / 4.0)
+                thrusts, attitude = setpoint_thrusts(out.thrusts_n, out.attitude_target_wxyz, out.collective_n,
+                                                     self.config.setpoint_mode)
             else:  # idle stream before OFFBOARD and arming: zero rates, zero thrust
                 thrusts = np.zeros(4)
                 rates = np.zeros(3)
@@ -657,7 +656,7 @@ class Onboard:
                        attitude_wxyz: Array | None = None) -> tuple[float, Array]:
         assert self.converter is not None
         target = self.px4.status.system_id or self.entry.id + 1
-        if attitude_wxyz is not None and self.config.setpoint_mode == "rate":
+        if attitude_wxyz is not None:  # rate mode only (setpoint_thrusts)
             collective = self.converter.collective(thrusts_n)
             self.px4.send(attitude_message(self.px4.codec, time_boot_ms=self.px4.time_boot_ms(now),
                                            target_system=target, q_enu_flu_wxyz=attitude_wxyz, thrust=collective))

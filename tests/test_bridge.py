@@ -20,6 +20,7 @@ from flightstack.bridge.setpoints import (
     actuator_message,
     attitude_rate_message,
     body_rates_frd,
+    setpoint_thrusts,
     vision_odometry_message,
 )
 from flightstack.comms.mavlink import MavlinkCodec, MavlinkLink, UdpEndpoint, mav, px4_custom_mode
@@ -356,3 +357,72 @@ def test_rate_setpoints_fly_the_nmpc_plan_through_the_emulated_rate_loop(vehicle
     # Rates taken at the plan's start never tilt the vehicle: it does not follow at all.
     mean0, _ = _fly_through_rate_loop(vehicle, 0.0, delay_ticks=0)
     assert mean0 > 0.5
+
+
+def _recover_from_a_tumble(vehicle, setpoint_mode: str, even_split: bool = False) -> tuple[np.ndarray, float]:
+    """Tilt (degrees, every 10 ms) and the final body-rate norm (rad/s) of 1.5 s flown by the NMPC (its braking
+    fallback first) through the emulated autopilot's rate or legacy-actuator path, from 60 degrees of roll and
+    5 rad/s of body rate."""
+    from flightstack.control.reference import MinimumJerkReference
+    from flightstack.emulator.autopilot import KIND_ATTITUDE
+    from flightstack.model.quadrotor import QuadrotorPlant
+    from flightstack.sim.run import make_controller
+
+    mission = line_mission(1, vehicle)
+    nmpc = make_controller(mission.vehicles[0], mission)
+    state = hover_state([0.0, 0.0, 2.5], 0.0)
+    state[6:10] = frames.quat_from_axis_angle([1.0, 0.0, 0.0], math.radians(60.0))
+    state[10:13] = [4.0, -3.0, 0.0]
+    plant = QuadrotorPlant(vehicle, state[None, :])
+    conv = SetpointConverter(vehicle, vehicle.thrust_model_factor)
+    ap = _autopilot(vehicle, vehicle.thrust_model_factor, Setpoint(KIND_ATTITUDE, 0.0, q_enu_flu=state[6:10],
+                                                                   thrust=conv.collective([2.45] * 4)),
+                    legacy_actuator=setpoint_mode == "actuator")
+    ap.has_taken_off = True
+    ref = MinimumJerkReference(state[0:3], state[0:3], peak_speed_m_s=1.0, a_max_m_s2=2.0)
+    tilt_deg = []
+    for k in range(150):
+        t = k * 0.01
+        out = nmpc.step(t, plant.state[0], ref, [])
+        thrusts, attitude = setpoint_thrusts(out.thrusts_n, out.attitude_target_wxyz, out.collective_n,
+                                             setpoint_mode)
+        if even_split:
+            thrusts = np.full(4, float(np.mean(out.thrusts_n)))
+        if setpoint_mode == "actuator":
+            ap.set_setpoint(Setpoint(KIND_ACTUATOR, t, rel_thrust=conv.motor_commands(thrusts)))
+        elif attitude is not None:
+            ap.set_setpoint(Setpoint(KIND_ATTITUDE, t, q_enu_flu=attitude, thrust=conv.collective(thrusts)))
+        else:
+            ap.set_setpoint(Setpoint(KIND_BODY_RATE, t, rates_frd=body_rates_frd(out.predicted_states, 0.1, 0.02),
+                                     thrust=conv.collective(thrusts)))
+        for j in range(10):
+            plant.step(ap.step(t + j * 0.001, plant.state[0], False)[None, :], 0.001)
+        q = plant.state[0, 6:10]
+        tilt_deg.append(math.degrees(math.acos(max(-1.0, min(1.0, 1.0 - 2.0 * (q[1] ** 2 + q[2] ** 2))))))
+    return np.array(tilt_deg), float(np.linalg.norm(plant.state[0, 10:13]))
+
+
+@pytest.mark.parametrize("setpoint_mode", ["rate", "actuator"])
+def test_the_braking_fallback_rights_a_tumbling_vehicle_in_both_setpoint_modes(vehicle, setpoint_mode):
+    tilt_deg, rate = _recover_from_a_tumble(vehicle, setpoint_mode)
+    # Level within half a second, then the NMPC flies back to the reference inside its tilt limit.
+    assert np.min(tilt_deg[:50]) < 15.0, tilt_deg[:50]
+    assert np.max(tilt_deg[-50:]) < math.degrees(vehicle.max_tilt_rad) and rate < 3.0, (tilt_deg[-50:], rate)
+
+
+def test_an_even_split_of_the_fallback_thrust_cannot_right_a_tumbling_vehicle(vehicle):
+    # What actuator mode sent before setpoint_thrusts: the fallback's collective, evenly split, without its torques.
+    tilt_deg, _ = _recover_from_a_tumble(vehicle, "actuator", even_split=True)
+    assert np.min(tilt_deg[:50]) > 30.0, tilt_deg[:50]
+
+
+def test_setpoint_thrusts_splits_the_collective_only_for_an_attitude_setpoint():
+    motors = np.array([1.0, 2.0, 3.0, 0.0])
+    q = np.array([1.0, 0.0, 0.0, 0.0])
+    thrusts, attitude = setpoint_thrusts(motors, q, 7.0, "rate")
+    np.testing.assert_allclose(thrusts, [1.75] * 4)
+    np.testing.assert_allclose(attitude, q)
+    for mode, target in (("actuator", q), ("rate", None)):
+        thrusts, attitude = setpoint_thrusts(motors, target, 7.0 if target is not None else None, mode)
+        np.testing.assert_allclose(thrusts, motors)
+        assert attitude is None

@@ -276,6 +276,27 @@ def test_braking_filter_keeps_the_barrier_where_it_can_and_minimizes_its_decreas
     assert np.allclose(brake.acceleration(moving, hazards=far), brake.acceleration(moving))
 
 
+def test_stuck_detector_needs_slow_lagging_and_blocked_for_the_dwell_then_holds() -> None:
+    from flightstack.control.deadlock import StuckDetector
+
+    det = StuckDetector(speed_m_s=0.15, lag_m=0.5, gap_m=0.5, dwell_s=1.0, hold_s=3.0)
+    # Blocked (slow, 2 m behind, 0.1 m from a barrier): nothing before the dwell, the detour from 1.0 s on.
+    on = [det.update(0.1 * k, 0.05, 2.0, 0.1) for k in range(10)]
+    assert not any(on) and det.detections == 0
+    assert det.update(1.0, 0.05, 2.0, 0.1) and det.detections == 1
+    # It moves off: the detour holds for hold_s after the last stuck instant, then ends.
+    assert det.update(3.9, 1.0, 1.5, 0.3)
+    assert not det.update(4.1, 1.0, 1.5, 0.3)
+    # Each condition alone is not stuck: fast, on its reference, or nothing close.
+    for speed, lag, gap in ((0.3, 2.0, 0.1), (0.05, 0.2, 0.1), (0.05, 2.0, 2.0)):
+        other = StuckDetector(speed_m_s=0.15, lag_m=0.5, gap_m=0.5, dwell_s=1.0, hold_s=3.0)
+        assert not any(other.update(0.1 * k, speed, lag, gap) for k in range(30)) and other.detections == 0
+    # A break in the blockage restarts the dwell.
+    det2 = StuckDetector(speed_m_s=0.15, lag_m=0.5, gap_m=0.5, dwell_s=1.0, hold_s=3.0)
+    states = [det2.update(0.1 * k, 0.05 if k != 8 else 0.5, 2.0, 0.1) for k in range(19)]
+    assert not any(states) and det2.update(2.0, 0.05, 2.0, 0.1)
+
+
 def test_right_hand_detour_keeps_right_and_passes_behind_crossers() -> None:
     from flightstack.control.deadlock import DETOUR_M, right_hand_offset
 

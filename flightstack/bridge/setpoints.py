@@ -9,7 +9,9 @@ Two setpoint kinds (see ``notes/px4_mavlink_facts.md`` section 1):
   body rate is linear in time there and is interpolated between nodes 0 and 1), converted FLU -> FRD; the
   collective is the relative thrust that makes the mean motor thrust what the NMPC asked for.
 - While the NMPC's braking fallback flies (its plan has no body rates), an **attitude + thrust** setpoint
-  (``SET_ATTITUDE_TARGET``, ``type_mask = 7``) hands PX4's attitude controller the fallback's attitude.
+  (``SET_ATTITUDE_TARGET``, ``type_mask = 7``) hands PX4's attitude controller the fallback's attitude
+  (:func:`setpoint_thrusts`). In actuator mode no attitude controller sits behind the setpoint: the fallback's own
+  per-motor thrusts, which carry its attitude controller's torques, go to the motors.
 - **Actuator** (``SET_ACTUATOR_CONTROL_TARGET``, group 0, controls 0..3 in PX4 motor order): one relative
   thrust per motor, for autopilots that still accept it (PX4 <= v1.13; the emulator with ``--legacy-actuator``).
 
@@ -46,6 +48,7 @@ __all__ = [
     "attitude_message",
     "attitude_rate_message",
     "body_rates_frd",
+    "setpoint_thrusts",
     "vision_odometry_message",
 ]
 
@@ -114,6 +117,35 @@ class SetpointConverter:
     def motor_commands(self, thrusts_n: ArrayLike) -> Array:
         """Relative thrust command per motor in [0, 1], PX4 motor order, shape (4,)."""
         return self._rel(np.nan_to_num(np.asarray(thrusts_n, dtype=float).reshape(4), nan=0.0))
+
+
+def setpoint_thrusts(thrusts_n: ArrayLike, attitude_target_wxyz: ArrayLike | None, collective_n: float | None,
+                     setpoint_mode: str) -> tuple[Array, Array | None]:
+    """What a control output becomes for the setpoint: the per-motor thrusts and, if any, an attitude setpoint.
+
+    Parameters
+    ----------
+    thrusts_n : array_like, shape (4,)
+        The controller's motor thrusts, N (PX4 motor order).
+    attitude_target_wxyz : array_like, shape (4,), or None
+        The braking fallback's attitude target (FLU -> ENU), ``None`` for an NMPC plan.
+    collective_n : float or None
+        The total thrust that goes with the attitude target, N.
+    setpoint_mode : str
+        ``"rate"`` or ``"actuator"`` (:data:`SETPOINT_MODES`).
+
+    Returns
+    -------
+    thrusts_n : ndarray, shape (4,)
+        In rate mode with an attitude target, an even split of ``collective_n`` (the attitude setpoint's collective
+        thrust, unclipped by the motor limits); otherwise ``thrusts_n``.
+    attitude_wxyz : ndarray, shape (4,), or None
+        The attitude for an attitude setpoint (rate mode only).
+    """
+    thrusts = np.asarray(thrusts_n, dtype=float).reshape(4)
+    if setpoint_mode == "rate" and attitude_target_wxyz is not None and collective_n is not None:
+        return np.full(4, float(collective_n) / 4.0), np.asarray(attitude_target_wxyz, dtype=float).reshape(4)
+    return thrusts, None
 
 
 def attitude_rate_message(codec: MavlinkCodec, *, time_boot_ms: int, target_system: int, rates_frd_rad_s: ArrayLike,

@@ -1,18 +1,27 @@
-"""Decentralized deadlock resolution: a right-hand detour of the reference.
+"""Decentralized deadlock resolution: a right-hand detour of the reference, always or only when stuck.
 
 The paper's conservative barrier treats every relative motion as an approach, so two vehicles that meet head-on
 (or a vehicle and a crossing obstacle) settle into a stand-off: neither the barrier nor a one-second tracking cost
 rewards the sideways move that would let them pass. The paper names this deadlock as its limitation.
 
-The rule here breaks the symmetry the way road traffic does, without communication: every vehicle shifts its own
+The rule here breaks the symmetry the way road traffic does, without communication: a vehicle shifts its own
 reference to the right of the line of sight to each entity that stands in its way (ahead of it along the reference
 direction and closer than ``activation_m``), by up to ``detour_m`` as the gap closes. Two vehicles meeting head-on
 both keep right and pass; a vehicle meeting a crossing obstacle is steered behind it. Only the reference moves: the
-barrier constraints, and with them the safety guarantees, are untouched. ``controller.deadlock = off`` restores the
-paper's behaviour.
+barrier constraints, and with them the safety guarantees, are untouched.
+
+``controller.deadlock`` chooses when the rule acts:
+
+- ``off``: never (the paper's behaviour);
+- ``right_hand``: at every step near entities in the way;
+- ``detect``: only for a vehicle that :class:`StuckDetector` finds stuck (slow, behind its reference, a barrier
+  close) for ``dwell_s``, and for ``hold_s`` after that, so that traffic that flows is left alone.
 """
 
 from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -23,6 +32,16 @@ Array = NDArray[np.float64]
 ACTIVATION_M = 2.0
 #: Largest lateral shift of the reference (m).
 DETOUR_M = 1.0
+#: Stuck means: slower than this (m/s), ...
+STUCK_SPEED_M_S = 0.15
+#: ... farther than this from where the reference is now (m), ...
+STUCK_LAG_M = 0.5
+#: ... with a barrier entity closer than this beyond its required distance (m), ...
+STUCK_GAP_M = 0.5
+#: ... for this long without a break (s).
+STUCK_DWELL_S = 1.0
+#: Once stuck, the detour stays on this long after the last stuck instant (s): the vehicle must get clear.
+DETOUR_HOLD_S = 3.0
 
 
 def right_hand_offset(pos_enu_m: Array, heading_enu: Array, others_pos_enu_m: Array, required_m: Array,
@@ -69,3 +88,61 @@ def right_hand_offset(pos_enu_m: Array, heading_enu: Array, others_pos_enu_m: Ar
     if length > detour_m:
         total *= detour_m / length
     return total
+
+
+@dataclass
+class StuckDetector:
+    """Detects that a vehicle is stuck in a stand-off; one per vehicle, fed at every control step.
+
+    Parameters
+    ----------
+    speed_m_s, lag_m, gap_m, dwell_s, hold_s : float
+        Thresholds, see :data:`STUCK_SPEED_M_S`, :data:`STUCK_LAG_M`, :data:`STUCK_GAP_M`, :data:`STUCK_DWELL_S`
+        and :data:`DETOUR_HOLD_S`.
+
+    Attributes
+    ----------
+    detections : int
+        How many times the vehicle was found stuck (a detection while the detour is on does not count again).
+    """
+
+    speed_m_s: float = STUCK_SPEED_M_S
+    lag_m: float = STUCK_LAG_M
+    gap_m: float = STUCK_GAP_M
+    dwell_s: float = STUCK_DWELL_S
+    hold_s: float = DETOUR_HOLD_S
+    detections: int = 0
+    _blocked_since_s: float | None = field(default=None, repr=False)
+    _detour_until_s: float = field(default=-math.inf, repr=False)
+
+    def update(self, t_s: float, speed_m_s: float, lag_m: float, gap_m: float) -> bool:
+        """Feed one control step; whether the detour is on.
+
+        Parameters
+        ----------
+        t_s : float
+            Time of the step, s (non-decreasing).
+        speed_m_s : float
+            The vehicle's speed, m/s.
+        lag_m : float
+            Distance from the vehicle to its reference position at ``t_s``, m.
+        gap_m : float
+            Smallest ``distance - required distance`` over the entities in its barrier constraints, m (``inf``:
+            none in range).
+
+        Returns
+        -------
+        bool
+            True while the vehicle is stuck or within ``hold_s`` of having been.
+        """
+        blocked = speed_m_s < self.speed_m_s and lag_m > self.lag_m and gap_m < self.gap_m
+        if not blocked:
+            self._blocked_since_s = None
+        else:
+            if self._blocked_since_s is None:
+                self._blocked_since_s = t_s
+            if t_s - self._blocked_since_s >= self.dwell_s:
+                if t_s > self._detour_until_s:
+                    self.detections += 1
+                self._detour_until_s = t_s + self.hold_s
+        return t_s <= self._detour_until_s

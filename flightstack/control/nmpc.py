@@ -62,7 +62,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from flightstack.control import ecbf
 from flightstack.control.codegen import build_function
-from flightstack.control.deadlock import right_hand_offset
+from flightstack.control.deadlock import StuckDetector, right_hand_offset
 from flightstack.control.fallback import BrakingController, Hazards
 from flightstack.model import quadrotor
 from flightstack.model.flatness import flat_attitude
@@ -189,6 +189,8 @@ class ControlOutput:
         autopilot that takes attitude setpoints (the plan's body rates mean nothing then).
     collective_n : float or None
         The total thrust that goes with ``attitude_target_wxyz``, N.
+    detour : bool
+        The deadlock rule shifted this step's reference (``controller.deadlock``).
     """
 
     thrusts_n: Array
@@ -203,6 +205,7 @@ class ControlOutput:
     neighbours: tuple[str, ...] = field(default_factory=tuple)
     attitude_target_wxyz: Array | None = None
     collective_n: float | None = None
+    detour: bool = False
 
     @property
     def infeasible(self) -> bool:
@@ -341,6 +344,7 @@ class EcbfNmpc:
         self._no_slots = np.zeros((SLOT_PARAMS, self.m_slots))
         self._hazards = Hazards(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0))
         self._active_set: dict[int, Array] = {}
+        self._stuck = StuckDetector()
         self._log_state: dict[str, tuple[float, int]] = {}
 
     def lower_floor(self, floor_z_m: float | None) -> None:
@@ -671,7 +675,8 @@ class EcbfNmpc:
             return self._fallback_output(t_s, x0, start, "outside the flight envelope (tilt, body rate or floor)")
         try:
             ref = self._reference(t_s, reference)
-            if chosen and self.config.deadlock == "right_hand":
+            detour = self._detour_on(t_s, x0, reference, slots, n_c)
+            if detour:
                 ref[0:3, :] += right_hand_offset(x0[0:3], ref[0:3, -1] - x0[0:3], slots[0:3, :n_c].T,
                                                  slots[6, :n_c])[:, None]
             result = self._solve(t_s, x0, ref, slots, len(chosen))
@@ -699,7 +704,27 @@ class EcbfNmpc:
             min_g=float(np.min(plan.G, initial=math.inf)),
             max_violation=max_violation,
             neighbours=tuple(o.ident for o in chosen),
+            detour=detour,
         )
+
+    def _detour_on(self, t_s: float, x0: Array, reference: Reference, slots: Array, n_c: int) -> bool:
+        """Whether the deadlock rule shifts this step's reference (``controller.deadlock``)."""
+        mode = self.config.deadlock
+        if mode == "off" or n_c == 0:
+            if mode == "detect":  # no barrier entity in range: not stuck behind one
+                self._stuck.update(t_s, math.inf, 0.0, math.inf)
+            return False
+        if mode == "right_hand":
+            return True
+        p_rel = slots[0:3, :n_c].T - x0[0:3]
+        gap_m = float(np.min(np.linalg.norm(p_rel, axis=1) - slots[6, :n_c]))
+        lag_m = float(np.linalg.norm(reference.sample(t_s)[0][0] - x0[0:3]))
+        was_on = self._stuck.detections
+        on = self._stuck.update(t_s, float(np.linalg.norm(x0[3:6])), lag_m, gap_m)
+        if self._stuck.detections > was_on:
+            self._log(logging.INFO, "deadlock", "stuck %.2f m behind the reference, %.2f m from a barrier: "
+                      "detouring right (detection %d)", lag_m, gap_m, self._stuck.detections)
+        return on
 
     def _solve(self, t_s: float, x0: Array, ref: Array, slots: Array,
                n_active: int) -> tuple[_Plan, int, bool] | None:

@@ -564,6 +564,7 @@ def _metrics(summary: Mapping[str, Any]) -> dict[str, Any]:
         "time_to_goal_s": summary["time_to_goal_s"],
         "left_arena": len(summary["left_arena"]),
         "infeasible_steps": summary["infeasible_steps"],
+        "detour_steps": summary["detour_steps"],
         "control_steps": summary["control_steps"],
         "status_counts": summary["status_counts"],
         "solve_ms": summary["solve_ms"],

@@ -372,7 +372,8 @@ def run_simulation(
         ``goals_reached``, ``time_to_goal_s`` (per vehicle, mission time, ``None`` if not reached),
         ``goal_distance_m`` (final distance to the goal, m), ``left_arena`` (ids of the vehicles that were outside the
         arena box at some control tick), ``solve_ms`` {median, p95, max}, ``control_steps``, ``infeasible_steps``,
-        ``status_counts``, ``events`` (at most :data:`MAX_SUMMARY_EVENTS`), ``events_total``, ``pairs``,
+        ``detour_steps`` (the deadlock rule shifted the reference), ``status_counts``, ``events`` (at most
+        :data:`MAX_SUMMARY_EVENTS`), ``events_total``, ``pairs``,
         ``controller``, ``build_s``, ``wall_s`` (simulation loop), ``realtime_factor`` (simulated / wall).
 
     Raises
@@ -415,6 +416,7 @@ def run_simulation(
     statuses: Counter[str] = Counter()
     solve_ms: list[float] = []
     infeasible = 0
+    detour_steps = 0
     stop_reason = "duration"
     all_at_goal_since: float | None = None
     arena_min, arena_max = np.asarray(mission.arena.min_m), np.asarray(mission.arena.max_m)
@@ -454,6 +456,7 @@ def run_simulation(
                 statuses[out.status] += 1
                 solve_ms.append(out.solve_ms)
                 infeasible += int(out.infeasible)
+                detour_steps += int(out.detour)
             rec.next_tick()
             world.set_commands(thrusts)
             for _ in range(steps_per_tick):
@@ -472,7 +475,8 @@ def run_simulation(
         goals.update(t_end, final_states[:, 0:3])
         summary = _summary(mission, seed=seed, limit_s=limit_s, t_end=t_end, stop_reason=stop_reason,
                            monitor=monitor, goals=goals, solve_ms=solve_ms, statuses=statuses,
-                           infeasible=infeasible, build_s=build_s, wall_s=wall_s, left_arena=left_arena)
+                           infeasible=infeasible, detour_steps=detour_steps, build_s=build_s, wall_s=wall_s,
+                           left_arena=left_arena)
         _write_outputs(run_dir, summary, rec, world, pairs)
     if plots:
         _write_plots(run_dir, mission, rec, world, references)
@@ -493,7 +497,8 @@ def _short(value: float | None) -> str:
 
 def _summary(mission: MissionConfig, *, seed: int, limit_s: float, t_end: float, stop_reason: str,
              monitor: SafetyMonitor, goals: GoalMonitor, solve_ms: list[float], statuses: Counter[str],
-             infeasible: int, build_s: float, wall_s: float, left_arena: NDArray[np.bool_]) -> dict[str, Any]:
+             infeasible: int, detour_steps: int, build_s: float, wall_s: float,
+             left_arena: NDArray[np.bool_]) -> dict[str, Any]:
     ctrl = mission.controller
     stats = sample_stats(solve_ms)
     min_distance = float(np.min(monitor.min_distance_m, initial=math.inf))
@@ -518,6 +523,7 @@ def _summary(mission: MissionConfig, *, seed: int, limit_s: float, t_end: float,
         "solve_ms": stats,
         "control_steps": len(solve_ms),
         "infeasible_steps": int(infeasible),
+        "detour_steps": int(detour_steps),
         "status_counts": dict(sorted(statuses.items())),
         "events": [{**event.as_dict(), "t_s": round(event.t_s, 9)} for event in monitor.events[:MAX_SUMMARY_EVENTS]],
         "events_total": len(monitor.events),
