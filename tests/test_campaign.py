@@ -350,6 +350,7 @@ def test_comparison_matches_runs_by_key_and_checks_the_feature(tmp_path):
     good = [_row(n, n_o, d, s, 1 if n == 10 and s == 0 and d == "bounds" else 0, infeasible=30)
             for n, n_o in setups for s in (0, 1) for d in ("bounds", "unlimited")]
     good.append(_row(3, 0, "bounds", 7, 9))  # only in the feature campaign: not compared
+    good[0]["detour_steps"] = 12  # rows of campaigns from before the deadlock rule have no such field
     a = _campaign_folder(tmp_path / "paper", base, {})
     b = _campaign_folder(tmp_path / "feature", good, {"relative_velocity": "exact"})
     report = compare_campaigns(a, b, tmp_path / "cmp.md")
@@ -358,6 +359,7 @@ def test_comparison_matches_runs_by_key_and_checks_the_feature(tmp_path):
     text = (tmp_path / "cmp.md").read_text()
     assert "paper (no overrides) vs relative_velocity=exact" in text
     assert "| 10 | 20 | bounds | 2 | 4 -> 1 |" in text
+    assert "baseline 0 in 0 run(s); feature 12 in 1 run(s)" in text
     assert json.loads((tmp_path / "cmp.json").read_text())["matched_runs"] == len(base)
 
     # A setup where the feature is not better, unreached goals and too many infeasible steps all fail.

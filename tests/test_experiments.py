@@ -166,3 +166,10 @@ def test_lab_experiment_flies_each_setpoint_mode_and_tabulates_the_pairs(monkeyp
     assert "| v0 | 99.9 | 14.2 | 12.0 / 30.5 | landed |" in text
     saved = json.loads((tmp_path / "lab_experiment.json").read_text())
     assert saved["flights"][1]["violations"] == 1
+
+    # Ctrl-C during a flight (fly lands everything and returns) ends the experiment: no further flight.
+    flown.clear()
+    monkeypatch.setattr(flightstack.fly, "fly", lambda config: {**fake_fly(config), "stop_reason": "interrupted"})
+    result = ex.run_lab_experiment(tmp_path / "stopped", setpoint_modes=("rate", "actuator"))
+    assert [m for m, _, _ in flown] == ["rate"] and len(result["flights"]) == 1
+    assert (tmp_path / "stopped" / "lab_experiment.md").exists()

@@ -178,6 +178,11 @@ def compare_campaigns(baseline_dir: str | os.PathLike[str], feature_dir: str | o
         f"- Runs matched by setup, detection setting and seed: {len(common)} "
         f"(unmatched: {len(base_rows) - len(common)} baseline, {len(feat_rows) - len(common)} feature).",
     ]
+    detours = {name: (sum(rows[k].get("detour_steps", 0) for k in common),
+                      sum(1 for k in common if rows[k].get("detour_steps", 0)))
+               for name, rows in (("baseline", base_rows), ("feature", feat_rows))}
+    lines.append("- Control steps with the deadlock rule's reference detour (`controller.deadlock`): "
+                 + "; ".join(f"{name} {steps} in {runs} run(s)" for name, (steps, runs) in detours.items()) + ".")
     if grid:
         lines.append(f"- Time limit per run: the end of the slowest minimum-jerk reference + "
                      f"{grid['extra_time_s']:g} s" + (f", capped at {grid['max_time_s']:g} s" if grid.get("max_time_s")
@@ -193,8 +198,8 @@ def compare_campaigns(baseline_dir: str | os.PathLike[str], feature_dir: str | o
     out = Path(out_path) if out_path is not None else feat_dir / "comparison.md"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text("\n".join(lines), encoding="utf-8")
-    result = {"baseline": {"dir": str(base_dir), "overrides": base_tag},
-              "feature": {"dir": str(feat_dir), "overrides": feat_tag},
+    result = {"baseline": {"dir": str(base_dir), "overrides": base_tag, "detour_steps": detours["baseline"][0]},
+              "feature": {"dir": str(feat_dir), "overrides": feat_tag, "detour_steps": detours["feature"][0]},
               "matched_runs": len(common), "unmatched_runs": len(base_rows) + len(feat_rows) - 2 * len(common),
               "checks": checks, "bench": bench, "groups": {"baseline": base_groups, "feature": feat_groups}}
     json_path = out.with_suffix(".json")

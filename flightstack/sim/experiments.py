@@ -445,6 +445,7 @@ def run_lab_experiment(out_dir: str | os.PathLike[str], *, mission_path: str | o
     dict
         ``mission``, ``flights`` (per flight: ``setpoint_mode``, ``run_dir``, ``ok``, ``violations``,
         ``collisions``, ``legs_completed``, ``legs_total``, ``pairs`` and ``onboard`` loop figures) and ``files``.
+        A flight stopped by Ctrl-C ends the experiment: the flights so far are written.
     """
     from flightstack.fly import FlyConfig, fly
 
@@ -467,6 +468,9 @@ def run_lab_experiment(out_dir: str | os.PathLike[str], *, mission_path: str | o
                                "exit_reason": o.get("exit_reason")}
                         for name, o in (summary.get("onboard") or {}).items()},
         })
+        if summary.get("stop_reason") == "interrupted":
+            log.warning("lab experiment: the %s flight was interrupted (Ctrl-C); not flying the others", mode)
+            break
     result = {"mission": str(mission_path), "flights": flights}
     files = [out / "lab_experiment.json", out / "lab_experiment.md"]
     files[0].write_text(json.dumps(result, indent=2, default=str) + "\n", encoding="utf-8")
