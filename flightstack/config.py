@@ -629,8 +629,8 @@ class ControllerConfig(_Validated):
     deadlock : str
         ``'off'`` (default): the paper's controller as published; ``'right_hand'``: each vehicle shifts its own
         reference to the right of entities in its way, to break head-on stand-offs without communication;
-        ``'detect'``: the same shift, only while the vehicle is detected as stuck (slow, behind its reference, a
-        barrier close) (:mod:`flightstack.control.deadlock`).
+        ``'detect'``: a vehicle detected as stuck (slow, behind its reference, a barrier close) side-steps to a
+        temporary goal to its right, and again from there while it stays stuck (:mod:`flightstack.control.deadlock`).
     relative_velocity : str
         ``'conservative'`` (default, the paper's ``v~ = -|v_rel| p_rel / |p_rel|``) or ``'exact'`` (the true
         relative velocity in the barrier's first derivative; :mod:`flightstack.control.ecbf`).

@@ -284,9 +284,12 @@ def test_stuck_detector_needs_slow_lagging_and_blocked_for_the_dwell_then_holds(
     on = [det.update(0.1 * k, 0.05, 2.0, 0.1) for k in range(10)]
     assert not any(on) and det.detections == 0
     assert det.update(1.0, 0.05, 2.0, 0.1) and det.detections == 1
-    # It moves off: the detour holds for hold_s after the last stuck instant, then ends.
-    assert det.update(3.9, 1.0, 1.5, 0.3)
-    assert not det.update(4.1, 1.0, 1.5, 0.3)
+    # Still blocked one dwell later: a second detection (a stuck vehicle side-steps again from where it is).
+    assert all(det.update(1.0 + 0.1 * k, 0.05, 2.0, 0.1) for k in range(1, 10)) and det.detections == 1
+    assert det.update(2.0, 0.05, 2.0, 0.1) and det.detections == 2
+    # It moves off: the detour holds for hold_s after the last detection, then ends.
+    assert det.update(4.9, 1.0, 1.5, 0.3)
+    assert not det.update(5.1, 1.0, 1.5, 0.3)
     # Each condition alone is not stuck: fast, on its reference, or nothing close.
     for speed, lag, gap in ((0.3, 2.0, 0.1), (0.05, 0.2, 0.1), (0.05, 2.0, 2.0)):
         other = StuckDetector(speed_m_s=0.15, lag_m=0.5, gap_m=0.5, dwell_s=1.0, hold_s=3.0)

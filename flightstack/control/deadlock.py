@@ -14,8 +14,10 @@ barrier constraints, and with them the safety guarantees, are untouched.
 
 - ``off``: never (the paper's behaviour);
 - ``right_hand``: at every step near entities in the way;
-- ``detect``: only for a vehicle that :class:`StuckDetector` finds stuck (slow, behind its reference, a barrier
-  close) for ``dwell_s``, and for ``hold_s`` after that, so that traffic that flows is left alone.
+- ``detect``: a vehicle that :class:`StuckDetector` finds stuck (slow, behind its reference, a barrier close, for
+  ``dwell_s``) flies to a temporary side-step goal ``SIDE_STEP_M`` to the right of its heading
+  (:func:`side_step_goal`) for ``hold_s``, then back on its reference; stuck again, it steps right again from where
+  it is, so it walks along an obstacle wider than the shift of ``right_hand``. Traffic that flows is left alone.
 """
 
 from __future__ import annotations
@@ -40,8 +42,10 @@ STUCK_LAG_M = 0.5
 STUCK_GAP_M = 0.5
 #: ... for this long without a break (s).
 STUCK_DWELL_S = 1.0
-#: Once stuck, the detour stays on this long after the last stuck instant (s): the vehicle must get clear.
-DETOUR_HOLD_S = 3.0
+#: Once stuck, the detour stays on this long after the last stuck instant (s): time to reach the side step.
+DETOUR_HOLD_S = 4.0
+#: Length of a side step to the right of the heading (m).
+SIDE_STEP_M = 2.0
 
 
 def right_hand_offset(pos_enu_m: Array, heading_enu: Array, others_pos_enu_m: Array, required_m: Array,
@@ -90,6 +94,29 @@ def right_hand_offset(pos_enu_m: Array, heading_enu: Array, others_pos_enu_m: Ar
     return total
 
 
+def side_step_goal(pos_enu_m: Array, heading_enu: Array, step_m: float = SIDE_STEP_M) -> Array:
+    """The temporary goal of a stuck vehicle: ``step_m`` to the right of its horizontal heading, same height.
+
+    Parameters
+    ----------
+    pos_enu_m : ndarray, shape (3,)
+        The vehicle's position.
+    heading_enu : ndarray, shape (3,)
+        Where its reference leads (need not be normalized; without a horizontal part: +x).
+    step_m : float
+        Length of the step, m.
+
+    Returns
+    -------
+    ndarray, shape (3,)
+        ENU, m.
+    """
+    heading = np.array([heading_enu[0], heading_enu[1], 0.0])
+    norm = np.linalg.norm(heading)
+    heading = heading / norm if norm > 1e-6 else np.array([1.0, 0.0, 0.0])
+    return np.asarray(pos_enu_m, dtype=float) + step_m * np.array([heading[1], -heading[0], 0.0])
+
+
 @dataclass
 class StuckDetector:
     """Detects that a vehicle is stuck in a stand-off; one per vehicle, fed at every control step.
@@ -103,7 +130,7 @@ class StuckDetector:
     Attributes
     ----------
     detections : int
-        How many times the vehicle was found stuck (a detection while the detour is on does not count again).
+        How many times the vehicle was found stuck: once per ``dwell_s`` of being blocked without a break.
     """
 
     speed_m_s: float = STUCK_SPEED_M_S
@@ -142,7 +169,7 @@ class StuckDetector:
             if self._blocked_since_s is None:
                 self._blocked_since_s = t_s
             if t_s - self._blocked_since_s >= self.dwell_s:
-                if t_s > self._detour_until_s:
-                    self.detections += 1
+                self.detections += 1
+                self._blocked_since_s = t_s  # still blocked one dwell later: another detection
                 self._detour_until_s = t_s + self.hold_s
         return t_s <= self._detour_until_s

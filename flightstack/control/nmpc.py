@@ -62,7 +62,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from flightstack.control import ecbf
 from flightstack.control.codegen import build_function
-from flightstack.control.deadlock import StuckDetector, right_hand_offset
+from flightstack.control.deadlock import StuckDetector, right_hand_offset, side_step_goal
 from flightstack.control.fallback import BrakingController, Hazards
 from flightstack.model import quadrotor
 from flightstack.model.flatness import flat_attitude
@@ -345,6 +345,7 @@ class EcbfNmpc:
         self._hazards = Hazards(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0))
         self._active_set: dict[int, Array] = {}
         self._stuck = StuckDetector()
+        self._side_step_goal: Array | None = None
         self._log_state: dict[str, tuple[float, int]] = {}
 
     def lower_floor(self, floor_z_m: float | None) -> None:
@@ -675,10 +676,7 @@ class EcbfNmpc:
             return self._fallback_output(t_s, x0, start, "outside the flight envelope (tilt, body rate or floor)")
         try:
             ref = self._reference(t_s, reference)
-            detour = self._detour_on(t_s, x0, reference, slots, n_c)
-            if detour:
-                ref[0:3, :] += right_hand_offset(x0[0:3], ref[0:3, -1] - x0[0:3], slots[0:3, :n_c].T,
-                                                 slots[6, :n_c])[:, None]
+            detour = self._deadlock_rule(t_s, x0, reference, ref, slots, n_c)
             result = self._solve(t_s, x0, ref, slots, len(chosen))
         except Exception as exc:
             self._log(logging.ERROR, "exception", "NMPC step failed: %s", exc, exc_info=True)
@@ -707,23 +705,36 @@ class EcbfNmpc:
             detour=detour,
         )
 
-    def _detour_on(self, t_s: float, x0: Array, reference: Reference, slots: Array, n_c: int) -> bool:
-        """Whether the deadlock rule shifts this step's reference (``controller.deadlock``)."""
+    def _deadlock_rule(self, t_s: float, x0: Array, reference: Reference, ref: Array, slots: Array,
+                       n_c: int) -> bool:
+        """Apply ``controller.deadlock`` to this step's reference ``ref`` (9, N) in place; whether it changed it.
+
+        ``right_hand`` shifts the reference right of the entities in the way at every step; ``detect`` replaces it
+        by a side-step goal while :class:`~flightstack.control.deadlock.StuckDetector` finds the vehicle stuck.
+        """
         mode = self.config.deadlock
-        if mode == "off" or n_c == 0:
-            if mode == "detect":  # no barrier entity in range: not stuck behind one
-                self._stuck.update(t_s, math.inf, 0.0, math.inf)
-            return False
-        if mode == "right_hand":
+        if mode == "right_hand" and n_c:
+            ref[0:3, :] += right_hand_offset(x0[0:3], ref[0:3, -1] - x0[0:3], slots[0:3, :n_c].T,
+                                             slots[6, :n_c])[:, None]
             return True
-        p_rel = slots[0:3, :n_c].T - x0[0:3]
-        gap_m = float(np.min(np.linalg.norm(p_rel, axis=1) - slots[6, :n_c]))
+        if mode != "detect":
+            return False
+        gap_m = math.inf
+        if n_c:
+            gap_m = float(np.min(np.linalg.norm(slots[0:3, :n_c].T - x0[0:3], axis=1) - slots[6, :n_c]))
         lag_m = float(np.linalg.norm(reference.sample(t_s)[0][0] - x0[0:3]))
-        was_on = self._stuck.detections
+        detections = self._stuck.detections
         on = self._stuck.update(t_s, float(np.linalg.norm(x0[3:6])), lag_m, gap_m)
-        if self._stuck.detections > was_on:
-            self._log(logging.INFO, "deadlock", "stuck %.2f m behind the reference, %.2f m from a barrier: "
-                      "detouring right (detection %d)", lag_m, gap_m, self._stuck.detections)
+        if self._stuck.detections > detections:
+            goal = side_step_goal(x0[0:3], ref[0:3, -1] - x0[0:3])
+            if self._arena is not None:
+                goal = np.clip(goal, self._arena[0:3], self._arena[3:6])
+            self._side_step_goal = goal
+            self._log(logging.INFO, "deadlock", "stuck %.2f m behind the reference, %.2f m from a barrier: side step "
+                      "to %s (detection %d)", lag_m, gap_m, np.round(goal, 2), self._stuck.detections)
+        if on and self._side_step_goal is not None:
+            ref[0:3, :] = self._side_step_goal[:, None]
+            ref[3:9, :] = 0.0
         return on
 
     def _solve(self, t_s: float, x0: Array, ref: Array, slots: Array,
