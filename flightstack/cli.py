@@ -257,8 +257,10 @@ def _cmd_experiment_detection_range(args: argparse.Namespace) -> int:
                                             log_level=_worker_log_level(args.verbose))
     print(format_detection_table(result["rows"]))
     print(f"{sum(r['runs'] for r in result['rows'])} runs in {result['wall_s']:.0f} s")
+    for failure in result["failed"]:
+        print(f"v_max {failure['v_max_m_s']:.2f} m/s FAILED: {failure['error']}")
     print("\n".join(result["files"]))
-    return 0
+    return 1 if result["failed"] else 0
 
 
 def _cmd_experiment_lab(args: argparse.Namespace) -> int:

@@ -123,6 +123,19 @@ def test_outputs_table_and_figure(monkeypatch, tmp_path):
     assert "monotonic" in text and "1.20" in text
 
 
+def test_a_failing_speed_is_reported_and_does_not_end_the_experiment(tmp_path, capsys):
+    from flightstack.cli import main
+
+    # v_max <= 0 fails inside the worker process, like a worker that dies: reported per speed, no traceback.
+    result = ex.run_detection_range_experiment(tmp_path / "bad", speeds_m_s=(-1.0, 0.0), progress=False)
+    assert result["rows"] == [] and result["files"] == []
+    assert [f["v_max_m_s"] for f in result["failed"]] == [-1.0, 0.0]
+    assert all(f["error"].startswith("ConfigError") for f in result["failed"])
+    assert main(["experiment", "detection-range", "--out", str(tmp_path / "cli"), "--no-progress",
+                 "--resolution", "-1"]) == 1
+    assert "FAILED: ValueError" in capsys.readouterr().out
+
+
 def test_a_range_just_above_the_safety_distance_violates_in_the_real_simulation():
     v_max = 2.0
     leg = ex.swap_leg_length_m(v_max, ex.swap_bounds(v_max)["conservative_discrete_m"])

@@ -335,7 +335,8 @@ def run_detection_range_experiment(out_dir: str | os.PathLike[str], *, speeds_m_
     Returns
     -------
     dict
-        ``rows`` (sorted by speed), ``files`` and ``wall_s``.
+        ``rows`` (sorted by speed), ``failed`` (``v_max_m_s`` and ``error`` of each speed whose run failed or whose
+        worker died; logged), ``files`` (none when every speed failed) and ``wall_s``.
     """
     from concurrent.futures import as_completed
 
@@ -345,18 +346,26 @@ def run_detection_range_experiment(out_dir: str | os.PathLike[str], *, speeds_m_
 
     start = time.perf_counter()
     rows = []
+    failed = []
     with local_pool(workers) as pool, tqdm(total=len(speeds_m_s), desc="detection range", unit="speed",
                                            disable=not progress) as bar:
-        futures = [pool.submit(find_min_detection_range, float(v), resolution_m=resolution_m, log_level=log_level)
-                   for v in speeds_m_s]
+        futures = {pool.submit(find_min_detection_range, float(v), resolution_m=resolution_m, log_level=log_level):
+                   float(v) for v in speeds_m_s}
         for future in as_completed(futures):
-            row = future.result()
+            bar.update(1)
+            try:
+                row = future.result()
+            except Exception as exc:  # a failing speed or a dead worker: the other speeds are still written
+                log.error("detection range at v_max %.2f m/s failed: %s: %s", futures[future], type(exc).__name__, exc)
+                failed.append({"v_max_m_s": futures[future], "error": f"{type(exc).__name__}: {exc}"})
+                continue
             rows.append(row)
             bar.set_postfix(v_max=row["v_max_m_s"], range_m=row["simulated_min_range_m"], refresh=False)
-            bar.update(1)
     wall = time.perf_counter() - start
-    files = write_detection_range_outputs(out_dir, rows, resolution_m=resolution_m, workers=workers, wall_s=wall)
-    return {"rows": sorted(rows, key=lambda r: r["v_max_m_s"]), "files": [str(f) for f in files], "wall_s": wall}
+    files = write_detection_range_outputs(out_dir, rows, resolution_m=resolution_m, workers=workers,
+                                          wall_s=wall) if rows else []
+    return {"rows": sorted(rows, key=lambda r: r["v_max_m_s"]), "failed": sorted(failed, key=lambda f: f["v_max_m_s"]),
+            "files": [str(f) for f in files], "wall_s": wall}
 
 
 def write_detection_range_outputs(out_dir: str | os.PathLike[str], rows: Sequence[dict[str, Any]], *,
