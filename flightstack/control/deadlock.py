@@ -48,6 +48,14 @@ DETOUR_HOLD_S = 4.0
 SIDE_STEP_M = 2.0
 
 
+
+def _horizontal_unit(vec_enu: Array) -> Array | None:
+    """The horizontal direction of ``vec_enu`` (3,) as a unit vector with z = 0; ``None`` if it has none."""
+    flat = np.array([vec_enu[0], vec_enu[1], 0.0])
+    norm = np.linalg.norm(flat)
+    return flat / norm if norm >= 1e-6 else None
+
+
 def right_hand_offset(pos_enu_m: Array, heading_enu: Array, others_pos_enu_m: Array, required_m: Array,
                       activation_m: float = ACTIVATION_M, detour_m: float = DETOUR_M) -> Array:
     """Horizontal reference shift (ENU, m), shape (3,), for the entities in the way.
@@ -70,11 +78,9 @@ def right_hand_offset(pos_enu_m: Array, heading_enu: Array, others_pos_enu_m: Ar
     ndarray, shape (3,)
         Sum of the per-entity shifts, capped at ``detour_m``.
     """
-    heading = np.array([heading_enu[0], heading_enu[1], 0.0])
-    norm = np.linalg.norm(heading)
-    if norm < 1e-6 or len(others_pos_enu_m) == 0:
+    heading = _horizontal_unit(heading_enu)
+    if heading is None or len(others_pos_enu_m) == 0:
         return np.zeros(3)
-    heading /= norm
     rel = np.asarray(others_pos_enu_m, dtype=float) - pos_enu_m
     rel[:, 2] = 0.0
     dist = np.linalg.norm(rel, axis=1)
@@ -111,9 +117,9 @@ def side_step_goal(pos_enu_m: Array, heading_enu: Array, step_m: float = SIDE_ST
     ndarray, shape (3,)
         ENU, m.
     """
-    heading = np.array([heading_enu[0], heading_enu[1], 0.0])
-    norm = np.linalg.norm(heading)
-    heading = heading / norm if norm > 1e-6 else np.array([1.0, 0.0, 0.0])
+    heading = _horizontal_unit(heading_enu)
+    if heading is None:
+        heading = np.array([1.0, 0.0, 0.0])
     return np.asarray(pos_enu_m, dtype=float) + step_m * np.array([heading[1], -heading[0], 0.0])
 
 

@@ -719,9 +719,8 @@ class EcbfNmpc:
             return True
         if mode != "detect":
             return False
-        gap_m = math.inf
-        if n_c:
-            gap_m = float(np.min(np.linalg.norm(slots[0:3, :n_c].T - x0[0:3], axis=1) - slots[6, :n_c]))
+        # The slots are ordered by distance beyond the required one (slot_parameters): slot 0 has the smallest gap.
+        gap_m = float(np.linalg.norm(slots[0:3, 0] - x0[0:3]) - slots[6, 0]) if n_c else math.inf
         lag_m = float(np.linalg.norm(reference.sample(t_s)[0][0] - x0[0:3]))
         detections = self._stuck.detections
         on = self._stuck.update(t_s, float(np.linalg.norm(x0[3:6])), lag_m, gap_m)
