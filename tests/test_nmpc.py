@@ -300,6 +300,27 @@ def test_stuck_detector_needs_slow_lagging_and_blocked_for_the_dwell_then_holds(
     assert not any(states) and det2.update(2.0, 0.05, 2.0, 0.1)
 
 
+def test_detect_mode_finds_a_vehicle_held_behind_an_obstacle_and_sets_its_side_step() -> None:
+    from flightstack.control.deadlock import SIDE_STEP_M, STUCK_DWELL_S
+
+    # Hovering still 0.3 m beyond the required distance of an obstacle straight ahead, its reference 5 m on.
+    state = hover_state([0.0, 0.0, 1.5], 0.0)
+    ref = MinimumJerkReference([0.0, 0.0, 1.5], [5.0, 0.0, 1.5], peak_speed_m_s=1.5, a_max_m_s2=2.0, start_time_s=-20)
+    wall = [Other(np.array([1.0, 0.0, 1.5]), np.zeros(3), 0.3, False, "o1")]
+    for mode in ("off", "detect"):
+        nmpc = EcbfNmpc(VEHICLE, replace(CONTROLLER, deadlock=mode), arena_min_m=[-10, -10, 0],
+                        arena_max_m=[10, 10, 5])
+        outs = [nmpc.step(0.01 * k, state, ref, wall) for k in range(120)]
+        detour = [o.detour for o in outs]
+        if mode == "off":
+            assert not any(detour)
+        else:
+            first = detour.index(True)
+            assert first * 0.01 == pytest.approx(STUCK_DWELL_S) and all(detour[first:])
+            # The side-step goal: SIDE_STEP_M to the right (-y) of the heading (+x), at the same height.
+            np.testing.assert_allclose(nmpc._side_step_goal, [0.0, -SIDE_STEP_M, 1.5], atol=1e-9)
+
+
 def test_right_hand_detour_keeps_right_and_passes_behind_crossers() -> None:
     from flightstack.control.deadlock import DETOUR_M, right_hand_offset
 
