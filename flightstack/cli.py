@@ -211,6 +211,13 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
             grid = campaign.GRIDS[args.grid]
             if args.max_time is not None:
                 grid = dataclasses.replace(grid, max_time_s=args.max_time)
+            if args.detection:
+                unknown = sorted(set(args.detection) - set(grid.detections))
+                if unknown:
+                    print(f"flightstack campaign: --detection {', '.join(unknown)} is not a setting of the "
+                          f"{grid.name} grid ({', '.join(grid.detections)})", file=sys.stderr)
+                    return 2
+                grid = dataclasses.replace(grid, detections=tuple(d for d in grid.detections if d in args.detection))
             report = campaign.run_campaign(grid, out, workers=args.workers, executor=args.executor,
                                            scheduler=args.scheduler, resume=args.resume, overrides=overrides,
                                            keep_runs=args.keep_runs, progress=not args.no_progress,
@@ -601,6 +608,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="controller override of every run, e.g. deadlock=right_hand (repeatable)")
     p.add_argument("--max-time", type=float, default=None, help="cap each run's simulated time (s)")
+    p.add_argument("--detection", action="append", default=[], metavar="SETTING",
+                   help="run only this detection setting of the grid, e.g. bounds (repeatable; default all)")
     p.add_argument("--keep-runs", action="store_true", help="keep each run's folder (CSV files) under --out/runs/")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_campaign)

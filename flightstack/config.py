@@ -609,6 +609,10 @@ class ControllerConfig(_Validated):
         roots (Theorem 1).
     safety_distance_quad_m, safety_distance_obstacle_m : float
         ``d_s`` between quadrotors and ``d_so`` to obstacles, m (surface to surface).
+    barrier_margin_m : float
+        Constraint tightening beyond the paper, m (default 0, the paper): the NMPC's barriers keep ``D + margin``
+        instead of ``D``, to absorb what its model leaves out (the barrier is enforced at the shooting nodes only,
+        neighbours are predicted at constant velocity, the motors lag). Violations are still counted against ``D``.
     v_max_m_s, a_max_m_s2 : float
         Speed and acceleration limits, m/s and m/s^2.
     detection_range_quad_m, detection_range_obstacle_m : float
@@ -645,6 +649,7 @@ class ControllerConfig(_Validated):
     alpha2: float = field(default=22.0, metadata=_rule(_POSITIVE))
     safety_distance_quad_m: float = field(default=0.4, metadata=_rule(_NON_NEGATIVE))
     safety_distance_obstacle_m: float = field(default=0.2, metadata=_rule(_NON_NEGATIVE))
+    barrier_margin_m: float = field(default=0.0, metadata=_rule(_NON_NEGATIVE))
     v_max_m_s: float = field(default=1.5, metadata=_rule(_POSITIVE))
     a_max_m_s2: float = field(default=2.0, metadata=_rule(_POSITIVE))
     detection_range_quad_m: float = field(default=math.inf, metadata=_rule(_RANGE))

@@ -243,6 +243,15 @@ def test_smoke_campaign_with_two_local_workers(smoke_dir):
     assert "### N = 3, N_o = 5" in (smoke_dir / "summary.md").read_text()
 
 
+def test_detection_option_runs_only_those_settings_of_the_grid(tmp_path, capsys):
+    out = tmp_path / "bounds"
+    assert main(["campaign", "--grid", "smoke", "--detection", "bounds", "--out", str(out), "--no-progress"]) == 0
+    rows = cmp.read_rows(out / "runs.jsonl")
+    assert sorted(r["key"] for r in rows) == sorted(s.key for s in SMOKE.runs() if s.detection == "bounds")
+    assert main(["campaign", "--grid", "smoke", "--detection", "2.0/2.0", "--out", str(tmp_path / "x")]) == 2
+    assert "not a setting of the smoke grid" in capsys.readouterr().err
+
+
 def test_report_is_regenerated_from_runs_jsonl(smoke_dir, tmp_path):
     copy = tmp_path / "copy"
     copy.mkdir()

@@ -212,15 +212,17 @@ def test_exact_barrier_lets_a_vehicle_fly_beside_a_teammate() -> None:
     assert statuses["paper"][1] < statuses["exact"][1]
 
 
-@pytest.mark.parametrize("relative_velocity", ["conservative", "exact"])
-def test_barrier_stops_the_vehicle_before_a_static_obstacle(relative_velocity: str) -> None:
-    """Flying straight at an obstacle, the ECBF keeps the safety distance (the reference goes through it)."""
+@pytest.mark.parametrize(("relative_velocity", "margin_m"), [("conservative", 0.0), ("exact", 0.0), ("exact", 0.2)])
+def test_barrier_stops_the_vehicle_before_a_static_obstacle(relative_velocity: str, margin_m: float) -> None:
+    """Flying straight at an obstacle, the ECBF keeps the safety distance (the reference goes through it), and with
+    ``barrier_margin_m`` that distance plus the margin."""
     ref = MinimumJerkReference([0, 0, 1.5], [6, 0, 1.5], peak_speed_m_s=1.5, a_max_m_s2=2.0)
     obstacle = Other(np.array([3.0, 0.0, 1.5]), np.zeros(3), 0.3, False, "pillar")
-    ctrl = EcbfNmpc(VEHICLE, replace(CONTROLLER, relative_velocity=relative_velocity), arena_min_m=[-5, -5, 0],
-                    arena_max_m=[10, 5, 4])
+    ctrl = EcbfNmpc(VEHICLE, replace(CONTROLLER, relative_velocity=relative_velocity, barrier_margin_m=margin_m),
+                    arena_min_m=[-5, -5, 0], arena_max_m=[10, 5, 4])
     plant = QuadrotorPlant(VEHICLE, hover_state([0, 0, 1.5])[None, :])
-    required = CONTROLLER.safety_distance_obstacle_m + VEHICLE.radius_m + obstacle.radius_m
+    required = CONTROLLER.safety_distance_obstacle_m + VEHICLE.radius_m + obstacle.radius_m + margin_m
+    assert ctrl.slot_parameters(hover_state([1.5, 0, 1.5]), [obstacle])[0][6, 0] == pytest.approx(required)
     closest = math.inf
     for k in range(800):
         out = ctrl.step(k * 0.01, plant.state[0], ref, [obstacle])
@@ -308,17 +310,21 @@ def test_detect_mode_finds_a_vehicle_held_behind_an_obstacle_and_sets_its_side_s
     ref = MinimumJerkReference([0.0, 0.0, 1.5], [5.0, 0.0, 1.5], peak_speed_m_s=1.5, a_max_m_s2=2.0, start_time_s=-20)
     wall = [Other(np.array([1.0, 0.0, 1.5]), np.zeros(3), 0.3, False, "o1")]
     for mode in ("off", "detect"):
-        nmpc = EcbfNmpc(VEHICLE, replace(CONTROLLER, deadlock=mode), arena_min_m=[-10, -10, 0],
-                        arena_max_m=[10, 10, 5])
+        nmpc = EcbfNmpc(VEHICLE, replace(CONTROLLER, deadlock=mode, relative_velocity="exact"),
+                        arena_min_m=[-10, -10, 0], arena_max_m=[10, 10, 5])
         outs = [nmpc.step(0.01 * k, state, ref, wall) for k in range(120)]
         detour = [o.detour for o in outs]
+        planned_y_m = [o.predicted_states[-1, 1] for o in outs[-10:]]
         if mode == "off":
             assert not any(detour)
+            assert max(abs(y) for y in planned_y_m) < 0.1, planned_y_m
         else:
             first = detour.index(True)
             assert first * 0.01 == pytest.approx(STUCK_DWELL_S) and all(detour[first:])
             # The side-step goal: SIDE_STEP_M to the right (-y) of the heading (+x), at the same height.
             np.testing.assert_allclose(nmpc._side_step_goal, [0.0, -SIDE_STEP_M, 1.5], atol=1e-9)
+            # And the plan heads there: from hover, its end point is well to the right.
+            assert float(np.mean(planned_y_m)) < -0.3, planned_y_m
 
 
 def test_right_hand_detour_keeps_right_and_passes_behind_crossers() -> None:

@@ -394,3 +394,20 @@ def test_cli_sim_writes_a_run_folder(tmp_path, capsys):
     assert printed["duration_s"] == pytest.approx(0.5)
     for name in RUN_FILES:
         assert (out / name).is_file(), name
+
+
+@pytest.mark.parametrize("deadlock", ["detect", "off"])
+def test_the_wall_deadlocks_without_detection_and_is_passed_with_it(tmp_path, deadlock):
+    """``missions/wall.yaml``: a wall across the whole arena height. Only ``deadlock: detect`` gets round it."""
+    from flightstack.sim.run import run_simulation
+
+    mission = load_mission(REPO / "missions" / "wall.yaml")
+    assert mission.controller.deadlock == "detect"
+    mission = dataclasses.replace(mission, controller=dataclasses.replace(mission.controller, deadlock=deadlock))
+    summary = run_simulation(mission, out_dir=tmp_path / deadlock, progress=False, plots=False)
+    facts = {key: summary[key] for key in ("violations", "goals_reached", "detour_steps", "time_to_goal_s")}
+    assert summary["violations"] == 0 and summary["collisions"] == 0, facts
+    if deadlock == "detect":
+        assert summary["goals_reached"] == 1 and summary["detour_steps"] > 0, facts
+    else:
+        assert summary["goals_reached"] == 0 and summary["detour_steps"] == 0, facts

@@ -100,6 +100,8 @@ INF = 1e30
 #: DAQP exit flag of an infeasible problem, and iteration cap.
 DAQP_EXIT_INFEASIBLE = -1
 QP_ITERATION_LIMIT = 1000
+#: Below this fraction of the speed limit a node's speed row points towards its reference, not along its velocity.
+SPEED_DIRECTION_MIN = 0.2
 #: Hard rows screened out of the QP: body rates below this fraction of the limit, arena walls farther than this.
 SCREEN_FRACTION = 0.5
 SCREEN_DISTANCE_M = 1.5
@@ -585,7 +587,8 @@ class EcbfNmpc:
         Returns
         -------
         slots : ndarray, shape (7, max_constraints)
-            Columns ``[p_j, v_j, D_j]``; unused columns are far away and never passed to the QP.
+            Columns ``[p_j, v_j, D_j]`` with ``D_j = d_s + r_i + r_j + controller.barrier_margin_m``; unused columns
+            are far away and never passed to the QP.
         chosen : list of Other
             The entities in slot order (closest first; the farthest are dropped beyond ``max_constraints``).
             Empty when the mission switches the barrier off (``controller.ecbf = false``).
@@ -598,7 +601,7 @@ class EcbfNmpc:
             rng = cfg.detection_range_quad_m if o.is_quadrotor else cfg.detection_range_obstacle_m
             if dist <= rng:
                 d_s = cfg.safety_distance_quad_m if o.is_quadrotor else cfg.safety_distance_obstacle_m
-                required = d_s + self.vehicle.radius_m + o.radius_m
+                required = d_s + self.vehicle.radius_m + o.radius_m + cfg.barrier_margin_m
                 candidates.append((dist - required, o, required))
         candidates.sort(key=lambda c: c[0])
         if len(candidates) > self.m_slots:
@@ -813,7 +816,7 @@ class EcbfNmpc:
             G = G.reshape(k, m)[:, :n_active].copy()
             dG = dG.reshape(k, m, 17)[:, :n_active, :].copy()
         plan = _Plan(U=U, X=X, cost=float(cost[0, 0]), state_penalty=float(penalty[0, 0]), G=G)
-        return plan, self._state_rows(S, grad, rows, C.T, dG), ctx
+        return plan, self._state_rows(S, grad, rows, C.T, dG, X, ref), ctx
 
     def _linearize_at(self, plan: _Plan, ctx: _Context) -> _Linearization:
         """Linearization around an accepted plan (later SQP iterations)."""
@@ -822,22 +825,56 @@ class EcbfNmpc:
         if ctx.n_active:
             _, dG = self._ecbf(plan.X.T, plan.U.T, ctx.slots)
             dG = dG.reshape(self.n_ecbf_nodes, self.m_slots, 17)[:, :ctx.n_active, :].copy()
-        return self._state_rows(S, grad, rows, C.T, dG)
+        return self._state_rows(S, grad, rows, C.T, dG, plan.X, ctx.ref)
 
-    def _state_rows(self, S: Array, grad: Array, rows: Array, C: Array, dG: Array) -> _Linearization:
+    def _state_rows(self, S: Array, grad: Array, rows: Array, C: Array, dG: Array, X: Array,
+                    ref: Array) -> _Linearization:
         """Order the constraint rows by group (speed, tilt, body rates, arena) and attach their bounds.
 
-        ``rows`` (8 N, 4 N) is node-major ``d c_k / d U``, ``C`` (N, 8) the values ``c_k``.
+        ``rows`` (8 N, 4 N) is node-major ``d c_k / d U``, ``C`` (N, 8) the values ``c_k``, ``X`` (N, 13) the plan's
+        states and ``ref`` (9, N) the reference at nodes 1..N. The speed rows replace ``d |v_k|^2 / d U`` by
+        :meth:`_speed_rows`.
         """
         n = self.n
         inf = np.full(n, INF)
+        speed_rows, speed_upper = self._speed_rows(S, X, ref)
+        rows = rows.copy()
+        rows[8 * np.arange(n)] = speed_rows
         lower = [-inf, self._cos_tilt - C[:, 1], (-self._rate_max - C[:, 2:5]).reshape(-1)]
-        upper = [self.config.v_max_m_s ** 2 - C[:, 0], inf, (self._rate_max - C[:, 2:5]).reshape(-1)]
+        upper = [speed_upper, inf, (self._rate_max - C[:, 2:5]).reshape(-1)]
         if self._arena is not None:
             lower.append((self._arena[0:3] - C[:, 5:8]).reshape(-1))
             upper.append((self._arena[3:6] - C[:, 5:8]).reshape(-1))
         return _Linearization(S=np.array(S), grad=grad[:, 0].copy(), rows=rows[self._row_order],
                               lower=np.concatenate(lower), upper=np.concatenate(upper), dG=dG)
+
+    def _speed_rows(self, S: Array, X: Array, ref: Array) -> tuple[Array, Array]:
+        """The speed limit ``|v_k| <= v_max`` linearized along a direction ``e_k`` per node: ``e_k . v_k <= v_max``.
+
+        ``|v|^2`` has no gradient at rest, so its tangent lets a QP step from hover accelerate to any speed; any unit
+        ``e_k`` gives a necessary condition of the limit instead, and the tangent of ``|v|`` when ``e_k = v_k /
+        |v_k|``. Below ``SPEED_DIRECTION_MIN`` of the limit the node's direction towards its reference position is
+        taken (where the step will go), or the row is left out (zero) when the plan sits on it. The rows stand for
+        ``|v_k|^2`` by its tangent at the limit, ``2 v_max e_k . v_k - v_max^2``, so that the QP's speed slack keeps
+        the merit's measure ``(|v|^2 - v_max^2) / v_max^2`` to first order.
+
+        Returns
+        -------
+        rows : ndarray, shape (N, 4 N)
+        upper : ndarray, shape (N,)
+        """
+        n, v_max = self.n, self.config.v_max_m_s
+        v = X[:, 3:6]
+        toward = ref[0:3, :].T - X[:, 0:3]
+        speed = np.linalg.norm(v, axis=1)
+        slow = speed < SPEED_DIRECTION_MIN * v_max
+        e = np.where(slow[:, None], toward, v)
+        size = np.linalg.norm(e, axis=1)
+        e = np.divide(e, size[:, None], out=np.zeros_like(e), where=size[:, None] > 1e-9)
+        scale = 2.0 * v_max
+        with np.errstate(invalid="ignore", over="ignore"):  # a diverged rollout: non-finite rows, see ``finite``
+            rows = np.einsum("ki,kij->kj", e, S.reshape(n, 13, -1)[:, 3:6, :]) * scale
+            return rows, (v_max - np.sum(e * v, axis=1)) * scale
 
     def _model_merit(self, plan: _Plan, lin: _Linearization, qp: tuple[Array, Array, Array, Array, Array],
                      z: Array) -> float:
