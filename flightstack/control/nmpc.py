@@ -277,7 +277,8 @@ class _Plan:
 class _Linearization:
     """The QP data around a plan: ``S`` (13 N, 4 N) with ``S[13 k + i, 4 j + l] = d x_{k+1, i} / d u_{j, l}``, the
     cost gradient ``grad`` (4 N), the state-constraint rows (n_state, 4 N) with bounds (``lower <= rows d <=
-    upper``) and the ECBF gradients ``dG`` (K, n_active, 17) in ``(x_k, u_k)``."""
+    upper``), the ECBF gradients ``dG`` (K, n_active, 17) in ``(x_k, u_k)`` and the unit directions (N, 3) of the
+    speed rows."""
 
     S: Array
     grad: Array
@@ -285,11 +286,19 @@ class _Linearization:
     lower: Array
     upper: Array
     dG: Array
+    speed_dir: Array
 
     @property
     def finite(self) -> bool:
         """False when a diverging rollout left non-finite sensitivities or gradients."""
         return bool(np.isfinite(self.S).all() and np.isfinite(self.grad).all() and np.isfinite(self.rows).all())
+
+
+def _merit_ratio(plan: _Plan, trial: _Plan, predicted: float) -> float:
+    """The merit decrease from ``plan`` to ``trial`` over the QP's predicted decrease (+-1 when none was
+    predicted)."""
+    actual = plan.merit - trial.merit
+    return actual / predicted if predicted > 1e-9 else (1.0 if actual >= 0.0 else -1.0)
 
 
 class EcbfNmpc:
@@ -778,9 +787,14 @@ class EcbfNmpc:
             slack = z[nu: nu + n_active]
             predicted = plan.merit - self._model_merit(plan, lin, qp, z)
             trial = self._rollout(np.clip(plan.U + d.reshape(n, 4), self._umin, self._umax), ctx)
-            actual = plan.merit - trial.merit
-            ratio = actual / predicted if predicted > 1e-9 else (1.0 if actual >= 0.0 else -1.0)
+            ratio = _merit_ratio(plan, trial, predicted)
             step_inf = float(np.max(np.abs(d)))
+            if ratio < TRUST_ACCEPT:
+                corrected = self._corrected_step(plan, lin, ctx, qp, z, trial)
+                if corrected is not None:
+                    z, trial = corrected
+                    d, slack = z[:nu], z[nu: nu + n_active]
+                    ratio = TRUST_ACCEPT
             if ratio < TRUST_ACCEPT:
                 self._trust_n = max(TRUST_MIN_N, 0.25 * min(self._trust_n, step_inf))
                 continue
@@ -792,6 +806,48 @@ class EcbfNmpc:
             if plan.ecbf_violation <= float(np.sum(slack)) * (1.0 + PROMISE_SLACK) + ECBF_TOLERANCE:
                 break
         return plan, iterations, relaxed
+
+    def _corrected_step(self, plan: _Plan, lin: _Linearization, ctx: _Context,
+                        qp: tuple[Array, Array, Array, Array, Array], z: Array,
+                        trial: _Plan) -> tuple[Array, _Plan] | None:
+        """A second-order correction of a rejected step; ``(z, trial)`` when its merit test passes, else ``None``.
+
+        A step that takes a constraint to its bound in the QP overshoots it along the nonlinear rollout by a
+        second-order amount, and the merit rejects it however small the trust region (the Maratos effect: a speed
+        limit met at 1.501 m/s, every step rejected, the plan replayed open loop). The correction solves the QP once
+        more, with each row's bound shifted by what the rollout of the rejected step showed beyond the row's linear
+        prediction, and keeps that step when the merit falls by ``TRUST_ACCEPT`` of its predicted decrease.
+        """
+        H, f, A, bu, bl = qp
+        nu, nb = self.nu_total, H.shape[0]
+        if not np.all(np.isfinite(trial.X)):
+            return None
+        change = self._state_values(trial.X, lin.speed_dir) - self._state_values(plan.X, lin.speed_dir)
+        change[:self.n] /= self.config.v_max_m_s ** 2  # the QP's speed rows are relative to the limit
+        if ctx.n_active:
+            change = np.concatenate([change, (trial.G - plan.G).reshape(-1)])
+        shift = change - A[:, :nu] @ z[:nu]
+        bu_c, bl_c = bu.copy(), bl.copy()
+        bu_c[nb:] -= shift
+        bl_c[nb:] -= shift
+        z_c = self._solve_qp(ctx.n_active, plan.U, H, f, A, bu_c, bl_c)
+        if z_c is None:
+            return None
+        predicted = plan.merit - self._model_merit(plan, lin, qp, z_c)
+        corrected = self._rollout(np.clip(plan.U + z_c[:nu].reshape(self.n, 4), self._umin, self._umax), ctx)
+        if _merit_ratio(plan, corrected, predicted) < TRUST_ACCEPT:
+            return None
+        return z_c, corrected
+
+    def _state_values(self, X: Array, speed_dir: Array) -> Array:
+        """The constrained quantities of the state rows along the plan ``X`` (N, 13), in the rows' order: speed
+        (``2 v_max e_k . v_k``, see :meth:`_speed_rows`), cos(tilt), body rates, position."""
+        c = np.empty((self.n, 8))
+        c[:, 0] = 2.0 * self.config.v_max_m_s * np.sum(speed_dir * X[:, 3:6], axis=1)
+        c[:, 1] = 1.0 - 2.0 * (X[:, 7] ** 2 + X[:, 8] ** 2)
+        c[:, 2:5] = X[:, 10:13]
+        c[:, 5:8] = X[:, 0:3]
+        return c.reshape(-1)[self._row_order]
 
     def _rollout(self, U: Array, ctx: _Context) -> _Plan:
         """Roll ``U`` (N, 4) out through the nonlinear model: states, cost, penalties, exact ECBF values."""
@@ -837,7 +893,7 @@ class EcbfNmpc:
         """
         n = self.n
         inf = np.full(n, INF)
-        speed_rows, speed_upper = self._speed_rows(S, X, ref)
+        speed_rows, speed_upper, speed_dir = self._speed_rows(S, X, ref)
         rows = rows.copy()
         rows[8 * np.arange(n)] = speed_rows
         lower = [-inf, self._cos_tilt - C[:, 1], (-self._rate_max - C[:, 2:5]).reshape(-1)]
@@ -846,9 +902,9 @@ class EcbfNmpc:
             lower.append((self._arena[0:3] - C[:, 5:8]).reshape(-1))
             upper.append((self._arena[3:6] - C[:, 5:8]).reshape(-1))
         return _Linearization(S=np.array(S), grad=grad[:, 0].copy(), rows=rows[self._row_order],
-                              lower=np.concatenate(lower), upper=np.concatenate(upper), dG=dG)
+                              lower=np.concatenate(lower), upper=np.concatenate(upper), dG=dG, speed_dir=speed_dir)
 
-    def _speed_rows(self, S: Array, X: Array, ref: Array) -> tuple[Array, Array]:
+    def _speed_rows(self, S: Array, X: Array, ref: Array) -> tuple[Array, Array, Array]:
         """The speed limit ``|v_k| <= v_max`` linearized along a direction ``e_k`` per node: ``e_k . v_k <= v_max``.
 
         ``|v|^2`` has no gradient at rest, so its tangent lets a QP step from hover accelerate to any speed; any unit
@@ -862,19 +918,19 @@ class EcbfNmpc:
         -------
         rows : ndarray, shape (N, 4 N)
         upper : ndarray, shape (N,)
+        directions : ndarray, shape (N, 3)
+            The unit ``e_k`` (zero where the row is left out).
         """
         n, v_max = self.n, self.config.v_max_m_s
         v = X[:, 3:6]
-        toward = ref[0:3, :].T - X[:, 0:3]
-        speed = np.linalg.norm(v, axis=1)
-        slow = speed < SPEED_DIRECTION_MIN * v_max
-        e = np.where(slow[:, None], toward, v)
-        size = np.linalg.norm(e, axis=1)
-        e = np.divide(e, size[:, None], out=np.zeros_like(e), where=size[:, None] > 1e-9)
         scale = 2.0 * v_max
         with np.errstate(invalid="ignore", over="ignore"):  # a diverged rollout: non-finite rows, see ``finite``
+            slow = np.linalg.norm(v, axis=1) < SPEED_DIRECTION_MIN * v_max
+            e = np.where(slow[:, None], ref[0:3, :].T - X[:, 0:3], v)
+            size = np.linalg.norm(e, axis=1)
+            e = np.divide(e, size[:, None], out=np.zeros_like(e), where=size[:, None] > 1e-9)
             rows = np.einsum("ki,kij->kj", e, S.reshape(n, 13, -1)[:, 3:6, :]) * scale
-            return rows, (v_max - np.sum(e * v, axis=1)) * scale
+            return rows, (v_max - np.sum(e * v, axis=1)) * scale, e
 
     def _model_merit(self, plan: _Plan, lin: _Linearization, qp: tuple[Array, Array, Array, Array, Array],
                      z: Array) -> float:
