@@ -8,7 +8,8 @@ Optimal control problem (one vehicle, horizon ``N`` intervals of ``dt``; paper s
 - cost: ``sum_k |x_k - x*_k|_Q^2 + |u_k - u*_k|_R^2`` with a terminal weight, ``x*`` from the minimum-jerk reference
   (position, velocity, the flat attitude of the reference acceleration) and ``u*`` its flat thrust;
 - constraints: motor thrusts, tilt, body rates and the arena (floor, walls, ceiling) are hard (the flight envelope
-  in which the model holds); the speed limit ``|v_k| <= v_max`` has one slack; one ECBF ``G_jk >= 0`` per
+  in which the model holds); the speed limit ``|v_k| <= v_max`` has one slack (and is linearized along a direction,
+  see :meth:`EcbfNmpc._speed_rows`); one ECBF ``G_jk >= 0`` per
   detected neighbour ``j`` at the nodes ``k = 1 .. N-1``, with the conservative relative velocity and
   constant-velocity neighbours
   (:mod:`flightstack.control.ecbf`), softened by one slack per neighbour. The slacks carry exact L1 penalties: the
@@ -30,8 +31,10 @@ iteration*.
    so a full QP step can promise barrier satisfaction that the rollout does not deliver; this is what cost the
    one-iteration RTI prototypes up to 0.7 m of the safety distance. Each step is therefore confined to a trust
    region on the thrust change and applied only if the exact-penalty (L1) merit of the rolled-out plan falls by a
-   fair share of what the QP predicted; a rejected step keeps the previous plan (shifted) and shrinks the
-   region, which carries over to the next control step. Because the QP minimizes a model of that same merit (an
+   fair share of what the QP predicted. A rejected step first gets a second-order correction (the QP once more,
+   its bounds shifted by the overshoot the rollout showed: steps that meet a limit in the QP overshoot it
+   slightly and would be rejected at any radius); if that fails too, the previous plan (shifted) is kept and the
+   region shrinks, which carries over to the next control step. Because the QP minimizes a model of that same merit (an
    Sl1QP method), steps are accepted whenever the linearization is trustworthy. By default a control step runs one
    such iteration when its result keeps the promises of the QP and a second one otherwise
    (``max_sqp_iterations = 2``).
@@ -820,13 +823,14 @@ class EcbfNmpc:
         """
         H, f, A, bu, bl = qp
         nu, nb = self.nu_total, H.shape[0]
-        if not np.all(np.isfinite(trial.X)):
+        with np.errstate(over="ignore", invalid="ignore"):  # a diverging rollout: no correction
+            change = self._state_values(trial.X, lin.speed_dir) - self._state_values(plan.X, lin.speed_dir)
+            change[:self.n] /= self.config.v_max_m_s ** 2  # the QP's speed rows are relative to the limit
+            if ctx.n_active:
+                change = np.concatenate([change, (trial.G - plan.G).reshape(-1)])
+            shift = change - A[:, :nu] @ z[:nu]
+        if not np.all(np.isfinite(shift)):
             return None
-        change = self._state_values(trial.X, lin.speed_dir) - self._state_values(plan.X, lin.speed_dir)
-        change[:self.n] /= self.config.v_max_m_s ** 2  # the QP's speed rows are relative to the limit
-        if ctx.n_active:
-            change = np.concatenate([change, (trial.G - plan.G).reshape(-1)])
-        shift = change - A[:, :nu] @ z[:nu]
         bu_c, bl_c = bu.copy(), bl.copy()
         bu_c[nb:] -= shift
         bl_c[nb:] -= shift
