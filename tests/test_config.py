@@ -37,7 +37,7 @@ MISSIONS = REPO / "missions"
 DEFAULT_VEHICLE = REPO / "vehicles" / "voxl2_quad.yaml"
 #: name -> number of vehicles
 SHIPPED_MISSIONS = {"two_swap": 2, "paper_real_world": 3, "crowded": 10, "intruder": 1, "lab_demo": 3, "faults_pass": 2,
-                    "faults_close": 2}
+                    "faults_close": 2, "wall": 1}
 
 
 def _bounds_available() -> bool:
