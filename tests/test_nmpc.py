@@ -344,3 +344,18 @@ def test_right_hand_detour_keeps_right_and_passes_behind_crossers() -> None:
     # A crosser coming from the right (ahead, -y): the detour points backwards, behind its path.
     cross = right_hand_offset(np.zeros(3), np.array([1.0, 0, 0]), np.array([[1.0, -1.0, 0.0]]), np.array([0.8]))
     assert cross[0] < 0.0 and cross[1] < 0.0
+
+
+def test_a_step_that_meets_the_speed_limit_is_corrected_not_rejected_forever() -> None:
+    """Campaign scene N3-No0-bounds-s9 with the feature: a step that meets 1.5 m/s in the QP reaches 1.501 m/s along
+    the rollout. Without the second-order correction every such step was rejected, the old plan was flown open loop
+    and one vehicle fell to the floor (2 of 3 goals, 243 infeasible steps); with it all three get home."""
+    from flightstack.sim.campaign import GRIDS, execute_run
+
+    overrides = {"relative_velocity": "exact", "deadlock": "detect", "barrier_margin_m": 0.05}
+    spec = next(s for s in GRIDS["paper"].runs(overrides)
+                if (s.n_vehicles, s.n_obstacles, s.detection, s.seed) == (3, 0, "bounds", 9))
+    row = execute_run(spec)
+    assert row["status"] == "ok", row.get("error")
+    facts = {key: row[key] for key in ("goals_reached", "infeasible_steps", "violations", "status_counts")}
+    assert row["goals_reached"] == 3 and row["infeasible_steps"] == 0 and row["violations"] == 0, facts

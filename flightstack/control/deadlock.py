@@ -48,7 +48,6 @@ DETOUR_HOLD_S = 4.0
 SIDE_STEP_M = 2.0
 
 
-
 def _horizontal_unit(vec_enu: Array) -> Array | None:
     """The horizontal direction of ``vec_enu`` (3,) as a unit vector with z = 0; ``None`` if it has none."""
     flat = np.array([vec_enu[0], vec_enu[1], 0.0])

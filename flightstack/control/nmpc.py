@@ -898,14 +898,14 @@ class EcbfNmpc:
         n = self.n
         inf = np.full(n, INF)
         speed_rows, speed_upper, speed_dir = self._speed_rows(S, X, ref)
-        rows = rows.copy()
-        rows[8 * np.arange(n)] = speed_rows
+        rows = rows[self._row_order]  # a copy; the speed rows come first
+        rows[:n] = speed_rows
         lower = [-inf, self._cos_tilt - C[:, 1], (-self._rate_max - C[:, 2:5]).reshape(-1)]
         upper = [speed_upper, inf, (self._rate_max - C[:, 2:5]).reshape(-1)]
         if self._arena is not None:
             lower.append((self._arena[0:3] - C[:, 5:8]).reshape(-1))
             upper.append((self._arena[3:6] - C[:, 5:8]).reshape(-1))
-        return _Linearization(S=np.array(S), grad=grad[:, 0].copy(), rows=rows[self._row_order],
+        return _Linearization(S=np.array(S), grad=grad[:, 0].copy(), rows=rows,
                               lower=np.concatenate(lower), upper=np.concatenate(upper), dG=dG, speed_dir=speed_dir)
 
     def _speed_rows(self, S: Array, X: Array, ref: Array) -> tuple[Array, Array, Array]:
