@@ -145,11 +145,15 @@ def enu_to_ned(vec_enu: ArrayLike) -> Array:
 ned_to_enu = enu_to_ned
 
 
+#: Component signs of FLU -> FRD (and back): a body vector in FRD is ``FLU_TO_FRD_SIGNS * vec_flu``. For code that
+#: cannot call :func:`flu_to_frd` (symbolic CasADi expressions).
+FLU_TO_FRD_SIGNS: Array = np.array([1.0, -1.0, -1.0])
+
+
 def flu_to_frd(vec_flu: ArrayLike) -> Array:
     """Body vector FLU -> FRD: ``(x, -y, -z)``; also body rates ``(p, -q, -r)``. Shape (..., 3)."""
     v = np.asarray(vec_flu, dtype=float)
     return np.stack([v[..., 0], -v[..., 1], -v[..., 2]], axis=-1)
-
 
 
 def quat_enu_flu_to_ned_frd(q_enu_flu_wxyz: ArrayLike) -> Array:

@@ -50,7 +50,6 @@ Measured with ``flightstack bench nmpc`` (the notes' squeeze scene): see the clo
 from __future__ import annotations
 
 import functools
-import hashlib
 import logging
 import math
 import time
@@ -64,7 +63,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from flightstack.control import ecbf
-from flightstack.control.codegen import build_function
+from flightstack.control.codegen import build_function, source_digest
 from flightstack.control.deadlock import StuckDetector, right_hand_offset, side_step_goal
 from flightstack.control.fallback import BrakingController, Hazards
 from flightstack.model import quadrotor
@@ -1117,8 +1116,4 @@ class EcbfNmpc:
 def _source_digest() -> str:
     """Hash of the modules whose expressions end up in the generated C function (with FORMULATION_VERSION)."""
     here = Path(__file__).resolve().parent
-    files = [here / "ecbf.py", here.parent / "model" / "quadrotor.py"]
-    digest = hashlib.sha256()
-    for path in files:
-        digest.update(path.read_bytes())
-    return digest.hexdigest()[:16]
+    return source_digest([here / "ecbf.py", here.parent / "model" / "quadrotor.py"])

@@ -36,13 +36,13 @@ from flightstack.comms.mavlink import (
 )
 from flightstack.config import VehicleConfig
 from flightstack.emulator.control import (
-    Mixer,
-    MotorModel,
+    RATE_LOOP_STATE_SIZE,
     PositionGains,
-    RateController,
-    RateGains,
     attitude_rates_frd,
+    compiled_rate_loop,
+    inner_command,
     position_control,
+    rate_loop_params,
 )
 from flightstack.emulator.params import ParameterStore
 
@@ -76,7 +76,9 @@ KIND_POSITION = "position"
 KIND_VELOCITY = "velocity"
 KIND_ACTUATOR = "actuator"
 
-_OUTER_LOOP_DIVIDER = 4  # attitude and position loops run every 4th physics step (250 Hz at 1 kHz)
+#: :meth:`Autopilot.step` runs the flight logic and the attitude and position loops every 4th physics step (250 Hz
+#: at 1 kHz); the emulator runs them once per batch of physics steps (:mod:`flightstack.emulator.physics`).
+OUTER_LOOP_DIVIDER = 4
 _TAKEOFF_REACHED_M = 0.15
 _RTL_REACHED_M = 0.3
 _GROUND_EFFECT_ALT_M = 0.02  # a takeoff counts once the vehicle is this far above its contact height
@@ -162,9 +164,11 @@ class Autopilot:
         self.vehicle = vehicle
         self.params = params
         self.plant_dt_s = float(plant_dt_s)
-        self.mixer = Mixer(vehicle)
-        self.motors = MotorModel.for_vehicle(vehicle)
-        self.rate_controller = RateController()
+        #: The rate loop's memory (integrators, previous rate, saturation; :mod:`flightstack.emulator.control`).
+        self.rate_memory = np.zeros(RATE_LOOP_STATE_SIZE)
+        #: What the flight logic commands the rate loop until the next :meth:`update`.
+        self.command = inner_command(armed=False, actuator=False, rate_sp_frd=np.zeros(3), collective=0.0,
+                                     rel_thrust=np.zeros(4), landed=True)
         self.armed = False
         self.terminated = False
         self.mode: Mode = MODE_HOLD
@@ -181,8 +185,6 @@ class Autopilot:
         self.messages: list[tuple[int, str]] = []
         self.state = np.zeros(13)
         self.state[6] = 1.0
-        self.motor_cmd_n = np.zeros(4)
-        self.rel_thrust = np.zeros(4)
         self._arm_time_s = -math.inf
         self._landed_since_s = 0.0
         self._contact_z_m = float(self.home_enu_m[2])
@@ -191,19 +193,14 @@ class Autopilot:
         self._rate_sp_frd = np.zeros(3)
         self._collective = 0.0
         self._step_count = 0
-        self._saturated = False
         self.params_changed()
 
     # ------------------------------------------------------------------ parameters
     def params_changed(self) -> None:
         """Re-read the gains after a parameter was set."""
         p = self.params
-        axes = ("ROLL", "PITCH", "YAW")
-        lims = ("MC_RR_INT_LIM", "MC_PR_INT_LIM", "MC_YR_INT_LIM")
-        self._rate_gains = RateGains(
-            p=np.array([p[f"MC_{a}RATE_P"] for a in axes]), i=np.array([p[f"MC_{a}RATE_I"] for a in axes]),
-            d=np.array([p[f"MC_{a}RATE_D"] for a in axes]), ff=np.array([p[f"MC_{a}RATE_FF"] for a in axes]),
-            k=np.array([p[f"MC_{a}RATE_K"] for a in axes]), int_lim=np.array([p[name] for name in lims]))
+        #: The rate loop's parameter vector (``THR_MDL_FAC`` and the ``MC_*RATE_*`` gains).
+        self.rate_params = rate_loop_params(p)
         self._att_gains = np.array([p["MC_ROLL_P"], p["MC_PITCH_P"], p["MC_YAW_P"]])
         self._rate_max = np.radians([p["MC_ROLLRATE_MAX"], p["MC_PITCHRATE_MAX"], p["MC_YAWRATE_MAX"]])
         xy_p, z_p = p["MPC_XY_P"], p["MPC_Z_P"]
@@ -287,14 +284,14 @@ class Autopilot:
         self._arm_time_s = now_s
         self.home_enu_m = self.state[0:3].copy()
         self.home_yaw_rad = float(frames.quat_to_euler(self.state[6:10])[2])
-        self.rate_controller.reset()
+        self.rate_memory[:] = 0.0
         self._bump()
         self.say(mav.MAV_SEVERITY_INFO, "Armed")
 
     def _disarm(self, reason: str) -> None:
         self.armed = False
         self.failsafe = False
-        self.rate_controller.reset()
+        self.rate_memory[:] = 0.0
         self._bump()
         self.say(mav.MAV_SEVERITY_INFO, f"Disarmed ({reason})")
 
@@ -375,8 +372,31 @@ class Autopilot:
 
     # ------------------------------------------------------------------ inputs
     def set_setpoint(self, setpoint: Setpoint) -> None:
-        """Record an accepted offboard setpoint (proof of life; it acts only in OFFBOARD)."""
+        """Record an accepted offboard setpoint (proof of life; it acts only in OFFBOARD).
+
+        Body-rate and actuator setpoints reach the rate loop at once, as PX4's rate loop takes the newest one on
+        its next cycle; the others act through the outer loops at the next :meth:`update`.
+        """
         self.setpoint = setpoint
+        self._command_direct_setpoint()
+
+    def _command_direct_setpoint(self) -> bool:
+        """In OFFBOARD, armed, with a body-rate or actuator setpoint: command it to the rate loop (bypassing the
+        outer loops); returns whether it did."""
+        sp = self.setpoint
+        if sp is None or not self.armed or self.mode != MODE_OFFBOARD:
+            return False
+        if sp.kind == KIND_ACTUATOR and sp.rel_thrust is not None:
+            self.command = inner_command(armed=True, actuator=True, rate_sp_frd=np.zeros(3), collective=0.0,
+                                         rel_thrust=sp.rel_thrust, landed=self.landed)
+            return True
+        if sp.kind == KIND_BODY_RATE:
+            self._rate_sp_frd = sp.rates_frd
+            self._collective = sp.thrust
+            self.command = inner_command(armed=True, actuator=False, rate_sp_frd=sp.rates_frd, collective=sp.thrust,
+                                         rel_thrust=np.zeros(4), landed=self.landed)
+            return True
+        return False
 
     def vision_sample(self, now_s: float, pos_ned_m: Array | None, yaw_ned_rad: float | None,
                       pos_std_m: float | None) -> bool:
@@ -414,8 +434,10 @@ class Autopilot:
         return True
 
     # ------------------------------------------------------------------ stepping
-    def step(self, now_s: float, state: Array, on_ground: bool) -> Array:
-        """Run the flight logic and controllers for one physics step.
+    def update(self, now_s: float, state: Array, on_ground: bool) -> Array:
+        """Run the flight logic and the attitude and position loops once; sets :attr:`command` for the rate loop.
+
+        Called once per outer-loop period (the emulator: once per batch of physics steps).
 
         Parameters
         ----------
@@ -428,34 +450,46 @@ class Autopilot:
 
         Returns
         -------
-        ndarray, shape (4,)
-            Motor thrust commands, N (PX4 motor order).
+        ndarray, shape (INNER_COMMAND_SIZE,)
+            :attr:`command` (see :func:`flightstack.emulator.control.inner_command`).
         """
         self.state = state
         self._update_landed(now_s, on_ground)
         self._check_failsafes(now_s)
         self._auto_disarm(now_s)
-        self._step_count += 1
-        if not self.armed:
-            self.rate_controller.reset()
-            self.rel_thrust = np.zeros(4)
-            self.motor_cmd_n = np.full(4, self.motors.thrust_min_n)
-            return self.motor_cmd_n
-        sp = self.setpoint
-        if self.mode == MODE_OFFBOARD and sp is not None and sp.kind == KIND_ACTUATOR and sp.rel_thrust is not None:
-            self.rel_thrust = np.clip(sp.rel_thrust, 0.0, 1.0)
-        else:
-            if self.mode == MODE_OFFBOARD and sp is not None and sp.kind == KIND_BODY_RATE:
-                self._rate_sp_frd = sp.rates_frd
-                self._collective = sp.thrust
-            elif self._step_count % _OUTER_LOOP_DIVIDER == 1:
+        if not self._command_direct_setpoint():
+            if self.armed:
                 self._outer_loops(now_s)
-            omega_frd = frames.flu_to_frd(state[10:13])
-            torque = self.rate_controller.update(self._rate_sp_frd, omega_frd, self.plant_dt_s, self._rate_gains,
-                                                 freeze_integral=self._saturated or self.landed)
-            self.rel_thrust, self._saturated = self.mixer.allocate(self._collective, torque)
-        self.motor_cmd_n = self.motors.thrust_n(self.rel_thrust, self.params["THR_MDL_FAC"])
-        return self.motor_cmd_n
+            self.command = inner_command(armed=self.armed, actuator=False, rate_sp_frd=self._rate_sp_frd,
+                                         collective=self._collective, rel_thrust=np.zeros(4), landed=self.landed)
+        return self.command
+
+    def step(self, now_s: float, state: Array, on_ground: bool) -> Array:
+        """One physics step of the autopilot alone, for a plant outside the emulator (tests, tools).
+
+        :meth:`update` every :data:`OUTER_LOOP_DIVIDER` steps, then one step of the generated rate loop.
+
+        Parameters
+        ----------
+        now_s : float
+            World time, s.
+        state : ndarray, shape (13,)
+            True rigid-body state (ENU/FLU).
+        on_ground : bool
+            Whether the vehicle rests on the floor.
+
+        Returns
+        -------
+        ndarray, shape (4,)
+            Motor thrust commands, N (PX4 motor order).
+        """
+        if self._step_count % OUTER_LOOP_DIVIDER == 0:
+            self.update(now_s, state, on_ground)
+        self._step_count += 1
+        rate_loop = compiled_rate_loop(self.vehicle, self.plant_dt_s)
+        thrust, memory = rate_loop(self.rate_memory, self.command, state[10:13], self.rate_params)
+        self.rate_memory = memory.reshape(-1).copy()
+        return thrust.reshape(-1).copy()
 
     def _update_landed(self, now_s: float, on_ground: bool) -> None:
         z = float(self.state[2])
@@ -514,10 +548,6 @@ class Autopilot:
         target = self._mode_target_enu_m
         idle = False
         if self.mode == MODE_OFFBOARD and sp is not None:
-            if sp.kind == KIND_BODY_RATE:
-                self._rate_sp_frd = sp.rates_frd
-                self._collective = sp.thrust
-                return
             if sp.kind == KIND_ATTITUDE and sp.q_enu_flu is not None:
                 self._rate_sp_frd = attitude_rates_frd(q, sp.q_enu_flu, self._att_gains, self._rate_max,
                                                        float(sp.rates_frd[2]))

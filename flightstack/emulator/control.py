@@ -6,7 +6,9 @@ These are small stand-ins for PX4's ``mc_rate_control``, ``control_allocator``, 
 - :class:`MotorModel`: PX4's relative thrust -> newtons through the curves of :mod:`flightstack.model.motors`.
 - :class:`Mixer`: normalized collective + FRD torque -> per-motor relative thrust, PX4 quad-X order, with
   roll/pitch-before-yaw desaturation and motor saturation.
-- :class:`RateController`: PID per FRD axis (``MC_*RATE_P/I/D/FF/K``, integrator limits).
+- :func:`rate_loop_expression`: PID per FRD axis (``MC_*RATE_P/I/D/FF/K``, integrator limits), the mixer and
+  the thrust curve, one plant step, as CasADi expressions; :func:`compiled_rate_loop` is it in generated C (the
+  emulator's physics runs the same expressions fused with the plant, :mod:`flightstack.emulator.physics`).
 - :func:`attitude_rates_frd`: quaternion attitude error -> body-rate setpoint (``MC_*_P``, ``MC_*RATE_MAX``).
 - :func:`position_control`: position/velocity -> collective and attitude setpoint (``MPC_*``).
 
@@ -15,20 +17,23 @@ Inside, world vectors are ENU and body vectors FLU, except the rate loop, which 
 
 from __future__ import annotations
 
+import functools
 import math
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from flightstack import frames
 from flightstack.config import VehicleConfig
-from flightstack.model.motors import thrust_for_rel_thrust
+from flightstack.control.codegen import build_function, source_digest
+from flightstack.model.motors import thrust_for_rel_thrust, thrust_on_curve
 from flightstack.model.quadrotor import GRAVITY_M_S2, allocation_matrix
 
 Array = NDArray[np.float64]
-
-_FLU_TO_FRD = np.array([1.0, -1.0, -1.0])
 
 
 @dataclass(frozen=True)
@@ -80,12 +85,13 @@ class Mixer:
     The torque columns are the pseudo-inverse of the FRD torque effectiveness, normalized so that a unit roll or
     pitch command moves each motor by ``1/sqrt(2)`` and a unit yaw command by 1 (PX4's normalization of a
     symmetric quad). Roll and pitch have priority: their spread is scaled into [0, 1] and the collective shifted to
-    fit; yaw then gets what headroom remains.
+    fit; yaw then gets what headroom remains. The allocation is a CasADi expression (:meth:`expression`), the one
+    the emulator's generated rate loop runs; :meth:`allocate` evaluates it for one command.
     """
 
     def __init__(self, vehicle: VehicleConfig) -> None:
         span = vehicle.motor_thrust_max_n - vehicle.motor_thrust_min_n
-        effectiveness = _FLU_TO_FRD[:, None] * allocation_matrix(vehicle)[1:4] * span  # (3, 4) N m per unit
+        effectiveness = frames.FLU_TO_FRD_SIGNS[:, None] * allocation_matrix(vehicle)[1:4] * span  # (3, 4)
         mix = np.linalg.pinv(effectiveness)  # (4, 3)
         n = mix.shape[0]
         scale = np.array([
@@ -96,106 +102,196 @@ class Mixer:
         self.mix = mix / scale  # (4, 3): relative thrust per unit normalized torque
         #: Physical FRD torque (N m) per unit normalized torque command, for reference and tests.
         self.torque_per_unit_n_m = np.diag(effectiveness @ self.mix)
+        self._allocate_fn: Any = None
+
+    def expression(self, collective: Any, torque_frd: Any) -> tuple[Any, Any]:
+        """The allocation as CasADi expressions.
+
+        Parameters
+        ----------
+        collective : casadi.SX, scalar
+            Normalized collective thrust (clipped to [0, 1] here).
+        torque_frd : casadi.SX, shape (3,)
+            Normalized roll, pitch, yaw torque commands (FRD), clipped to [-1, 1] here.
+
+        Returns
+        -------
+        rel_thrust : casadi.SX, shape (4,)
+            Relative thrust of each motor in [0, 1], PX4 motor order.
+        saturated : casadi.SX, scalar
+            1 where the torque could not be delivered in full (the rate integrators freeze), else 0.
+        """
+        import casadi as ca
+
+        tau = ca.fmin(ca.fmax(torque_frd, -1.0), 1.0)
+        c = ca.fmin(ca.fmax(collective, 0.0), 1.0)
+        rp = ca.mtimes(ca.DM(self.mix[:, :2]), tau[0:2])
+        spread = ca.mmax(rp) - ca.mmin(rp)
+        rp = ca.if_else(spread > 1.0, rp / spread, rp)
+        u = c + rp
+        high, low = ca.mmax(u) - 1.0, ca.mmin(u)
+        u = ca.if_else(high > 0.0, u - high, ca.if_else(low < 0.0, u - low, u))
+        yaw = ca.DM(self.mix[:, 2]) * tau[2]
+        k = ca.SX(1.0)
+        for i in range(4):
+            room = ca.if_else(yaw[i] > 1e-12, (1.0 - u[i]) / yaw[i],
+                              ca.if_else(yaw[i] < -1e-12, -u[i] / yaw[i], 1.0))
+            k = ca.fmin(k, room)
+        k = ca.fmax(k, 0.0)
+        saturated = ca.logic_or(ca.logic_or(spread > 1.0, ca.logic_or(high > 0.0, low < 0.0)), k < 1.0)
+        return ca.fmin(ca.fmax(u + k * yaw, 0.0), 1.0), saturated
 
     def allocate(self, collective: float, torque_frd: ArrayLike) -> tuple[Array, bool]:
-        """Relative thrust of each motor.
+        """Relative thrust of each motor for one command (evaluates :meth:`expression`).
 
         Parameters
         ----------
         collective : float
-            Normalized collective thrust in [0, 1].
+            Normalized collective thrust in [0, 1] (non-finite: 0).
         torque_frd : array_like, shape (3,)
-            Normalized roll, pitch, yaw torque commands (FRD), nominally in [-1, 1].
+            Normalized roll, pitch, yaw torque commands (FRD), nominally in [-1, 1] (non-finite: 0).
 
         Returns
         -------
         rel_thrust : ndarray, shape (4,)
             In [0, 1], PX4 motor order.
         saturated : bool
-            Whether the torque could not be delivered in full (the rate integrators freeze).
+            Whether the torque could not be delivered in full.
         """
-        tau = np.clip(np.nan_to_num(np.asarray(torque_frd, dtype=float)), -1.0, 1.0)
-        c = float(np.clip(collective, 0.0, 1.0)) if math.isfinite(collective) else 0.0
-        rp = self.mix[:, :2] @ tau[:2]
-        saturated = False
-        spread = float(rp.max() - rp.min())
-        if spread > 1.0:
-            rp /= spread
-            saturated = True
-        u = c + rp
-        if u.max() > 1.0:
-            u -= u.max() - 1.0
-            saturated = True
-        elif u.min() < 0.0:
-            u -= u.min()
-            saturated = True
-        yaw = self.mix[:, 2] * tau[2]
-        k = 1.0
-        for ui, yi in zip(u, yaw, strict=True):
-            if yi > 1e-12:
-                k = min(k, (1.0 - ui) / yi)
-            elif yi < -1e-12:
-                k = min(k, -ui / yi)
-        k = max(k, 0.0)
-        if k < 1.0:
-            saturated = True
-        return np.clip(u + k * yaw, 0.0, 1.0), saturated
+        if self._allocate_fn is None:
+            import casadi as ca
+
+            c, tau = ca.SX.sym("c"), ca.SX.sym("tau", 3)
+            self._allocate_fn = ca.Function("mix", [c, tau], list(self.expression(c, tau)))
+        c = float(collective) if math.isfinite(collective) else 0.0
+        rel, saturated = self._allocate_fn(c, np.nan_to_num(np.asarray(torque_frd, dtype=float)))
+        return np.asarray(rel, dtype=float).reshape(4), bool(float(saturated))
 
 
-@dataclass(frozen=True)
-class RateGains:
-    """PX4 rate-loop gains per FRD axis (roll, pitch, yaw), each an array of shape (3,)."""
+#: The rate loop's memory, one vehicle: the integrator (3, FRD), the previous body rate (3, FRD), whether that is
+#: set (1) and whether the mixer saturated in the previous step (1).
+RATE_LOOP_STATE_SIZE = 8
+#: The command the flight logic hands the rate loop (:func:`inner_command`).
+INNER_COMMAND_SIZE = 11
+#: The rate loop's parameters (:func:`rate_loop_params`): ``THR_MDL_FAC``, then ``P, I, D, FF, K`` and the
+#: integrator limit, each per FRD axis.
+RATE_PARAM_SIZE = 19
+_RATE_PARAM_NAMES = (("MC_ROLLRATE_P", "MC_PITCHRATE_P", "MC_YAWRATE_P"),
+                     ("MC_ROLLRATE_I", "MC_PITCHRATE_I", "MC_YAWRATE_I"),
+                     ("MC_ROLLRATE_D", "MC_PITCHRATE_D", "MC_YAWRATE_D"),
+                     ("MC_ROLLRATE_FF", "MC_PITCHRATE_FF", "MC_YAWRATE_FF"),
+                     ("MC_ROLLRATE_K", "MC_PITCHRATE_K", "MC_YAWRATE_K"),
+                     ("MC_RR_INT_LIM", "MC_PR_INT_LIM", "MC_YR_INT_LIM"))
 
-    p: Array
-    i: Array
-    d: Array
-    ff: Array
-    k: Array
-    int_lim: Array
+
+def rate_loop_params(params: Mapping[str, float]) -> Array:
+    """The rate loop's parameter vector from the autopilot's parameters, shape (RATE_PARAM_SIZE,)."""
+    return np.array([params["THR_MDL_FAC"], *(params[name] for group in _RATE_PARAM_NAMES for name in group)])
 
 
-class RateController:
-    """PID body-rate controller in FRD, output normalized torque (like PX4's ``mc_rate_control``).
+def inner_command(*, armed: bool, actuator: bool, rate_sp_frd: ArrayLike, collective: float,
+                  rel_thrust: ArrayLike, landed: bool) -> Array:
+    """The command vector of the rate loop, shape (INNER_COMMAND_SIZE,); non-finite entries become 0.
 
-    ``torque = K (P e + I_int - D d(omega)/dt) + FF omega_sp``, the integral of ``K I e`` bounded by the integrator
-    limit and frozen while the mixer saturates or the vehicle is landed.
+    Parameters
+    ----------
+    armed : bool
+        Motors spin; disarmed, they get their minimum thrust and the loop's memory is cleared.
+    actuator : bool
+        ``rel_thrust`` goes to the motors as it is (legacy actuator setpoints); the rate loop is bypassed.
+    rate_sp_frd : array_like, shape (3,)
+        Body-rate setpoint, FRD, rad/s.
+    collective : float
+        Normalized collective thrust, [0, 1].
+    rel_thrust : array_like, shape (4,)
+        Relative thrust per motor for ``actuator``.
+    landed : bool
+        The integrators are frozen on the ground.
     """
+    out = np.concatenate([[float(armed), float(actuator)], np.asarray(rate_sp_frd, dtype=float).reshape(3),
+                          [collective], np.asarray(rel_thrust, dtype=float).reshape(4), [float(landed)]])
+    return np.nan_to_num(out, nan=0.0, posinf=0.0, neginf=0.0)
 
-    def __init__(self) -> None:
-        self.integral = np.zeros(3)
-        self._prev_rate: Array | None = None
 
-    def reset(self) -> None:
-        """Clear the integrators and the derivative memory."""
-        self.integral[:] = 0.0
-        self._prev_rate = None
+def rate_loop_expression(vehicle: VehicleConfig, plant_dt_s: float, memory: Any, command: Any, omega_flu: Any,
+                         params: Any) -> tuple[Any, Any]:
+    """One step of PX4's rate loop, mixer and thrust curve as CasADi expressions.
 
-    def update(self, rate_sp_frd: Array, rate_frd: Array, dt_s: float, gains: RateGains, *,
-               freeze_integral: bool) -> Array:
-        """One step of the loop.
+    ``torque = K (P e + I_int - D d(omega)/dt) + FF omega_sp`` per FRD axis; the integral of ``K I e`` is bounded
+    by the integrator limit and frozen while the mixer saturated in the previous step or the vehicle is landed.
+    Disarmed, the motors get their minimum thrust and the memory is cleared; with actuator setpoints the relative
+    thrusts bypass the loop (its memory is kept).
 
-        Parameters
-        ----------
-        rate_sp_frd, rate_frd : ndarray, shape (3,)
-            Setpoint and measurement, FRD, rad/s.
-        dt_s : float
-            Step, s.
-        gains : RateGains
-        freeze_integral : bool
-            Do not integrate this step (saturation, on the ground).
+    Parameters
+    ----------
+    vehicle : VehicleConfig
+        Mixer geometry and motor curve.
+    plant_dt_s : float
+        Step, s.
+    memory : casadi.SX, shape (RATE_LOOP_STATE_SIZE,)
+    command : casadi.SX, shape (INNER_COMMAND_SIZE,)
+    omega_flu : casadi.SX, shape (3,)
+        Body rates, FLU, rad/s.
+    params : casadi.SX, shape (RATE_PARAM_SIZE,)
 
-        Returns
-        -------
-        ndarray, shape (3,)
-            Normalized torque command, FRD.
-        """
-        err = rate_sp_frd - rate_frd
-        rate_dot = np.zeros(3) if self._prev_rate is None else (rate_frd - self._prev_rate) / dt_s
-        self._prev_rate = rate_frd.copy()
-        out = gains.k * (gains.p * err - gains.d * rate_dot) + self.integral + gains.ff * rate_sp_frd
-        if not freeze_integral:
-            self.integral = np.clip(self.integral + gains.k * gains.i * err * dt_s, -gains.int_lim, gains.int_lim)
-        return out
+    Returns
+    -------
+    motor_thrust_n : casadi.SX, shape (4,)
+        Commanded thrust of each motor, N.
+    memory : casadi.SX, shape (RATE_LOOP_STATE_SIZE,)
+        The memory after the step.
+    """
+    import casadi as ca
+
+    motors = MotorModel.for_vehicle(vehicle)
+    armed, actuator, rate_sp, collective = command[0], command[1], command[2:5], command[5]
+    rel_direct, landed = command[6:10], command[10]
+    integral, prev_rate, has_prev, saturated = memory[0:3], memory[3:6], memory[6], memory[7]
+    p_gain, i_gain, d_gain, ff_gain, k_gain, int_lim = (params[1 + 3 * j:4 + 3 * j] for j in range(6))
+    rate = ca.DM(frames.FLU_TO_FRD_SIGNS) * omega_flu
+    err = rate_sp - rate
+    rate_dot = ca.if_else(has_prev > 0.5, (rate - prev_rate) / plant_dt_s, ca.DM.zeros(3))
+    torque = k_gain * (p_gain * err - d_gain * rate_dot) + integral + ff_gain * rate_sp
+    stepped = ca.fmin(ca.fmax(integral + k_gain * i_gain * err * plant_dt_s, -int_lim), int_lim)
+    freeze = ca.logic_or(saturated > 0.5, landed > 0.5)
+    mixed, mixer_saturated = Mixer(vehicle).expression(collective, torque)
+    looped = ca.vertcat(ca.if_else(freeze, integral, stepped), rate, 1.0, mixer_saturated)
+    memory_next = ca.if_else(armed > 0.5, ca.if_else(actuator > 0.5, memory, looped), ca.DM.zeros(8))
+    rel = ca.if_else(actuator > 0.5, ca.fmin(ca.fmax(rel_direct, 0.0), 1.0), mixed)
+    thrust = thrust_on_curve(rel, params[0], motors.true_factor, motors.thrust_min_n, motors.thrust_max_n)
+    motor_thrust = ca.if_else(armed > 0.5, thrust, ca.DM.ones(4) * motors.thrust_min_n)
+    return motor_thrust, memory_next
+
+
+def rate_loop_key(vehicle: VehicleConfig, plant_dt_s: float) -> str:
+    """What the generated rate loop of ``vehicle`` depends on (a :func:`build_function` key part)."""
+    here = Path(__file__).resolve()
+    return "|".join([repr(vehicle), repr(float(plant_dt_s)),
+                     source_digest([here, here.parents[1] / "model" / "motors.py", here.parents[1] / "frames.py"])])
+
+
+@functools.lru_cache(maxsize=16)
+def compiled_rate_loop(vehicle: VehicleConfig, plant_dt_s: float) -> Callable[..., list[Array]]:
+    """One step of :func:`rate_loop_expression` as generated C (built once per vehicle and step, cached on disk).
+
+    Returns
+    -------
+    callable
+        ``f(memory (8,), command (11,), omega_flu (3,), params (19,)) -> [motor_thrust_n (4, 1), memory (8, 1)]``;
+        the outputs are buffers overwritten by the next call.
+    """
+    import casadi as ca
+
+    def make() -> Any:
+        memory, command = ca.SX.sym("memory", RATE_LOOP_STATE_SIZE), ca.SX.sym("command", INNER_COMMAND_SIZE)
+        omega, params = ca.SX.sym("omega", 3), ca.SX.sym("params", RATE_PARAM_SIZE)
+        thrust, memory_next = rate_loop_expression(vehicle, plant_dt_s, memory, command, omega, params)
+        return ca.Function("fs_emu_rate_loop", [memory, command, omega, params], [thrust, memory_next])
+
+    fn, _ = build_function(make, rate_loop_key(vehicle, plant_dt_s), "fs_emu_rate_loop",
+                           [(RATE_LOOP_STATE_SIZE, 1), (INNER_COMMAND_SIZE, 1), (3, 1), (RATE_PARAM_SIZE, 1)],
+                           [(4, 1), (RATE_LOOP_STATE_SIZE, 1)])
+    return fn
 
 
 def attitude_rates_frd(q_enu_flu: Array, q_sp_enu_flu: Array, gains_rpy: Array, rate_max_rad_s: Array,

@@ -10,27 +10,53 @@ is what a mis-set parameter does on a real vehicle.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 Array = NDArray[np.float64]
 
-__all__ = ["output_from_rel_thrust", "rel_thrust_for_thrust", "rel_thrust_from_output", "thrust_for_rel_thrust"]
+__all__ = ["output_from_rel_thrust", "output_on_curve", "rel_thrust_for_thrust", "rel_thrust_from_output",
+           "rel_thrust_from_output_expr", "thrust_for_rel_thrust", "thrust_on_curve"]
+
+# Keeps the root of the thrust curve finite where it is 0 / 0 (factor 1, relative thrust 0).
+_ROOT_EPS = 1e-12
 
 
 def rel_thrust_from_output(output: ArrayLike, factor: float) -> Array:
     """Relative thrust of a motor at normalized output ``x``: ``f x^2 + (1 - f) x``, shape like ``output``."""
-    x = np.asarray(output, dtype=float)
-    return factor * x * x + (1.0 - factor) * x
+    return rel_thrust_from_output_expr(np.asarray(output, dtype=float), factor)
 
 
 def output_from_rel_thrust(rel_thrust: ArrayLike, factor: float) -> Array:
-    """Normalized output ``x in [0, 1]`` that gives ``rel_thrust`` on the curve ``f x^2 + (1 - f) x``."""
-    rel = np.clip(np.asarray(rel_thrust, dtype=float), 0.0, 1.0)
-    if factor < 1e-6:
-        return rel
+    """Normalized output ``x in [0, 1]`` that gives ``rel_thrust`` (clipped to [0, 1]) on the curve
+    ``f x^2 + (1 - f) x``, shape like ``rel_thrust``."""
+    return output_on_curve(np.clip(np.asarray(rel_thrust, dtype=float), 0.0, 1.0), factor)
+
+
+def output_on_curve(rel_thrust: Any, factor: Any) -> Any:
+    """The root in [0, 1] of ``f x^2 + (1 - f) x = rel`` for ``rel`` already in [0, 1].
+
+    Written as ``2 rel / (b + sqrt(b^2 + 4 f rel))`` with ``b = 1 - f``, which holds for every ``f`` in [0, 1]
+    (``f = 0`` included) without a branch, and with arithmetic only, so that NumPy arrays and CasADi expressions
+    (the emulator's generated rate loop) take the same code.
+    """
     b = 1.0 - factor
-    return (-b + np.sqrt(b * b + 4.0 * factor * rel)) / (2.0 * factor)
+    return 2.0 * rel_thrust / (b + (b * b + 4.0 * factor * rel_thrust) ** 0.5 + _ROOT_EPS)
+
+
+def thrust_on_curve(rel_thrust: Any, param_factor: Any, true_factor: float, thrust_min_n: float,
+                    thrust_max_n: float) -> Any:
+    """:func:`thrust_for_rel_thrust` for relative thrusts already in [0, 1], in arithmetic only (NumPy arrays and
+    CasADi expressions alike); arguments as there."""
+    x = output_on_curve(rel_thrust, param_factor)
+    return thrust_min_n + (thrust_max_n - thrust_min_n) * rel_thrust_from_output_expr(x, true_factor)
+
+
+def rel_thrust_from_output_expr(output: Any, factor: Any) -> Any:
+    """``f x^2 + (1 - f) x`` in arithmetic only (NumPy arrays and CasADi expressions)."""
+    return factor * output * output + (1.0 - factor) * output
 
 
 def thrust_for_rel_thrust(rel_thrust: ArrayLike, *, param_factor: float, true_factor: float, thrust_min_n: float,
@@ -48,8 +74,8 @@ def thrust_for_rel_thrust(rel_thrust: ArrayLike, *, param_factor: float, true_fa
     thrust_min_n, thrust_max_n : float
         Thrust at output 0 and 1, N.
     """
-    x = output_from_rel_thrust(rel_thrust, param_factor)
-    return thrust_min_n + (thrust_max_n - thrust_min_n) * rel_thrust_from_output(x, true_factor)
+    rel = np.clip(np.asarray(rel_thrust, dtype=float), 0.0, 1.0)
+    return thrust_on_curve(rel, param_factor, true_factor, thrust_min_n, thrust_max_n)
 
 
 def rel_thrust_for_thrust(thrust_n: ArrayLike, *, param_factor: float, true_factor: float, thrust_min_n: float,
