@@ -187,7 +187,11 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         dt, lat = o.get("loop_dt_ms") or {}, o.get("latency_ms") or {}
         print(f"{name}: {o.get('exit_reason')}, loop {o.get('achieved_rate_hz') or 0:.1f} Hz "
               f"(interval p99 {dt.get('p99') or math.nan:.1f} ms), mocap-to-setpoint latency "
-              f"p50 {lat.get('median') or math.nan:.1f} ms p99 {lat.get('p99') or math.nan:.1f} ms")
+              f"p50 {lat.get('median') or math.nan:.1f} ms p99 {lat.get('p99') or math.nan:.1f} ms, CPU "
+              f"{o.get('cpu_share') or math.nan:.2f} of a core")
+    loop = summary.get("emulator_loop") or {}
+    print(f"emulator: real-time factor {loop.get('real_time_factor') or math.nan:.3f}, slipped "
+          f"{loop.get('slipped_s') or 0.0:.3f} s, CPU {loop.get('cpu_share') or math.nan:.2f} of a core")
     ok = summary["violations"] == 0 and summary["collisions"] == 0 and summary["all_legs_completed"]
     return 0 if ok else 1
 
@@ -289,6 +293,17 @@ def _cmd_bench_campaign(args: argparse.Namespace) -> int:
                                 scenes=args.scenes, progress=args.verbose > 0)
     print(json.dumps(report) if args.json else format_benchmark(report))
     return 0
+
+
+def _cmd_bench_hil(args: argparse.Namespace) -> int:
+    from flightstack.hil import DEFAULT_HIL_MISSION, bench_hil, format_hil_report
+
+    report = bench_hil(args.mission or DEFAULT_HIL_MISSION, background=args.background_load,
+                       setpoint_mode=args.setpoints, out_dir=args.out, seed=args.seed)
+    print(json.dumps(report) if args.json else format_hil_report(report))
+    ok = report["violations"] == 0 and report["collisions"] == 0 and report["all_legs_completed"] \
+        and report["all_exit_zero"]
+    return 0 if ok else 1
 
 
 # ---------------------------------------------------------------- lab tools (site, relay, preflight, service, replay)
@@ -516,6 +531,16 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--scenes", type=int, default=None, help="runs per pass (default max(2, workers))")
     b.add_argument("--json", action="store_true", help="print one JSON object")
     b.set_defaults(func=_cmd_bench_campaign)
+    b = bench_sub.add_parser("hil", help="one fly run: CPU share of one core per process, the emulator's real-time "
+                                         "factor, loop rates and latencies, the verdict")
+    b.add_argument("mission", type=Path, nargs="?", default=None, help="mission file (default missions/lab_demo.yaml)")
+    b.add_argument("--background-load", type=int, default=0, metavar="N",
+                   help="run N busy processes beside the flight (overload on purpose)")
+    b.add_argument("--setpoints", choices=("rate", "actuator"), default="rate", help="setpoint mode")
+    b.add_argument("--out", type=Path, default=None, help="run folder (default a new temporary folder)")
+    b.add_argument("--seed", type=int, default=0, help="emulator noise seed")
+    b.add_argument("--json", action="store_true", help="print one JSON object")
+    b.set_defaults(func=_cmd_bench_hil)
 
     p = sub.add_parser("emulate", help="PX4-like MAVLink emulator hosting every vehicle of a mission in real time")
     p.add_argument("mission", type=Path, nargs="?", default=None, help="mission YAML file (or use --count)")

@@ -387,6 +387,7 @@ class Onboard:
         """Fly the mission; returns 0 after a normal landing, 1 otherwise (see ``onboard.json``)."""
         self._install_signals()
         self._epoch = time.time()
+        self._cpu0_s = time.process_time()
         limit = self.config.time_limit_s if self.config.time_limit_s is not None else self.mission.duration_s + 60.0 \
             + (self.config.start_wait_s if self.config.start == "operator" else 0.0)
         self._deadline = self._epoch + limit
@@ -735,6 +736,8 @@ class Onboard:
             "setpoint_mode": self.config.setpoint_mode,
             "control_rate_hz": self.ctrl_cfg.rate_hz,
             "achieved_rate_hz": (ticks + 1) / wall if wall > 0 and ticks else None,
+            "cpu_share": (time.process_time() - self._cpu0_s) / wall if wall > 0 and hasattr(self, "_cpu0_s")
+            else None,
             "loop_dt_ms": self.loop_dt_ms.summary() if hasattr(self, "loop_dt_ms") else None,
             "latency_ms": self.latency_ms.summary() if hasattr(self, "latency_ms") else None,
             "solve_ms": self.solve_ms.summary() if hasattr(self, "solve_ms") else None,

@@ -76,9 +76,9 @@ KIND_POSITION = "position"
 KIND_VELOCITY = "velocity"
 KIND_ACTUATOR = "actuator"
 
-#: :meth:`Autopilot.step` runs the flight logic and the attitude and position loops every 4th physics step (250 Hz
-#: at 1 kHz); the emulator runs them once per batch of physics steps (:mod:`flightstack.emulator.physics`).
-OUTER_LOOP_DIVIDER = 4
+#: The flight logic and the attitude and position loops run every 5th physics step (200 Hz at 1 kHz): in
+#: :meth:`Autopilot.step`, and in the emulator once per batch of physics steps (:mod:`flightstack.emulator.physics`).
+OUTER_LOOP_DIVIDER = 5
 _TAKEOFF_REACHED_M = 0.15
 _RTL_REACHED_M = 0.3
 _GROUND_EFFECT_ALT_M = 0.02  # a takeoff counts once the vehicle is this far above its contact height

@@ -1,10 +1,18 @@
 """The emulator process: every vehicle of a mission in one physics world, each a PX4-like MAVLink system.
 
-One thread runs one selector-based loop: the world is stepped at ``plant_dt_s`` (1 kHz) against the wall clock
-times ``speedup`` (catching up after a late wake-up, and giving up time rather than spiralling when it falls more
-than ``max_catch_up_s`` behind), and between steps every socket is drained without blocking. Each vehicle's
-autopilot turns its setpoints into motor commands before every step; after it, each vehicle sends the telemetry
+One thread runs one selector-based loop. The world advances against the wall clock times ``speedup`` in batches
+of :data:`~flightstack.emulator.physics.BATCH_STEPS` plant steps (``plant_dt_s``, 1 kHz; one call of generated C
+per vehicle and batch, :mod:`flightstack.emulator.physics`), catching up after a late wake-up and giving up time
+rather than spiralling when it falls more than ``max_catch_up_s`` behind; between batches every socket is drained.
+Before each batch every autopilot runs its flight logic and outer loops; after it, each vehicle sends the telemetry
 and mocap frames that are due.
+
+Clocks: every stamp sent (mocap ``time_usec``, the autopilot's ``time_boot_ms`` / ``time_usec``) is the world time
+of the state it describes on the stamp clock ``unix0 + given_up + (t - t0)``, which is the wall clock while the
+world keeps up and moves on by every slip (``given_up``, the wall time given up so far). A frame is therefore sent
+at or after its stamp (late by the lag, at most ``max_catch_up_s`` plus one batch), never before, and the world
+never falls further behind the stamps' clock than that: what a stalled world gives up is said in the log, counted
+in the summary (``loop.slips``, ``loop.slipped_s``) and in the ground truth's ``clock_unix_s`` column.
 
 The run folder gets ``vehicle<k>_api.tlog``, ``vehicle<k>_gcs.tlog`` and ``vehicle<k>_mocap.tlog`` (both
 directions of the MAVLink links, the mocap frames sent), ``ground_truth.csv`` (true states, motor thrusts, armed
@@ -53,13 +61,13 @@ from flightstack.emulator.autopilot import Autopilot
 from flightstack.emulator.faults import VehicleFaults, faults_by_vehicle
 from flightstack.emulator.mocap import MocapConfig, MocapPublisher
 from flightstack.emulator.params import ParameterError, ParameterStore, default_param_specs, hover_collective
-from flightstack.emulator.physics import GroundedWorld, ground_states
+from flightstack.emulator.physics import BATCH_STEPS, VehiclePhysics, ground_states
 from flightstack.emulator.telemetry import ImuNoise
 from flightstack.emulator.vehicle import API_LINK_RATES_HZ, GCS_LINK_RATES_HZ, EmulatedVehicle, GlobalOrigin, Link
 from flightstack.faults.spec import FaultSpec, check_faults
 from flightstack.sim import run as sim_run
 from flightstack.sim.metrics import SafetyMonitor
-from flightstack.sim.world import World
+from flightstack.sim.world import PairSet, vehicle_name
 
 __all__ = ["COUNT_SPACING_M", "Emulator", "EmulatorConfig", "EmulatorError", "line_mission"]
 
@@ -228,10 +236,16 @@ class Emulator:
         cfg = self.config
         starts = np.array([e.start_m for e in mission.vehicles], dtype=float)
         yaws = np.array([e.yaw_rad for e in mission.vehicles], dtype=float)
-        self.world = World(mission, initial_states=ground_states(starts, yaws, cfg.floor_z_m))
-        self.ground = GroundedWorld(self.world, cfg.floor_z_m)
-        self.safety = SafetyMonitor.from_pairs(self.world.pairs)
-        self.world.add_step_listener(self.safety.update)
+        self.plant_dt_s = float(mission.plant_dt_s)
+        self.vehicle_names: tuple[str, ...] = tuple(vehicle_name(e.id) for e in mission.vehicles)
+        self.obstacle_names: tuple[str, ...] = tuple(o.name for o in mission.obstacles)
+        self.pairs = PairSet.for_mission(mission)
+        self.physics = VehiclePhysics([e.vehicle for e in mission.vehicles], self.vehicle_names,
+                                      ground_states(starts, yaws, cfg.floor_z_m), plant_dt_s=self.plant_dt_s,
+                                      floor_z_m=cfg.floor_z_m)
+        self._moving = [k for k, o in enumerate(mission.obstacles) if o.motion.kind != "static"]
+        self._obstacles_m = np.array([o.position_at(0.0) for o in mission.obstacles], dtype=float).reshape(-1, 3)
+        self.safety = SafetyMonitor.from_pairs(self.pairs)
         self.epoch_us = unix_time_us()
         self._epoch0_us: int | None = None
         self.selector = selectors.DefaultSelector()
@@ -241,9 +255,10 @@ class Emulator:
         self._closed = False
         self._truth_rows: list[Array] = []
         self._distance_rows: list[Array] = []
-        self._truth_every = max(1, round(1.0 / (cfg.truth_rate_hz * self.world.plant_dt_s)))
+        self._truth_every = max(1, round(1.0 / (cfg.truth_rate_hz * self.plant_dt_s)))
         self.stats: dict[str, Any] = {"steps": 0, "slipped_s": 0.0, "slips": 0, "wall_s": 0.0, "world_s": 0.0,
-                                      "achieved_rate_hz": 0.0, "real_time_factor": 0.0, "max_lag_s": 0.0}
+                                      "achieved_rate_hz": 0.0, "real_time_factor": 0.0, "max_lag_s": 0.0,
+                                      "cpu_s": 0.0, "cpu_share": 0.0}
         ids = [e.id for e in mission.vehicles]
         check_faults(cfg.faults, vehicle_ids=ids, layer="emulator")
         try:
@@ -252,7 +267,7 @@ class Emulator:
         except (MavlinkError, ParameterError) as exc:
             self._close_sockets()
             raise EmulatorError(str(exc)) from None
-        self._faults = [VehicleFaults(self.vehicles[k], specs, lambda vid: self.ground.states[ids.index(vid)])
+        self._faults = [VehicleFaults(self.vehicles[k], specs, lambda vid: self.physics.states[ids.index(vid)])
                         for k, specs in sorted(faults_by_vehicle(cfg.faults, ids).items())]
         for faults in self._faults:
             if faults.vehicle.mocap is not None:
@@ -270,11 +285,11 @@ class Emulator:
                                                     legacy_actuator=cfg.legacy_actuator))
         for name, value in cfg.param_overrides.items():
             params.set(name, value)
-        state = self.ground.states[k]
+        state = self.physics.states[k]
         autopilot = Autopilot(vehicle, params, home_enu_m=state[0:3].copy(), home_yaw_rad=entry.yaw_rad,
-                              plant_dt_s=self.world.plant_dt_s)
+                              plant_dt_s=self.plant_dt_s)
         autopilot.state = state.copy()
-        name = self.world.vehicle_names[k]
+        name = self.vehicle_names[k]
 
         def tlog(kind: str) -> TlogWriter | None:
             return TlogWriter(self.run_dir / f"vehicle{k}_{kind}.tlog") if cfg.tlogs else None
@@ -361,92 +376,115 @@ class Emulator:
             if v.mocap is not None:
                 v.mocap.epoch_us = self.epoch_us
 
+    @property
+    def time_s(self) -> float:
+        """World time, s (counted in whole plant steps)."""
+        return self.physics.step_count * self.plant_dt_s
+
     def _loop(self, duration_s: float | None) -> None:
+        self._cpu0_s = time.process_time()
         wall0 = time.perf_counter()
         self._unix0_us = unix_time_us()
-        t0 = self.world.time_s
+        t0 = self.time_s
         self._anchor_sensor_clocks(self._unix0_us, t0, 0.0)
         self._tick_vehicles()
         self.ready.set()
         try:
-            self._run_steps(duration_s, wall0, t0)
+            self._run_batches(duration_s, wall0, t0)
         finally:
             self._finish_stats(wall0, t0)
 
-    def _run_steps(self, duration_s: float | None, wall0: float, t0: float) -> None:
+    def _run_batches(self, duration_s: float | None, wall0: float, t0: float) -> None:
         cfg = self.config
-        world = self.world
-        dt = world.plant_dt_s
-        max_steps = max(1, int(cfg.max_catch_up_s / dt))
+        dt = self.plant_dt_s
+        batch_s = BATCH_STEPS * dt
+        max_batches = max(1, int(cfg.max_catch_up_s / batch_s))
         offset = 0.0  # wall seconds given up after falling behind
         next_report = wall0 + _REPORT_EVERY_S
         steps_at_report, world_at_report, wall_at_report = 0, t0, wall0
         while not self._stop.is_set():
-            if duration_s is not None and world.time_s - t0 >= duration_s - 1e-9:
+            if duration_s is not None and self.time_s - t0 >= duration_s - 1e-9:
                 break
             now = time.perf_counter()
             target = t0 + (now - wall0 - offset) * cfg.speedup
-            due = math.floor((target - world.time_s) / dt + 1e-9)
-            if due > max_steps:
-                skipped = due - max_steps
-                offset += skipped * dt / cfg.speedup
+            due = math.floor((target - self.time_s) / batch_s + 1e-9)
+            if due > max_batches:
+                skipped = due - max_batches
+                offset += skipped * batch_s / cfg.speedup
                 self._anchor_sensor_clocks(self._unix0_us, t0, offset)
                 self.stats["slips"] += 1
-                self.stats["slipped_s"] += skipped * dt
-                due = max_steps
-            self.stats["max_lag_s"] = max(self.stats["max_lag_s"], max(0.0, due - 1) * dt)
+                self.stats["slipped_s"] += skipped * batch_s
+                log.warning("the world fell %.3f s behind the wall clock: %.3f s given up (the stamps move on "
+                            "with it)", (due * batch_s), skipped * batch_s)
+                due = max_batches
+            self.stats["max_lag_s"] = max(self.stats["max_lag_s"], max(0, due - 1) * batch_s)
             for _ in range(max(0, due)):
-                self._physics_step()
+                self._batch()
             self._poll(0.0)
             now = time.perf_counter()
-            wait = (world.time_s + dt - t0) / cfg.speedup + wall0 + offset - now
+            wait = (self.time_s + batch_s - t0) / cfg.speedup + wall0 + offset - now
             if wait > 0:
                 self._poll(wait)
             if now >= next_report:
                 rate = (self.stats["steps"] - steps_at_report) / (now - wall_at_report)
-                rtf = (world.time_s - world_at_report) / (now - wall_at_report)
+                rtf = (self.time_s - world_at_report) / (now - wall_at_report)
                 log.info("physics %.0f Hz (target %.0f Hz), real-time factor %.3f (speedup %g), slips %d",
                          rate, cfg.speedup / dt, rtf, cfg.speedup, self.stats["slips"])
-                steps_at_report, world_at_report, wall_at_report = self.stats["steps"], world.time_s, now
+                steps_at_report, world_at_report, wall_at_report = self.stats["steps"], self.time_s, now
                 next_report = now + _REPORT_EVERY_S
 
     def _finish_stats(self, wall0: float, t0: float) -> None:
-        world = self.world
         wall = time.perf_counter() - wall0
         self.stats["wall_s"] = wall
-        self.stats["world_s"] = world.time_s - t0
+        self.stats["world_s"] = self.time_s - t0
         self.stats["achieved_rate_hz"] = self.stats["steps"] / wall if wall > 0 else 0.0
         self.stats["real_time_factor"] = self.stats["world_s"] / wall if wall > 0 else 0.0
-        log.info("emulator stopped: %d steps in %.2f s wall, physics %.0f Hz, real-time factor %.3f, slipped %.3f s",
-                 self.stats["steps"], wall, self.stats["achieved_rate_hz"], self.stats["real_time_factor"],
-                 self.stats["slipped_s"])
+        self.stats["cpu_s"] = time.process_time() - self._cpu0_s
+        self.stats["cpu_share"] = self.stats["cpu_s"] / wall if wall > 0 else 0.0
+        log.info("emulator stopped: %d steps in %.2f s wall, physics %.0f Hz, real-time factor %.3f, slipped %.3f s, "
+                 "CPU %.3f of a core", self.stats["steps"], wall, self.stats["achieved_rate_hz"],
+                 self.stats["real_time_factor"], self.stats["slipped_s"], self.stats["cpu_share"])
 
-    def _physics_step(self) -> None:
-        world = self.world
-        ground = self.ground
-        t = world.time_s
-        states = ground.states
+    def _batch(self) -> None:
+        """One batch of plant steps: flight logic, physics, safety, ground truth, then the telemetry due."""
+        t = self.time_s
+        physics = self.physics
         for faults in self._faults:
             faults.update(t)
-        for i, v in enumerate(self.vehicles):
-            world.set_vehicle_command(i, v.autopilot.step(t, states[i], bool(ground.on_ground[i])))
-        ground.step()
-        self.stats["steps"] += 1
-        if self.stats["steps"] % self._truth_every == 0:
-            self._record_truth()
+        autopilots = [v.autopilot for v in self.vehicles]
+        for i, ap in enumerate(autopilots):
+            ap.update(t, physics.states[i], bool(physics.on_ground[i]))
+        trajectory = physics.advance(autopilots, t)
+        self.stats["steps"] += BATCH_STEPS
+        steps = physics.step_count - BATCH_STEPS + 1 + np.arange(BATCH_STEPS)
+        times = steps * self.plant_dt_s
+        obstacles = self._obstacle_positions(times)
+        self.safety.update_series(times, self.pairs.distances(trajectory[:, :, 0:3], obstacles))
+        for k in np.flatnonzero(steps % self._truth_every == 0):
+            self._record_truth(float(times[k]), trajectory[k], obstacles[k] if obstacles.ndim == 3 else obstacles)
         self._tick_vehicles()
 
+    def _obstacle_positions(self, times_s: Array) -> Array:
+        """Obstacle positions (ENU, m): shape (m, 3) if none moves, else (K, m, 3) at ``times_s`` (K,)."""
+        if not self._moving:
+            return self._obstacles_m
+        out = np.repeat(self._obstacles_m[None, :, :], len(times_s), axis=0)
+        for k in self._moving:
+            out[:, k] = [self.mission.obstacles[k].position_at(float(t)) for t in times_s]
+        return out
+
     def _tick_vehicles(self) -> None:
-        t = self.world.time_s
+        t = self.time_s
+        physics = self.physics
         for i, v in enumerate(self.vehicles):
-            v.tick(t, self.ground.states[i], self.ground.acc_enu_m_s2[i])
+            v.tick(t, physics.states[i], physics.acc_enu_m_s2[i])
 
     def _poll(self, timeout_s: float) -> None:
         try:
             events = self.selector.select(timeout_s)
         except (OSError, ValueError):  # closed during shutdown
             return
-        t = self.world.time_s
+        t = self.time_s
         for key, _ in events:
             owner = key.data
             if owner is None:  # a mocap socket: nothing is expected on it, drain and drop
@@ -462,17 +500,17 @@ class Emulator:
                 vehicle.handle_datagram(link, data, addr, t)
 
     # ------------------------------------------------------------------ ground truth
-    def _record_truth(self) -> None:
-        world = self.world
-        states = self.ground.states
-        thrusts = world.motor_thrusts()
+    def _record_truth(self, t_s: float, bodies: Array, obstacles_m: Array) -> None:
+        """One row of the ground truth at world time ``t_s``: ``bodies`` (n, 17) are the rigid-body states and motor
+        thrusts, ``obstacles_m`` (m, 3) the obstacle positions."""
         flags = np.array([[v.autopilot.armed, v.autopilot.mode[0], v.autopilot.mode[1], v.autopilot.landed]
                           for v in self.vehicles], dtype=float)
-        row = np.concatenate([[world.time_s], np.hstack([states, thrusts, flags]).reshape(-1),
-                              world.obstacle_positions().reshape(-1)])
+        clock_unix_us = self.epoch_us + round(t_s * 1e6)
+        row = np.concatenate([[t_s], np.hstack([bodies, flags]).reshape(-1), obstacles_m.reshape(-1),
+                              [clock_unix_us]])
         self._truth_rows.append(row)
-        self._distance_rows.append(np.concatenate([[world.time_s], world.pair_distances()]))
-        if len(self._truth_rows) * self._truth_every * world.plant_dt_s >= _TRUTH_FLUSH_S:
+        self._distance_rows.append(np.concatenate([[t_s], self.pairs.distances(bodies[:, 0:3], obstacles_m)]))
+        if len(self._truth_rows) * self._truth_every * self.plant_dt_s >= _TRUTH_FLUSH_S:
             self._flush_truth()
 
     def _close_sockets(self) -> None:
@@ -485,7 +523,10 @@ class Emulator:
         if self._closed:
             return self._summary
         self._closed = True
-        self._record_truth()
+        t = self.time_s
+        physics = self.physics
+        self._record_truth(t, np.hstack([physics.states, physics.thrusts_n]),
+                           self._obstacle_positions(np.array([t])).reshape(-1, 3))
         self._close_sockets()
         self._flush_truth()
         for stream in self._truth_files:
@@ -501,13 +542,14 @@ class Emulator:
         ``_TRUTH_FLUSH_S`` of world time (a killed emulator loses at most that much)."""
         axes = ("x", "y", "z")
         header = ["t_s"]
-        for name in self.world.vehicle_names:
+        for name in self.vehicle_names:
             header += [f"{name}_pos_{a}_m" for a in axes] + [f"{name}_vel_{a}_m_s" for a in axes]
             header += [f"{name}_q_{c}" for c in "wxyz"] + [f"{name}_omega_{a}_rad_s" for a in axes]
             header += [f"{name}_thrust_{m}_n" for m in range(4)]
             header += [f"{name}_armed", f"{name}_main_mode", f"{name}_sub_mode", f"{name}_landed"]
-        for name in self.world.obstacle_names:
+        for name in self.obstacle_names:
             header += [f"{name}_pos_{a}_m" for a in axes]
+        header.append("clock_unix_us")  # the stamp clock at that world time (what the mocap and telemetry send)
         try:
             self._truth_files = [(self.run_dir / name).open("w", newline="")
                                  for name in ("ground_truth.csv", "distances.csv")]
@@ -516,14 +558,17 @@ class Emulator:
             raise EmulatorError(f"cannot write the ground truth in {self.run_dir}: {exc.strerror or exc}") from None
         self._truth_writers = [csv.writer(stream) for stream in self._truth_files]
         self._truth_writers[0].writerow(header)
-        self._truth_writers[1].writerow(["t_s", *[f"{name}_m" for name in self.world.pairs.names]])
+        self._truth_writers[1].writerow(["t_s", *[f"{name}_m" for name in self.pairs.names]])
 
     def _flush_truth(self) -> None:
-        for writer, stream, rows in zip(self._truth_writers, self._truth_files, (self._truth_rows, self._distance_rows),
-                                        strict=True):
-            writer.writerows([format(v, ".9g") for v in row] for row in rows)
+        truth, distances = self._truth_writers
+        # The last truth column is the stamp clock in whole microseconds: written exactly, not to 9 digits.
+        truth.writerows([format(v, ".9g") for v in row[:-1]] + [format(row[-1], ".0f")] for row in self._truth_rows)
+        distances.writerows([format(v, ".9g") for v in row] for row in self._distance_rows)
+        for stream in self._truth_files:
             stream.flush()
-            rows.clear()
+        self._truth_rows.clear()
+        self._distance_rows.clear()
 
     def summary(self) -> dict[str, Any]:
         """Ground-truth safety results, loop statistics and per-vehicle counters (JSON-ready)."""
@@ -532,13 +577,13 @@ class Emulator:
         out: dict[str, Any] = {
             "mission": self.mission.name,
             "vehicles": len(self.vehicles),
-            "world_time_s": self.world.time_s,
+            "world_time_s": self.time_s,
             "violations": safety.violations,
             "collisions": safety.collisions,
             "min_margin_m": margin if math.isfinite(margin) else None,
             "pairs": safety.pair_summary(),
             "events": [e.as_dict() for e in safety.events[:100]],
-            "hard_landings": [asdict(i) for i in self.ground.impacts],
+            "hard_landings": [asdict(i) for i in self.physics.impacts],
             "loop": dict(self.stats),
             "mocap_epoch_us": self.epoch_us,
             "ports": self.ports(),

@@ -160,7 +160,7 @@ class SafetyMonitor:
         self.last_t_s = t_s
 
     def update_series(self, times_s: ArrayLike, distances_m: ArrayLike) -> None:
-        """Add a series of samples.
+        """Add a series of samples (the same as :meth:`update` for each, in one pass).
 
         Parameters
         ----------
@@ -171,8 +171,43 @@ class SafetyMonitor:
         """
         times = np.asarray(times_s, dtype=float).reshape(-1)
         dist = np.asarray(distances_m, dtype=float).reshape(len(times), -1)
-        for t, row in zip(times, dist, strict=True):
-            self.update(float(t), row)
+        if dist.shape[1] != self.required_m.shape[0]:
+            raise ValueError(f"distances_m must have shape ({len(times)}, {self.required_m.shape[0]}), got "
+                             f"{dist.shape}")
+        if not len(times):
+            return
+        if not np.all(np.isfinite(dist)):  # a non-finite sample keeps the previous state: sample by sample
+            for t, row in zip(times, dist, strict=True):
+                self.update(float(t), row)
+            return
+        unsafe = dist < self.required_m
+        touching = dist < self.contact_m
+        was_unsafe = np.vstack([self._unsafe[None, :], unsafe[:-1]])
+        was_touching = np.vstack([self._touching[None, :], touching[:-1]])
+        start = self.last_t_s if self.samples and math.isfinite(self.last_t_s) else times[0]
+        dts = np.maximum(np.diff(times, prepend=start), 0.0)
+        self._unsafe_time_s += np.sum(was_unsafe * dts[:, None], axis=0)
+        entered_unsafe, entered_touching = unsafe & ~was_unsafe, touching & ~was_touching
+        for k in np.flatnonzero(np.any(entered_unsafe | entered_touching, axis=1)):
+            for pair in np.flatnonzero(entered_unsafe[k]):
+                self._violations_per_pair[pair] += 1
+                self.violations += 1
+                self.events.append(SafetyEvent(float(times[k]), EVENT_VIOLATION, self.pair_names[pair],
+                                               float(dist[k, pair]), float(self.required_m[pair])))
+            for pair in np.flatnonzero(entered_touching[k]):
+                self._collisions_per_pair[pair] += 1
+                self.collisions += 1
+                self.events.append(SafetyEvent(float(times[k]), EVENT_COLLISION, self.pair_names[pair],
+                                               float(dist[k, pair]), float(self.contact_m[pair])))
+        self._unsafe = unsafe[-1].copy()
+        self._touching = touching[-1].copy()
+        first_min = np.argmin(dist, axis=0)
+        smallest = dist[first_min, np.arange(dist.shape[1])]
+        closer = smallest < self.min_distance_m
+        self.min_distance_m[closer] = smallest[closer]
+        self.min_distance_t_s[closer] = times[first_min[closer]]
+        self.samples += len(times)
+        self.last_t_s = float(times[-1])
 
     # ------------------------------------------------------------------ results
     @property

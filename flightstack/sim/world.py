@@ -141,25 +141,26 @@ class PairSet:
         )
 
     def distances(self, vehicle_pos_enu_m: Array, obstacle_pos_enu_m: Array) -> Array:
-        """Centre-to-centre distance of every pair.
+        """Centre-to-centre distance of every pair, at one time or at several.
 
         Parameters
         ----------
-        vehicle_pos_enu_m : ndarray, shape (n, 3)
+        vehicle_pos_enu_m : ndarray, shape (..., n, 3)
             Vehicle positions (ENU, m), mission order.
-        obstacle_pos_enu_m : ndarray, shape (m, 3)
-            Obstacle positions (ENU, m), mission order.
+        obstacle_pos_enu_m : ndarray, shape (..., m, 3)
+            Obstacle positions (ENU, m), mission order (leading axes broadcast against the vehicles').
 
         Returns
         -------
-        ndarray, shape (P,)
+        ndarray, shape (..., P)
             Distances, m.
         """
         quad = self.quad_mask
-        other = np.empty((len(self.names), 3))
-        other[quad] = vehicle_pos_enu_m[self.second[quad]]
-        other[~quad] = obstacle_pos_enu_m[self.second[~quad]]
-        return np.linalg.norm(vehicle_pos_enu_m[self.first] - other, axis=1)
+        vehicles = np.asarray(vehicle_pos_enu_m, dtype=float)
+        other = np.empty((*vehicles.shape[:-2], len(self.names), 3))
+        other[..., quad, :] = vehicles[..., self.second[quad], :]
+        other[..., ~quad, :] = np.asarray(obstacle_pos_enu_m, dtype=float)[..., self.second[~quad], :]
+        return np.linalg.norm(vehicles[..., self.first, :] - other, axis=-1)
 
 
 class World:
