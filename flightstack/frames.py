@@ -60,6 +60,11 @@ def quat_conjugate(q_wxyz: ArrayLike) -> Array:
 def quat_normalize(q_wxyz: ArrayLike) -> Array:
     """Unit quaternion with non-negative ``w`` (one representative of ``±q``), shape (..., 4)."""
     q = np.asarray(q_wxyz, dtype=float)
+    if q.ndim == 1:  # the common case in the loops: plain floats avoid NumPy's overhead
+        w, x, y, z = q.tolist()
+        n = math.sqrt(w * w + x * x + y * y + z * z)
+        n = -n if w < 0.0 else n
+        return np.array([w / n, x / n, y / n, z / n])
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     return np.where(q[..., :1] < 0.0, -q, q)
 
@@ -130,14 +135,16 @@ def quat_to_euler(q_wxyz: ArrayLike) -> Array:
 
 def quat_from_axis_angle(axis: ArrayLike, angle_rad: float) -> Array:
     """Quaternion of a rotation by ``angle_rad`` about ``axis`` (normalized here), shape (4,)."""
-    a = np.asarray(axis, dtype=float)
-    a = a / np.linalg.norm(a)
-    return np.concatenate([[np.cos(angle_rad / 2)], np.sin(angle_rad / 2) * a])
+    x, y, z = np.asarray(axis, dtype=float).reshape(3).tolist()
+    k = math.sin(angle_rad / 2) / math.sqrt(x * x + y * y + z * z)
+    return np.array([math.cos(angle_rad / 2), k * x, k * y, k * z])
 
 
 def enu_to_ned(vec_enu: ArrayLike) -> Array:
     """World vector ENU -> NED: ``(x, y, z)_ned = (y, x, -z)_enu``; shape (..., 3)."""
     v = np.asarray(vec_enu, dtype=float)
+    if v.ndim == 1:
+        return np.array([v[1], v[0], -v[2]])
     return np.stack([v[..., 1], v[..., 0], -v[..., 2]], axis=-1)
 
 
@@ -153,6 +160,8 @@ FLU_TO_FRD_SIGNS: Array = np.array([1.0, -1.0, -1.0])
 def flu_to_frd(vec_flu: ArrayLike) -> Array:
     """Body vector FLU -> FRD: ``(x, -y, -z)``; also body rates ``(p, -q, -r)``. Shape (..., 3)."""
     v = np.asarray(vec_flu, dtype=float)
+    if v.ndim == 1:
+        return v * FLU_TO_FRD_SIGNS
     return np.stack([v[..., 0], -v[..., 1], -v[..., 2]], axis=-1)
 
 

@@ -358,7 +358,8 @@ class Onboard:
     def _read_inputs(self, now: float) -> None:
         self.px4.poll(now)
         for sample in self.mocap.poll():
-            verdict = self.estimator.on_mocap(sample.t_capture_s, sample.pos_enu_m, sample.q_enu_flu_wxyz)
+            verdict = self.estimator.on_mocap(sample.t_capture_s, sample.pos_enu_m, sample.q_enu_flu_wxyz,
+                                              t_arrival_s=now)
             self.counters["mocap_samples"] += 1
             if verdict.accepted:
                 self._last_capture_s = max(self._last_capture_s, sample.t_capture_s)
@@ -471,7 +472,8 @@ class Onboard:
             est = self.faults.estimate(self._mission_time(now), est)
         self._preflight_requests(now)
         # A healthy estimate is needed to start the sequence; once it runs, a short mocap dropout does not undo it.
-        healthy = ("ok",) if self.offboard.state in ("wait_autopilot", "preflight") else ("ok", "dropout")
+        healthy = ("ok", "late") if self.offboard.state in ("wait_autopilot", "preflight") \
+            else ("ok", "late", "dropout")
         ready = est.health in healthy and self.converter is not None and not self._stop_requests
         self.offboard.update(now, ready=ready)
         self._advance_phase(now, est)
@@ -680,7 +682,7 @@ class Onboard:
         if est.health == "initializing":
             return
         self._last_broadcast_s = now
-        quality = 100 if est.health == "ok" else (50 if est.health == "dropout" else -1)
+        quality = {"ok": 100, "late": 75, "dropout": 50}.get(est.health, -1)
         self.channel.send(NeighbourState(vehicle_id=self.entry.id, t_s=now, pos_enu_m=est.state[0:3].copy(),
                                          vel_enu_m_s=est.state[3:6].copy(), radius_m=self.entry.vehicle.radius_m,
                                          quality=quality, phase=Phase(self.phase)))

@@ -696,14 +696,18 @@ class EmulatedVehicle:
             msg = self.codec.mav.statustext_encode(severity, text.encode("ascii", errors="replace"))
             for link in self.links:
                 self._send_all(link, msg)
+        built: dict[str, Any] = {}  # a message due on both links is built once (the state is the same)
         for link in self.links:
+            if now_s + 1e-9 < min(link.next_due_s.values(), default=math.inf):
+                continue
             for name, due in link.next_due_s.items():
                 if now_s + 1e-9 >= due:
                     interval = link.intervals_s[name]
                     link.next_due_s[name] = max(due + interval, now_s) if math.isfinite(interval) else math.inf
-                    msg = self._build(name)
-                    if msg is not None:
-                        self._send_all(link, msg)
+                    if name not in built:
+                        built[name] = self._build(name)
+                    if built[name] is not None:
+                        self._send_all(link, built[name])
         if self.mocap is not None:
             self.mocap.tick(now_s, state)
 

@@ -36,9 +36,12 @@ predicted to the capture time, updated, and every later event is re-applied. A s
 :meth:`Estimator.estimate` predicts the newest state (and its covariance) to the control tick without changing the
 filter, at most ``max_prediction_s`` ahead.
 
-Health: ``"initializing"`` until ``init_samples`` mocap samples are fused after a (re-)initialization, then ``"ok"``,
-``"dropout"`` once the newest fused capture is older than ``dropout_after_s`` and ``"lost"`` past ``lost_after_s``;
-fresh mocap brings it back to ``"ok"``.
+Health tells late, wrong and gone mocap apart: ``"initializing"`` until ``init_samples`` mocap samples are fused
+after a (re-)initialization; ``"ok"`` while fused samples arrive and the newest capture is at most
+``dropout_after_s`` old; ``"late"`` while fused samples keep arriving but describe the past (delivery latency on a
+loaded machine: each is fused at its capture time, so the estimate stays good); ``"dropout"`` once no sample has
+been fused for ``dropout_after_s`` of arrival time (frames gone, or every one gated as wrong: the ``gated``
+counter tells which), and ``"lost"`` past ``lost_after_s``. Fused mocap brings it back.
 
 The velocity claim is measured by :func:`evaluate_velocity_rmse` on a synthetic lab (see :class:`LabSensorModel`).
 """
@@ -96,7 +99,8 @@ class EstimatorConfig:
     history_s : float
         Length of the event history a late mocap sample can be fused into, s.
     dropout_after_s, lost_after_s : float
-        Mocap age (newest fused capture) past which the health is ``"dropout"`` / ``"lost"``, s.
+        Time without a fused mocap sample arriving past which the health is ``"dropout"`` / ``"lost"``, s; a fused
+        capture older than ``dropout_after_s`` when it arrives makes it ``"late"``.
     imu_timeout_s : float
         No IMU sample for this long switches to the mocap-only process model, s.
     imu_latency_s : float
@@ -208,7 +212,7 @@ class Estimate:
     pos_std_m, vel_std_m_s, att_std_rad : ndarray, shape (3,)
         1-sigma from the covariance (attitude: body-frame small rotation).
     health : str
-        ``"initializing"``, ``"ok"``, ``"dropout"`` or ``"lost"``.
+        ``"initializing"``, ``"ok"``, ``"late"``, ``"dropout"`` or ``"lost"``.
     mocap_age_s : float
         ``t_s`` minus the capture time of the newest fused mocap sample (``inf`` before the first).
     mode : str
@@ -320,6 +324,7 @@ class Estimator:
         self._imu_t_s = -math.inf  # newest IMU sample (also before initialization)
         self._imu_u: Array | None = None
         self._last_capture_s = -math.inf  # newest fused capture time
+        self._last_arrival_s = -math.inf  # when the newest fused sample arrived
         self._fused_since_init = 0
         self._gated: list[tuple[float, Array]] = []  # the current streak of gated samples (capture time, position)
         self._reported_mode = "none"
@@ -371,7 +376,8 @@ class Estimator:
         self._insert(i, _Event(t, "imu", node, u=u))
         return True
 
-    def on_mocap(self, t_capture_s: float, pos_enu_m: ArrayLike, q_enu_flu_wxyz: ArrayLike) -> MocapVerdict:
+    def on_mocap(self, t_capture_s: float, pos_enu_m: ArrayLike, q_enu_flu_wxyz: ArrayLike,
+                 t_arrival_s: float | None = None) -> MocapVerdict:
         """Fuse one mocap sample at its capture time.
 
         Parameters
@@ -382,6 +388,8 @@ class Estimator:
             Position, ENU, m.
         q_enu_flu_wxyz : array_like, shape (4,)
             Attitude FLU -> ENU (normalized here if within ``quat_norm_tolerance`` of unit length).
+        t_arrival_s : float, optional
+            When it arrived, same clock (default: its capture time, i.e. no delivery latency).
 
         Returns
         -------
@@ -390,6 +398,9 @@ class Estimator:
         """
         verdict = self._on_mocap(t_capture_s, pos_enu_m, q_enu_flu_wxyz)
         self.counters[verdict.value] += 1
+        if verdict.accepted:
+            arrival = t_capture_s if t_arrival_s is None or not math.isfinite(t_arrival_s) else t_arrival_s
+            self._last_arrival_s = max(self._last_arrival_s, float(arrival))
         self._report_mode()
         return verdict
 
@@ -467,15 +478,18 @@ class Estimator:
         state = np.concatenate([node.x[0:10], omega])
         if state[6] < 0.0:
             state[6:10] *= -1.0  # the representative with w >= 0, as frames.quat_normalize gives
-        return Estimate(t, state, std[_P], std[_V], std[_TH], self._health(age), age, node.mode)
+        return Estimate(t, state, std[_P], std[_V], std[_TH], self._health(t, age), age, node.mode)
 
-    def _health(self, mocap_age_s: float) -> str:
-        if mocap_age_s > self.config.lost_after_s:
+    def _health(self, t_s: float, mocap_age_s: float) -> str:
+        since_arrival = t_s - self._last_arrival_s
+        if since_arrival > self.config.lost_after_s:
             return "lost"
-        if mocap_age_s > self.config.dropout_after_s:
+        if since_arrival > self.config.dropout_after_s:
             return "dropout"
         if self._fused_since_init < self.config.init_samples:
             return "initializing"
+        if mocap_age_s > self.config.dropout_after_s:
+            return "late"
         return "ok"
 
     def _lost_estimate(self, t_s: Any, health: str = "lost", mode: str | None = None) -> Estimate:

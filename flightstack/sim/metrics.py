@@ -181,6 +181,9 @@ class SafetyMonitor:
                 self.update(float(t), row)
             return
         unsafe = dist < self.required_m
+        if not unsafe.any() and not self._unsafe.any():  # the common case: every pair safe throughout
+            self._add_minima(times, dist)
+            return
         touching = dist < self.contact_m
         was_unsafe = np.vstack([self._unsafe[None, :], unsafe[:-1]])
         was_touching = np.vstack([self._touching[None, :], touching[:-1]])
@@ -201,11 +204,16 @@ class SafetyMonitor:
                                                float(dist[k, pair]), float(self.contact_m[pair])))
         self._unsafe = unsafe[-1].copy()
         self._touching = touching[-1].copy()
+        self._add_minima(times, dist)
+
+    def _add_minima(self, times: Array, dist: Array) -> None:
+        """The per-pair minima and the sample count of a series of finite samples (K,), (K, P)."""
         first_min = np.argmin(dist, axis=0)
         smallest = dist[first_min, np.arange(dist.shape[1])]
         closer = smallest < self.min_distance_m
-        self.min_distance_m[closer] = smallest[closer]
-        self.min_distance_t_s[closer] = times[first_min[closer]]
+        if closer.any():
+            self.min_distance_m[closer] = smallest[closer]
+            self.min_distance_t_s[closer] = times[first_min[closer]]
         self.samples += len(times)
         self.last_t_s = float(times[-1])
 

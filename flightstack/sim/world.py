@@ -16,6 +16,7 @@ Names: vehicle ``k`` of the mission is ``"v<id>"``, an obstacle is its mission n
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from collections.abc import Callable
@@ -87,9 +88,9 @@ class PairSet:
     def __len__(self) -> int:
         return len(self.names)
 
-    @property
+    @functools.cached_property
     def quad_mask(self) -> NDArray[np.bool_]:
-        """Which pairs are vehicle-vehicle pairs, shape (P,)."""
+        """Which pairs are vehicle-vehicle pairs, shape (P,) (do not modify)."""
         return np.array([kind == PAIR_KIND_QUAD for kind in self.kinds], dtype=bool)
 
     @classmethod
