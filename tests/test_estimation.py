@@ -149,6 +149,33 @@ def test_persistent_jump_reinitializes_from_mocap(hovering: Estimator, caplog: p
 # Dropouts
 
 
+
+@pytest.mark.parametrize("imu", [True, False])
+def test_mocap_that_arrives_late_is_late_not_lost_and_mocap_that_stops_is_lost(imu: bool) -> None:
+    """Frames 150 ms late (a loaded machine) keep the estimate: fused at their capture times, health 'late'; the
+    same vehicle with no frames at all is 'dropout' after 0.1 s and 'lost' after 0.5 s."""
+    est = Estimator()
+    feed(est, hover_events(T0, T0 + 1.0, POS, imu=imu))
+    late = hover_events(T0 + 1.0, T0 + 2.0, POS, imu=imu, latency_s=0.15, seed=3)
+    health = []
+    for t in np.arange(T0 + 1.2, T0 + 2.0, 0.01):
+        for arrival, kind, args in [ev for ev in late if t - 0.01 < ev[0] <= t]:
+            if kind == "imu":
+                est.on_imu(*args)
+            else:
+                assert est.on_mocap(*args, t_arrival_s=arrival).accepted
+        e = est.estimate(t)
+        health.append(e.health)
+        assert 0.14 < e.mocap_age_s < 0.17
+        assert np.all(np.abs(e.state[0:3] - POS) < 0.03)  # predicted over the 150 ms on the IMU
+    assert set(health) == {"late"}
+    gone = hover_events(T0 + 2.0, T0 + 3.0, POS, imu=imu, mocap=False, seed=4)
+    feed(est, gone)
+    assert est.estimate(T0 + 2.0 + 0.05).health == "late"  # the last frame arrived at 2.0 - 0.01 + 0.15 - 0.15
+    assert est.estimate(T0 + 2.15).health == "dropout"
+    assert est.estimate(T0 + 2.6).health == "lost"
+
+
 @pytest.mark.parametrize("imu", [True, False])
 def test_dropout_then_lost_then_ok(imu: bool) -> None:
     est = Estimator()
@@ -168,7 +195,8 @@ def test_dropout_then_lost_then_ok(imu: bool) -> None:
         health.append(e.health)
         pos_std.append(e.pos_std_m[0])
     assert health.count("ok") >= 9 and health.count("dropout") >= 39 and health.count("lost") >= 29
-    assert np.all(np.diff(pos_std) > 0.0)  # the covariance grows by itself
+    # The covariance grows by itself (held over the first few milliseconds of a prediction, then propagated).
+    assert np.all(np.diff(pos_std) >= 0.0) and pos_std[-1] > 2.0 * pos_std[0]
     final = est.estimate(T0 + 1.8)
     assert final.health == "lost"
     error = np.abs(final.state[0:3] - POS)

@@ -269,6 +269,9 @@ class Emulator:
             raise EmulatorError(str(exc)) from None
         self._faults = [VehicleFaults(self.vehicles[k], specs, lambda vid: self.physics.states[ids.index(vid)])
                         for k, specs in sorted(faults_by_vehicle(cfg.faults, ids).items())]
+        #: ``stall`` faults not fired yet (world time, wall seconds), soonest first.
+        self._stalls = sorted((float(f.at_s), float(f.for_s)) for f in cfg.faults if f.kind == "stall")
+        self._stall_events: list[dict[str, float]] = []
         for faults in self._faults:
             if faults.vehicle.mocap is not None:
                 faults.vehicle.mocap.frame_filter = faults.mocap_frame
@@ -449,6 +452,11 @@ class Emulator:
         """One batch of plant steps: flight logic, physics, safety, ground truth, then the telemetry due."""
         t = self.time_s
         physics = self.physics
+        if self._stalls and t >= self._stalls[0][0]:
+            _, wall_s = self._stalls.pop(0)
+            log.warning("fault injection: the emulator loop stalls for %.3f s at world time %.3f s", wall_s, t)
+            self._stall_events.append({"t_world_s": t, "stall_s": wall_s})
+            time.sleep(wall_s)
         for faults in self._faults:
             faults.update(t)
         autopilots = [v.autopilot for v in self.vehicles]
@@ -595,8 +603,9 @@ class Emulator:
                        "legacy_actuator": self.config.legacy_actuator, "seed": self.config.seed,
                        "mocap": asdict(self.config.mocap)},
         }
-        if self._faults:
+        if self._faults or self._stall_events:
             out["faults"] = [{"vehicle": f.vehicle.name, **event} for f in self._faults for event in f.events]
+            out["faults"] += [{"fault": "stall", "event": "fired", **event} for event in self._stall_events]
         return out
 
 

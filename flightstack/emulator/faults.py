@@ -161,6 +161,7 @@ def faults_by_vehicle(faults: Sequence[FaultSpec], vehicle_ids: Sequence[int]) -
     """The faults of each vehicle, by mission index (``vehicle_ids[k]`` is vehicle ``k``'s id)."""
     out: dict[int, list[FaultSpec]] = {}
     for spec in faults:
-        out.setdefault(list(vehicle_ids).index(spec.vehicle), []).append(spec)
+        if spec.vehicle is not None:
+            out.setdefault(list(vehicle_ids).index(spec.vehicle), []).append(spec)
     return out
 

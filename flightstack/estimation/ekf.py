@@ -33,8 +33,10 @@ Latency: the filter keeps ``history_s`` of events (IMU samples and fused mocap s
 after it. A mocap sample is fused at its capture time: the state of the last event before the capture is restored,
 predicted to the capture time, updated, and every later event is re-applied. A sample older than the history is
 ``stale``; one older than an already fused one is fused the same way and counted ``out_of_order``.
-:meth:`Estimator.estimate` predicts the newest state (and its covariance) to the control tick without changing the
-filter, at most ``max_prediction_s`` ahead.
+:meth:`Estimator.estimate` predicts the newest state to the control tick without changing the filter, at most
+``max_prediction_s`` ahead. Over an interval of up to ``_COVARIANCE_FREE_PREDICTION_S`` (the few milliseconds
+since the newest IMU or mocap sample) only the state is predicted and the standard deviations reported are those
+at the newest filter time; over a longer one (a dropout without IMU) the covariance is propagated too.
 
 Health tells late, wrong and gone mocap apart: ``"initializing"`` until ``init_samples`` mocap samples are fused
 after a (re-)initialization; ``"ok"`` while fused samples arrive and the newest capture is at most
@@ -79,6 +81,8 @@ MODE_IMU = "imu"
 MODE_MOCAP_ONLY = "mocap_only"
 
 _N = 15  # error-state size
+#: Longest prediction of :meth:`Estimator.estimate` that leaves the covariance as it is, s.
+_COVARIANCE_FREE_PREDICTION_S = 0.025
 _P, _V, _TH, _AUX1, _AUX2 = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15)
 _I3 = np.eye(3)
 _H = np.zeros((6, _N))
@@ -317,6 +321,7 @@ class Estimator:
                                            np.full(3, cfg.gyro_noise_rad_s_rt_hz ** 2),
                                            np.full(3, cfg.gyro_bias_walk_rad_s2_rt_hz ** 2),
                                            np.full(3, cfg.accel_bias_walk_m_s3_rt_hz ** 2)])
+        self._imu_q_density = np.diag(self._imu_q_rate)  # (15, 15): times dt, the IMU model's process noise
         self._bias_prior_cov = np.diag([cfg.gyro_bias_std_rad_s ** 2] * 3 + [cfg.accel_bias_std_m_s2 ** 2] * 3)
         self._motion_prior_cov = np.diag([cfg.init_rate_std_rad_s ** 2] * 3 + [cfg.init_accel_std_m_s2 ** 2] * 3)
         self._events: list[_Event] = []
@@ -468,7 +473,7 @@ class Estimator:
         t = t_s if math.isfinite(t_s) else node.t_s
         dt = min(max(t - node.t_s, 0.0), self.config.max_prediction_s)
         if dt > 0.0:
-            node = self._predict(node, node.t_s + dt, None)
+            node = self._predict(node, node.t_s + dt, None, covariance=dt > _COVARIANCE_FREE_PREDICTION_S)
         if node.mode == MODE_IMU:
             omega = node.u[3:6] - node.x[10:13]
         else:
@@ -600,17 +605,18 @@ class Estimator:
     # ------------------------------------------------------------------------------------------------------------
     # Process models and the measurement update
 
-    def _predict(self, node: _Node, t_s: float, next_imu: _Event | None) -> _Node:
-        """Predict ``node`` to ``t_s``; ``next_imu`` (the first IMU sample after ``t_s``, if known) interpolates."""
+    def _predict(self, node: _Node, t_s: float, next_imu: _Event | None, *, covariance: bool = True) -> _Node:
+        """Predict ``node`` to ``t_s``; ``next_imu`` (the first IMU sample after ``t_s``, if known) interpolates.
+        Without ``covariance`` only the nominal state moves (the covariance is kept as it is)."""
         if node.mode == MODE_IMU and t_s - node.t_imu_s > self.config.imu_timeout_s:
             node = self._to_mocap_only(node)
         if node.mode == MODE_MOCAP_ONLY:
-            return self._mocap_only_step(node, t_s)
+            return self._mocap_only_step(node, t_s, covariance=covariance)
         u_end = node.u
         if next_imu is not None and next_imu.t_s > node.t_s:
             w = (t_s - node.t_s) / (next_imu.t_s - node.t_s)
             u_end = node.u + w * (next_imu.u - node.u)
-        return self._imu_step(node, t_s, u_end)
+        return self._imu_step(node, t_s, u_end, covariance=covariance)
 
     def _imu_node(self, prev: _Node, t_s: float, u: Array) -> _Node:
         """The node after the IMU sample ``u`` at ``t_s``."""
@@ -621,7 +627,7 @@ class Estimator:
         node.t_imu_s = t_s
         return node
 
-    def _imu_step(self, node: _Node, t_s: float, u_end: Array) -> _Node:
+    def _imu_step(self, node: _Node, t_s: float, u_end: Array, *, covariance: bool = True) -> _Node:
         dt = t_s - node.t_s
         if dt <= 0.0:
             return node.replace(u=u_end)
@@ -637,16 +643,18 @@ class Estimator:
         x_new[0:3] = x[0:3] + x[3:6] * dt + 0.5 * acc * dt * dt
         x_new[3:6] = x[3:6] + acc * dt
         x_new[6:10] = _unit(frames.quat_multiply(x[6:10], dq))
+        if not covariance:
+            return node.replace(t_s=t_s, x=x_new, u=u_end)
         fmat = np.eye(_N)
         fmat[_P, _V] = _I3 * dt
         fmat[_V, _TH] = -(rot @ _skew(f)) * dt
         fmat[_V, _AUX2] = -rot * dt
         fmat[_TH, _TH] = _I3 - _skew(w * dt)  # exp(-[w]x dt) to first order (|w dt| ~ 0.01 rad)
         fmat[_TH, _AUX1] = -_I3 * dt
-        _, cov = kf_predict(np.zeros(_N), node.cov, fmat, np.diag(self._imu_q_rate * dt))
+        _, cov = kf_predict(np.zeros(_N), node.cov, fmat, self._imu_q_density * dt)
         return node.replace(t_s=t_s, x=x_new, cov=cov, u=u_end)
 
-    def _mocap_only_step(self, node: _Node, t_s: float) -> _Node:
+    def _mocap_only_step(self, node: _Node, t_s: float, *, covariance: bool = True) -> _Node:
         dt = t_s - node.t_s
         if dt <= 0.0:
             return node
@@ -664,6 +672,8 @@ class Estimator:
         x_new[6:10] = _unit(frames.quat_multiply(x[6:10], dq))
         x_new[10:13] = x[10:13] * decay_w
         x_new[13:16] = x[13:16] * decay_a
+        if not covariance:
+            return node.replace(t_s=t_s, x=x_new)
         fmat = np.eye(_N)
         fmat[_P, _V] = _I3 * dt
         fmat[_P, _AUX2] = _I3 * int2_a

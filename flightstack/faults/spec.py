@@ -18,6 +18,9 @@ kind                      layer      fault
                                      (``hold``, ``land`` or ``rtl``)
 ``reboot``                emulator   the autopilot reboots: silent for ``for_s`` (motors off), then back
                                      disarmed, in hold, with its clock restarted
+``stall``                 emulator   the emulator's loop stops for ``for_s`` seconds of wall time at world time
+                                     ``at_s`` (an overloaded or suspended host); the world then catches up or
+                                     gives the time up, and its stamps say so
 ``qp-fail``               onboard    every QP of the NMPC fails for ``for_s`` (0: one control step)
 ``nan-estimate``          onboard    the state estimate is NaN for ``for_s`` (0: one control step)
 ``kill``                  fly        SIGKILL to the vehicle's onboard process
@@ -149,6 +152,8 @@ KINDS: dict[str, FaultKind] = {
     "pilot-mode": _emulator("the pilot changes the flight mode", mode=_Option(str, _REQUIRED,
                                                                               choices=("hold", "land", "rtl"))),
     "reboot": _emulator("the autopilot reboots", for_s=_Option(float, 2.0, 0.1, 60.0)),
+    "stall": FaultKind("emulator", "the emulator's loop stalls", {"at_s": _AT_REQUIRED,
+                                                                  "for_s": _Option(float, _REQUIRED, 0.0, 60.0)}),
     "qp-fail": FaultKind("onboard", "the NMPC's QP fails", {"vehicle": _VEHICLE, "at_s": _AT_REQUIRED,
                                                           "for_s": _Option(float, 0.0, 0.0, 3600.0)}),
     "nan-estimate": FaultKind("onboard", "the state estimate is NaN", {"vehicle": _VEHICLE, "at_s": _AT_REQUIRED,
