@@ -162,7 +162,8 @@ class OnboardConfig:
     vision_rate_hz : float
         Largest rate at which mocap poses are forwarded to PX4, Hz.
     imu_rate_hz : float
-        HIGHRES_IMU rate asked of the autopilot, Hz.
+        HIGHRES_IMU rate asked of the autopilot, Hz (50, PX4's own rate on an onboard link: the estimator takes the
+        IMU as piecewise linear between samples, and every IMU sample costs a covariance step).
     neighbour_rate_hz : float
         Rate of the own-state broadcasts, Hz.
     time_limit_s : float or None
@@ -193,7 +194,7 @@ class OnboardConfig:
     goal_wait_s: float = 10.0
     rate_lookahead_s: float = 0.05
     vision_rate_hz: float = 50.0
-    imu_rate_hz: float = 100.0
+    imu_rate_hz: float = 50.0
     neighbour_rate_hz: float = 50.0
     time_limit_s: float | None = None
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)

@@ -91,6 +91,7 @@ class CompiledFunction:
         self.in_shapes = in_shapes
         self.out_shapes = out_shapes
         self._in = [np.zeros(s, order="F") for s in in_shapes]
+        self._in_flat = [buf.reshape(-1, order="F") for buf in self._in]  # views of the same memory
         self._out = [np.zeros(s, order="F") for s in out_shapes]
         self._iw = np.zeros(max(n_iw, 1), dtype=np.int64)
         self._w = np.zeros(max(n_w, 1))
@@ -102,8 +103,13 @@ class CompiledFunction:
 
     def __call__(self, *inputs: Array) -> list[Array]:
         """Evaluate; each input is copied into its buffer (any array that reshapes to its shape)."""
-        for buf, value in zip(self._in, inputs, strict=True):
-            buf[...] = np.reshape(value, buf.shape, order="F")
+        for buf, flat, value in zip(self._in, self._in_flat, inputs, strict=True):
+            if np.shape(value) == buf.shape:
+                buf[...] = value
+            elif np.ndim(value) == 1 and buf.shape[1] == 1:  # a vector into a column (no reshape needed)
+                flat[...] = value
+            else:
+                buf[...] = np.reshape(value, buf.shape, order="F")
         if self._fn(*self._args) != 0:
             raise CodegenError("generated function reported an error")
         return self._out

@@ -208,14 +208,9 @@ def inner_command(*, armed: bool, actuator: bool, rate_sp_frd: ArrayLike, collec
     landed : bool
         The integrators are frozen on the ground.
     """
-    rates = np.asarray(rate_sp_frd, dtype=float).reshape(3)
-    rel = np.asarray(rel_thrust, dtype=float).reshape(4)
-    out = np.array([float(armed), float(actuator), rates[0], rates[1], rates[2], collective, rel[0], rel[1], rel[2],
-                    rel[3], float(landed)])
-    finite = np.isfinite(out)
-    if not finite.all():
-        out[~finite] = 0.0
-    return out
+    values = [float(armed), float(actuator), *np.asarray(rate_sp_frd, dtype=float).reshape(3).tolist(),
+              float(collective), *np.asarray(rel_thrust, dtype=float).reshape(4).tolist(), float(landed)]
+    return np.array([v if math.isfinite(v) else 0.0 for v in values])
 
 
 def rate_loop_expression(vehicle: VehicleConfig, plant_dt_s: float, memory: Any, command: Any, omega_flu: Any,

@@ -467,9 +467,11 @@ class Emulator:
         steps = physics.step_count - BATCH_STEPS + 1 + np.arange(BATCH_STEPS)
         times = steps * self.plant_dt_s
         obstacles = self._obstacle_positions(times)
-        self.safety.update_series(times, self.pairs.distances(trajectory[:, :, 0:3], obstacles))
+        distances = self.pairs.distances(trajectory[:, :, 0:3], obstacles)
+        self.safety.update_series(times, distances)
         for k in np.flatnonzero(steps % self._truth_every == 0):
-            self._record_truth(float(times[k]), trajectory[k], obstacles[k] if obstacles.ndim == 3 else obstacles)
+            self._record_truth(float(times[k]), trajectory[k], obstacles[k] if obstacles.ndim == 3 else obstacles,
+                               distances[k])
         self._tick_vehicles()
 
     def _obstacle_positions(self, times_s: Array) -> Array:
@@ -508,16 +510,16 @@ class Emulator:
                 vehicle.handle_datagram(link, data, addr, t)
 
     # ------------------------------------------------------------------ ground truth
-    def _record_truth(self, t_s: float, bodies: Array, obstacles_m: Array) -> None:
+    def _record_truth(self, t_s: float, bodies: Array, obstacles_m: Array, distances_m: Array) -> None:
         """One row of the ground truth at world time ``t_s``: ``bodies`` (n, 17) are the rigid-body states and motor
-        thrusts, ``obstacles_m`` (m, 3) the obstacle positions."""
+        thrusts, ``obstacles_m`` (m, 3) the obstacle positions, ``distances_m`` (P,) the pair distances."""
         flags = np.array([[v.autopilot.armed, v.autopilot.mode[0], v.autopilot.mode[1], v.autopilot.landed]
                           for v in self.vehicles], dtype=float)
         clock_unix_us = self.epoch_us + round(t_s * 1e6)
         row = np.concatenate([[t_s], np.hstack([bodies, flags]).reshape(-1), obstacles_m.reshape(-1),
                               [clock_unix_us]])
         self._truth_rows.append(row)
-        self._distance_rows.append(np.concatenate([[t_s], self.pairs.distances(bodies[:, 0:3], obstacles_m)]))
+        self._distance_rows.append(np.concatenate([[t_s], distances_m]))
         if len(self._truth_rows) * self._truth_every * self.plant_dt_s >= _TRUTH_FLUSH_S:
             self._flush_truth()
 
@@ -533,8 +535,9 @@ class Emulator:
         self._closed = True
         t = self.time_s
         physics = self.physics
-        self._record_truth(t, np.hstack([physics.states, physics.thrusts_n]),
-                           self._obstacle_positions(np.array([t])).reshape(-1, 3))
+        obstacles = self._obstacle_positions(np.array([t])).reshape(-1, 3)
+        self._record_truth(t, np.hstack([physics.states, physics.thrusts_n]), obstacles,
+                           self.pairs.distances(physics.states[:, 0:3], obstacles))
         self._close_sockets()
         self._flush_truth()
         for stream in self._truth_files:
@@ -564,16 +567,16 @@ class Emulator:
         except OSError as exc:
             self._close_sockets()
             raise EmulatorError(f"cannot write the ground truth in {self.run_dir}: {exc.strerror or exc}") from None
-        self._truth_writers = [csv.writer(stream) for stream in self._truth_files]
-        self._truth_writers[0].writerow(header)
-        self._truth_writers[1].writerow(["t_s", *[f"{name}_m" for name in self.pairs.names]])
+        csv.writer(self._truth_files[0]).writerow(header)
+        csv.writer(self._truth_files[1]).writerow(["t_s", *[f"{name}_m" for name in self.pairs.names]])
 
     def _flush_truth(self) -> None:
-        truth, distances = self._truth_writers
-        # The last truth column is the stamp clock in whole microseconds: written exactly, not to 9 digits.
-        truth.writerows([format(v, ".9g") for v in row[:-1]] + [format(row[-1], ".0f")] for row in self._truth_rows)
-        distances.writerows([format(v, ".9g") for v in row] for row in self._distance_rows)
-        for stream in self._truth_files:
+        # One %-format per row; the last truth column is the stamp clock in whole microseconds (exact, not 9 digits).
+        for stream, rows, last in zip(self._truth_files, (self._truth_rows, self._distance_rows), ("%.0f", "%.9g"),
+                                      strict=True):
+            if rows:
+                fmt = ",".join(["%.9g"] * (len(rows[0]) - 1) + [last]) + "\r\n"
+                stream.write("".join(fmt % tuple(row) for row in rows))
             stream.flush()
         self._truth_rows.clear()
         self._distance_rows.clear()

@@ -135,11 +135,12 @@ class MocapPublisher:
             self.dropped += 1
             return
         cfg = self.config
-        pos = state[0:3] + self.rng.normal(0.0, cfg.pos_noise_m, 3) if cfg.pos_noise_m > 0 else state[0:3]
-        q = state[6:10]
-        if cfg.rot_noise_rad > 0:
-            small = self.rng.normal(0.0, cfg.rot_noise_rad, 3)
-            angle = float(np.linalg.norm(small))
+        pos, q = state[0:3], state[6:10]
+        if cfg.pos_noise_m > 0 or cfg.rot_noise_rad > 0:
+            noise = self.rng.standard_normal(6)  # one draw per frame: position (3), then attitude (3)
+            pos = pos + cfg.pos_noise_m * noise[0:3]
+            small = cfg.rot_noise_rad * noise[3:6]
+            angle = math.sqrt(float(small @ small))
             if angle > 0.0:
                 q = frames.quat_multiply(q, frames.quat_from_axis_angle(small, angle))
         time_usec = self.epoch_us + round(t_s * 1e6)

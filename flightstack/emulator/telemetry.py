@@ -110,11 +110,12 @@ def odometry_message(codec: MavlinkCodec, t_s: float, state: Array) -> Any:
 def highres_imu_message(codec: MavlinkCodec, t_s: float, state: Array, acc_enu_m_s2: Array, altitude_amsl_m: float,
                         noise: ImuNoise, rng: np.random.Generator) -> Any:
     """``HIGHRES_IMU`` (#105): accelerometer, gyroscope, magnetometer and barometer in FRD with white noise."""
-    accel = specific_force_frd(state, acc_enu_m_s2) + rng.normal(0.0, noise.accel_m_s2, 3)
-    gyro = frames.flu_to_frd(state[10:13]) + rng.normal(0.0, noise.gyro_rad_s, 3)
+    white = rng.standard_normal(10)  # one draw per sample: accelerometer, gyroscope, magnetometer (3 each), baro
+    accel = specific_force_frd(state, acc_enu_m_s2) + noise.accel_m_s2 * white[0:3]
+    gyro = frames.flu_to_frd(state[10:13]) + noise.gyro_rad_s * white[3:6]
     q = frames.quat_enu_flu_to_ned_frd(state[6:10])
-    mag = frames.quat_to_rotmat(q).T @ MAG_FIELD_NED_GAUSS + rng.normal(0.0, noise.mag_gauss, 3)
-    pressure = pressure_pa(altitude_amsl_m) + rng.normal(0.0, noise.baro_pa)
+    mag = frames.quat_to_rotmat(q).T @ MAG_FIELD_NED_GAUSS + noise.mag_gauss * white[6:9]
+    pressure = pressure_pa(altitude_amsl_m) + noise.baro_pa * float(white[9])
     fields = 0x1BFF  # acc, gyro, mag (bits 0-8), abs pressure (9), pressure alt (11), temperature (12)
     return codec.mav.highres_imu_encode(_us(t_s), *map(float, accel), *map(float, gyro), *map(float, mag),
                                         pressure / 100.0, 0.0, float(altitude_amsl_m), 25.0, fields)

@@ -156,12 +156,18 @@ class PairSet:
         ndarray, shape (..., P)
             Distances, m.
         """
-        quad = self.quad_mask
         vehicles = np.asarray(vehicle_pos_enu_m, dtype=float)
-        other = np.empty((*vehicles.shape[:-2], len(self.names), 3))
-        other[..., quad, :] = vehicles[..., self.second[quad], :]
-        other[..., ~quad, :] = np.asarray(obstacle_pos_enu_m, dtype=float)[..., self.second[~quad], :]
-        return np.linalg.norm(vehicles[..., self.first, :] - other, axis=-1)
+        obstacles = np.asarray(obstacle_pos_enu_m, dtype=float)
+        first_q, second_q, first_o, second_o = self._index
+        diff = np.concatenate([vehicles[..., first_q, :] - vehicles[..., second_q, :],
+                               vehicles[..., first_o, :] - obstacles[..., second_o, :]], axis=-2)
+        return np.sqrt(np.einsum("...i,...i->...", diff, diff))
+
+    @functools.cached_property
+    def _index(self) -> tuple[IntArray, IntArray, IntArray, IntArray]:
+        """First and second indices of the quad pairs, then of the obstacle pairs (quad pairs come first)."""
+        quad = self.quad_mask
+        return self.first[quad], self.second[quad], self.first[~quad], self.second[~quad]
 
 
 class World:
