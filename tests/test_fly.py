@@ -123,3 +123,43 @@ def test_fly_command_line_help():
     out = subprocess.run([sys.executable, "-m", "flightstack", "fly", "--help"], capture_output=True, text=True,
                          check=True)
     assert "--setpoints" in out.stdout and "--kill" in out.stdout
+
+
+def test_a_stalled_emulator_keeps_honest_stamps_and_the_vehicle_flies_on(tmp_path):
+    """The emulator's loop stops for 0.3 s of wall time in flight (``stall`` fault). It catches up what it can
+    (``max_catch_up_s``) and gives up the rest, and every mocap frame it sends still carries the world's pose at
+    the frame's stamp (within 1 mm, the position noise off); the onboard process flies its mission on."""
+    from flightstack.faults.spec import FaultSpec
+
+    mission = _mission(tmp_path / "hop.yaml", vehicles=[([0.0, 0.0, 1.0], [1.5, 0.5, 1.3])], legs=2)
+    summary = fly(FlyConfig(mission_path=mission, out_dir=tmp_path / "run", emulator_args=("--mocap-noise", "0"),
+                            faults=(FaultSpec.parse("stall:at_s=14,for_s=0.3"),)))
+    assert summary["all_legs_completed"] and summary["collisions"] == 0, summary
+    assert summary["processes"] == {"emulator": 0, "v0": 0}
+    emu = json.loads((tmp_path / "run" / "emulator" / "summary.json").read_text())
+    assert [f["fault"] for f in emu["faults"]] == ["stall"]
+    assert emu["loop"]["slips"] >= 1 and 0.1 < emu["loop"]["slipped_s"] < 0.3, emu["loop"]  # 0.1 s caught up
+    onboard = json.loads((tmp_path / "run" / "vehicle0" / "onboard.json").read_text())
+    assert "failsafe" not in [p["phase"] for p in onboard["phases"]]
+    header, truth = _truth(tmp_path / "run")
+    clock = truth[:, header.index("clock_unix_us")].astype(np.int64)
+    pos = truth[:, [header.index(f"v0_pos_{a}_m") for a in "xyz"]]
+    stall_unix_us = clock[np.searchsorted(truth[:, 0], 14.0)]
+    checked = 0
+    lateness_s, after_stall = [], []
+    for sent_us, msg in read_tlog(tmp_path / "run" / "emulator" / "vehicle0_mocap.tlog"):
+        lateness_s.append((sent_us - int(msg.time_usec)) * 1e-6)  # sent (wall clock) minus stamp
+        after_stall.append(int(msg.time_usec) > stall_unix_us)
+        row = np.searchsorted(clock, int(msg.time_usec))
+        assert row < len(clock) and clock[row] == msg.time_usec, "a mocap stamp that no world state has"
+        pos_enu = np.array([msg.y, msg.x, -msg.z])  # NED -> ENU
+        assert np.all(np.abs(pos_enu - pos[row]) < 1e-3), (msg.time_usec, pos_enu, pos[row])
+        checked += abs(int(msg.time_usec) - int(stall_unix_us)) < 1_000_000
+    assert checked > 150  # the frames of the second before and after the stall, at 100 Hz
+    # Never sent before its stamp. Frames captured before the stall and queued for their latency leave after it,
+    # 0.3 s late; frames captured after it are late by at most the catch-up bound (0.1 s) and the latency, and on
+    # time again once the world has caught up: the stamps moved on by the time given up.
+    lateness_s, after_stall = np.array(lateness_s), np.array(after_stall)
+    assert lateness_s.min() >= 0.0 and lateness_s[~after_stall].max() < 0.36, lateness_s.max()
+    assert lateness_s[after_stall].max() < 0.13, lateness_s[after_stall].max()
+    assert np.median(lateness_s) < 0.02 and np.median(lateness_s[-100:]) < 0.02

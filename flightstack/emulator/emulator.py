@@ -390,6 +390,7 @@ class Emulator:
         self._unix0_us = unix_time_us()
         t0 = self.time_s
         self._anchor_sensor_clocks(self._unix0_us, t0, 0.0)
+        self._record_truth_now()
         self._tick_vehicles()
         self.ready.set()
         try:
@@ -510,6 +511,14 @@ class Emulator:
                 vehicle.handle_datagram(link, data, addr, t)
 
     # ------------------------------------------------------------------ ground truth
+    def _record_truth_now(self) -> None:
+        """A ground-truth row of the world as it is now (the loop's first and last)."""
+        t = self.time_s
+        physics = self.physics
+        obstacles = self._obstacle_positions(np.array([t])).reshape(-1, 3)
+        self._record_truth(t, np.hstack([physics.states, physics.thrusts_n]), obstacles,
+                           self.pairs.distances(physics.states[:, 0:3], obstacles))
+
     def _record_truth(self, t_s: float, bodies: Array, obstacles_m: Array, distances_m: Array) -> None:
         """One row of the ground truth at world time ``t_s``: ``bodies`` (n, 17) are the rigid-body states and motor
         thrusts, ``obstacles_m`` (m, 3) the obstacle positions, ``distances_m`` (P,) the pair distances."""
@@ -533,11 +542,7 @@ class Emulator:
         if self._closed:
             return self._summary
         self._closed = True
-        t = self.time_s
-        physics = self.physics
-        obstacles = self._obstacle_positions(np.array([t])).reshape(-1, 3)
-        self._record_truth(t, np.hstack([physics.states, physics.thrusts_n]), obstacles,
-                           self.pairs.distances(physics.states[:, 0:3], obstacles))
+        self._record_truth_now()
         self._close_sockets()
         self._flush_truth()
         for stream in self._truth_files:
