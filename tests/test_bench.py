@@ -3,6 +3,11 @@
 from __future__ import annotations
 
 import json
+import os
+import signal
+from pathlib import Path
+
+import pytest
 
 from flightstack.cli import main
 
@@ -32,3 +37,42 @@ def test_bench_nmpc_table_has_a_variant_column_only_with_variants(capsys):
 def test_bench_nmpc_rejects_an_unknown_override(capsys):
     assert main(["bench", "nmpc", "--steps", "3", "--constraints", "0", "--set", "relative_velocity=sideways"]) != 0
     assert "relative_velocity" in capsys.readouterr().err
+
+
+def _busy_processes() -> list[int]:
+    """Pids of the benchmark's busy-loop processes still running."""
+    found = []
+    for entry in Path("/proc").glob("[0-9]*"):
+        try:
+            if b"while True" in (entry / "cmdline").read_bytes():
+                found.append(int(entry.name))
+        except OSError:  # ended meanwhile
+            continue
+    return found
+
+
+@pytest.mark.slow
+def test_bench_hil_reports_every_process_with_a_busy_process_beside_the_flight(tmp_path, capsys):
+    """``bench hil`` flies through ``fly`` (separate processes over UDP) with one busy process beside it and
+    reports each process's CPU share, the loops and the verdict; the busy process is gone afterwards."""
+    mission = tmp_path / "hop.yaml"
+    vehicle = Path(__file__).resolve().parents[1] / "vehicles" / "voxl2_quad.yaml"
+    mission.write_text(f"name: hop\nduration_s: 30\nvehicle_file: {vehicle}\n"
+                       "arena: {min_m: [-4, -3, 0], max_m: [4, 3, 3]}\n"
+                       "reference: {legs: 1, hover_s: 1.0, peak_speed_m_s: 0.6}\n"
+                       "vehicles:\n  - {id: 0, start_m: [0.0, 0.0, 1.0], goal_m: [1.5, 0.5, 1.3]}\n")
+    code = main(["bench", "hil", str(mission), "--background-load", "1", "--out", str(tmp_path / "run"), "--json"])
+    report = json.loads(capsys.readouterr().out)
+    assert code == 0, report
+    assert report["mission"] == "hop" and report["background_load"] == 1
+    assert set(report["processes"]) == {"emulator", "v0"}
+    for name, process in report["processes"].items():
+        assert 0.0 < process["cpu_share"] < 2.0 and process["exit"] == 0, (name, process)
+    assert report["processes"]["v0"]["loop_hz"] > 50.0 and report["processes"]["v0"]["latency_p99_ms"] > 0.0
+    assert report["total_cpu_share"] == pytest.approx(sum(p["cpu_share"] for p in report["processes"].values()))
+    assert report["violations"] == 0 and report["all_legs_completed"] and report["all_exit_zero"]
+    assert 0.9 < report["real_time_factor"] < 1.1
+    busy = _busy_processes() if Path("/proc").is_dir() else []
+    for pid in busy:  # none should be left; clean up rather than leave a spinning process behind
+        os.kill(pid, signal.SIGKILL)
+    assert busy == []

@@ -1,5 +1,6 @@
 """The emulated autopilot and its controllers without sockets: thrust curve, mixer, rate loop signs, takeoff,
-hold, land and auto-disarm on the floor, legacy actuator setpoints."""
+hold, land and auto-disarm on the floor, legacy actuator setpoints; the emulator's generated physics against the
+batch simulator's plant."""
 
 from __future__ import annotations
 
@@ -23,19 +24,22 @@ from flightstack.emulator.autopilot import (
 from flightstack.emulator.control import Mixer, MotorModel
 from flightstack.emulator.emulator import line_mission
 from flightstack.emulator.params import ParameterStore, default_param_specs, hover_collective
-from flightstack.emulator.physics import GroundedWorld, ground_states
+from flightstack.emulator.physics import BATCH_STEPS, HARD_LANDING_M_S, VehiclePhysics, ground_states, \
+    plant_step_expression
 from flightstack.model.motors import output_from_rel_thrust, rel_thrust_from_output
-from flightstack.sim.world import World
+from flightstack.model.quadrotor import QuadrotorPlant, hover_state
 
 VEHICLE = load_vehicle(Path(__file__).resolve().parents[1] / "vehicles" / "voxl2_quad.yaml")
 
 
 class Rig:
-    """One autopilot flying one vehicle of a World with a floor, on simulated time."""
+    """One autopilot flying one vehicle of the emulator's physics (floor included), on simulated time, a batch of
+    plant steps at a time as in the emulator."""
 
     def __init__(self, **overrides: float) -> None:
-        self.world = World(line_mission(1, VEHICLE), initial_states=ground_states(np.zeros((1, 3)), [0.3], 0.0))
-        self.ground = GroundedWorld(self.world)
+        mission = line_mission(1, VEHICLE)
+        self.physics = VehiclePhysics([VEHICLE], ["v0"], ground_states(np.zeros((1, 3)), [0.3], 0.0),
+                                      plant_dt_s=mission.plant_dt_s)
         self.params = ParameterStore(default_param_specs(
             system_id=1, thrust_model_factor=VEHICLE.thrust_model_factor,
             hover_thrust=hover_collective(VEHICLE.mass_kg, VEHICLE.motor_thrust_max_n)))
@@ -45,18 +49,18 @@ class Rig:
 
     @property
     def t(self) -> float:
-        return self.world.time_s
+        return self.physics.step_count * self.physics.plant_dt_s
 
     @property
     def state(self) -> np.ndarray:
-        return self.ground.states[0]
+        return self.physics.states[0]
 
     def run(self, seconds: float, keep_alive: Setpoint | None = None) -> None:
-        for _ in range(round(seconds / self.world.plant_dt_s)):
+        for _ in range(round(seconds / (self.physics.plant_dt_s * BATCH_STEPS))):
             if keep_alive is not None:
                 keep_alive.t_s = self.t
-            self.world.set_vehicle_command(0, self.ap.step(self.t, self.state, bool(self.ground.on_ground[0])))
-            self.ground.step()
+            self.ap.update(self.t, self.state, bool(self.physics.on_ground[0]))
+            self.physics.advance([self.ap], self.t)
 
 
 def test_thrust_curve_and_its_inverse():
@@ -113,7 +117,7 @@ def test_takeoff_hold_land_and_auto_disarm():
     rig.run(4.5)
     assert rig.ap.landed and rig.state[2] == 0.0
     assert not rig.ap.armed  # COM_DISARM_LAND = 2 s after touch-down
-    assert rig.ground.impacts == []  # a soft landing
+    assert rig.physics.impacts == []  # a soft landing
 
 
 def test_actuator_setpoints_drive_the_motors_directly():
@@ -124,3 +128,38 @@ def test_actuator_setpoints_drive_the_motors_directly():
     assert rig.ap.request_mode(6, 0, rig.t) == RESULT_ACCEPTED
     rig.run(1.0, keep_alive=sp)
     assert rig.state[2] > 0.5  # 0.55 relative thrust per motor > hover (0.40)
+
+
+def test_the_emulator_plant_step_is_the_batch_simulators_plant():
+    """The generated plant step (rigid body, motor lag, RK4) against :class:`QuadrotorPlant`, from random states
+    and commands (thrusts outside the motor range included)."""
+    import casadi as ca
+
+    x, thrust, cmd = ca.SX.sym("x", 13), ca.SX.sym("t", 4), ca.SX.sym("c", 4)
+    step = ca.Function("step", [x, thrust, cmd], list(plant_step_expression(VEHICLE, 1e-3, x, thrust, cmd)))
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        state = hover_state(rng.uniform(-2, 2, 3), rng.uniform(-3, 3))
+        state[3:6] = rng.normal(0, 1, 3)
+        state[6:10] = frames.quat_normalize(state[6:10] + rng.normal(0, 0.3, 4))
+        state[10:13] = rng.normal(0, 2, 3)
+        thrusts, command = rng.uniform(0, 6, 4), rng.uniform(-1, 8, 4)
+        plant = QuadrotorPlant(VEHICLE, state[None, :], thrusts[None, :])
+        plant.step(command[None, :], 1e-3)
+        x_next, t_next = step(state, thrusts, command)
+        np.testing.assert_allclose(np.asarray(x_next).reshape(-1), plant.state[0], atol=1e-9)
+        np.testing.assert_allclose(np.asarray(t_next).reshape(-1), plant.thrusts_n[0], atol=1e-9)
+
+
+def test_a_drop_onto_the_floor_is_a_hard_landing_and_the_vehicle_rests_level():
+    rig = Rig()
+    dropped = hover_state([0.0, 0.0, 2.0], 0.3)
+    dropped[6:10] = frames.quat_multiply(dropped[6:10], frames.quat_from_axis_angle([1.0, 0.0, 0.0], 0.2))
+    rig.physics.set_state(0, dropped)
+    rig.run(1.0)  # disarmed: the motors at their minimum, the vehicle falls 2 m
+    assert len(rig.physics.impacts) == 1
+    impact = rig.physics.impacts[0]
+    assert impact.speed_m_s > HARD_LANDING_M_S and impact.tilt_rad == pytest.approx(0.2, abs=0.05)
+    assert impact.t_s == pytest.approx(math.sqrt(2 * 2.0 / 9.81), abs=0.02)
+    assert rig.state[2] == 0.0 and np.all(rig.state[3:6] == 0.0) and np.all(rig.state[10:13] == 0.0)
+    assert frames.quat_to_euler(rig.state[6:10]) == pytest.approx([0.0, 0.0, 0.3], abs=1e-9)  # level, heading kept

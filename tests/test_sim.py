@@ -411,3 +411,30 @@ def test_the_wall_deadlocks_without_detection_and_is_passed_with_it(tmp_path, de
         assert summary["goals_reached"] == 1 and summary["detour_steps"] > 0, facts
     else:
         assert summary["goals_reached"] == 0 and summary["detour_steps"] == 0, facts
+
+
+def test_a_series_of_distance_samples_counts_like_the_samples_one_by_one():
+    """SafetyMonitor.update_series (the emulator feeds a batch of plant steps at once) against update per sample:
+    the same violations, collisions, events in the same order, unsafe times and minima."""
+    from flightstack.sim.metrics import SafetyMonitor
+
+    rng = np.random.default_rng(7)
+    names = [f"p{k}" for k in range(4)]
+    one, series = SafetyMonitor(names, [1.0] * 4, [0.4] * 4), SafetyMonitor(names, [1.0] * 4, [0.4] * 4)
+    t = 0.0
+    for batch in range(40):
+        times = t + 0.001 * np.arange(1, 6)
+        t = float(times[-1])
+        dist = rng.uniform(0.3, 1.6, (5, 4)) if batch % 3 else rng.uniform(1.1, 2.0, (5, 4))
+        if batch == 7:
+            dist[2, 1] = np.nan  # a non-finite sample keeps the pair's state
+        for time_s, row in zip(times, dist, strict=True):
+            one.update(time_s, row)
+        series.update_series(times, dist)
+    assert one.violations > 10 and one.collisions > 3
+    assert (series.violations, series.collisions, series.samples) == (one.violations, one.collisions, one.samples)
+    assert [e.as_dict() for e in series.events] == [e.as_dict() for e in one.events]
+    for name in names:
+        assert series.pair_summary()[name]["unsafe_s"] == pytest.approx(one.pair_summary()[name]["unsafe_s"])
+    np.testing.assert_array_equal(series.min_distance_m, one.min_distance_m)
+    np.testing.assert_array_equal(series.min_distance_t_s, one.min_distance_t_s)
