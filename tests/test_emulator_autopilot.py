@@ -24,8 +24,13 @@ from flightstack.emulator.autopilot import (
 from flightstack.emulator.control import Mixer, MotorModel
 from flightstack.emulator.emulator import line_mission
 from flightstack.emulator.params import ParameterStore, default_param_specs, hover_collective
-from flightstack.emulator.physics import BATCH_STEPS, HARD_LANDING_M_S, VehiclePhysics, ground_states, \
-    plant_step_expression
+from flightstack.emulator.physics import (
+    BATCH_STEPS,
+    HARD_LANDING_M_S,
+    VehiclePhysics,
+    ground_states,
+    plant_step_expression,
+)
 from flightstack.model.motors import output_from_rel_thrust, rel_thrust_from_output
 from flightstack.model.quadrotor import QuadrotorPlant, hover_state
 
