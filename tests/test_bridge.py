@@ -278,16 +278,16 @@ def test_forwarded_vision_is_fused_by_the_emulated_ekf2(mission, tmp_path):
         comp = _Companion(emu.api_port)
         try:
             assert comp.run_until(lambda: comp.px4.status.system_id is not None, ready=False)
-            assert not ap.position_valid(emu.emulator.world.time_s)
+            assert not ap.position_valid(emu.emulator.time_s)
             for _ in range(30):
-                truth = emu.emulator.ground.states[0]
+                truth = emu.emulator.physics.states[0]
                 comp.px4.send(vision_odometry_message(comp.px4.codec, time_usec=int(time.time() * 1e6),
                                                       pos_enu_m=truth[0:3], q_enu_flu_wxyz=truth[6:10],
                                                       pos_std_m=0.005, angle_std_rad=0.01))
                 comp.step(ready=False)
                 time.sleep(0.02)
             assert ap.vision.fused >= 25
-            assert ap.position_valid(emu.emulator.world.time_s)
+            assert ap.position_valid(emu.emulator.time_s)
             # The same pose sent as ENU numbers in a NED frame fails the innovation gate, as on PX4.
             before = ap.vision.rejected["innovation"]
             wrong = vision_odometry_message(comp.px4.codec, time_usec=1, pos_enu_m=[3.0, -5.0, 1.0],
@@ -366,7 +366,10 @@ def _recover_from_a_tumble(vehicle, setpoint_mode: str, even_split: bool = False
     from flightstack.control.reference import MinimumJerkReference
     from flightstack.emulator.autopilot import KIND_ATTITUDE
     from flightstack.model.quadrotor import QuadrotorPlant
+    from flightstack.onboard import OnboardConfig
     from flightstack.sim.run import make_controller
+
+    lookahead_s = OnboardConfig.__dataclass_fields__["rate_lookahead_s"].default  # what the onboard process flies
 
     mission = line_mission(1, vehicle)
     nmpc = make_controller(mission.vehicles[0], mission)
@@ -393,7 +396,7 @@ def _recover_from_a_tumble(vehicle, setpoint_mode: str, even_split: bool = False
         elif attitude is not None:
             ap.set_setpoint(Setpoint(KIND_ATTITUDE, t, q_enu_flu=attitude, thrust=conv.collective(thrusts)))
         else:
-            ap.set_setpoint(Setpoint(KIND_BODY_RATE, t, rates_frd=body_rates_frd(out.predicted_states, 0.1, 0.02),
+            ap.set_setpoint(Setpoint(KIND_BODY_RATE, t, rates_frd=body_rates_frd(out.predicted_states, 0.1, lookahead_s),
                                      thrust=conv.collective(thrusts)))
         for j in range(10):
             plant.step(ap.step(t + j * 0.001, plant.state[0], False)[None, :], 0.001)

@@ -82,7 +82,7 @@ def test_mavsdk_connects_arms_and_climbs_with_rate_setpoints(mission, tmp_path):
 
     with running_emulator(mission, tmp_path) as handle:
         asyncio.run(scenario(handle))
-        truth = handle.emulator.ground.states[0]
+        truth = handle.emulator.physics.states[0]
     assert truth[2] > 1.0, f"ground truth altitude {truth[2]:.2f} m: the vehicle did not climb"
     assert abs(truth[0]) < 0.5 and abs(truth[1]) < 0.5  # zero rates: straight up
     assert (tmp_path / "ground_truth.csv").stat().st_size > 0
@@ -117,7 +117,7 @@ def test_mavsdk_offboard_refused_without_a_counted_setpoint_stream(mission, tmp_
         assert autopilot.setpoint is None
     counters = handle.summary["vehicle_counters"]["v0"]
     assert counters["actuator_targets_ignored"] > 0
-    assert handle.emulator.ground.states[0][2] == pytest.approx(0.0, abs=1e-6)  # still on the floor
+    assert handle.emulator.physics.states[0][2] == pytest.approx(0.0, abs=1e-6)  # still on the floor
 
 
 def test_mavsdk_sees_the_failsafe_when_its_stream_stops(mission, tmp_path):

@@ -146,13 +146,13 @@ def test_offboard_needs_a_stream_climbs_and_fails_safe(mission, tmp_path):
         ack = command(conn, MAV.MAV_CMD_DO_SET_MODE, 1.0, 6.0, 0.0)
         assert ack.result == MAV.MAV_RESULT_TEMPORARILY_REJECTED  # no setpoint stream yet
         stream_rates(conn, 0.3, 0.1)  # setpoints act only in OFFBOARD: the vehicle must stay on the floor
-        assert handle.emulator.ground.states[0][2] == pytest.approx(0.0, abs=1e-6)
+        assert handle.emulator.physics.states[0][2] == pytest.approx(0.0, abs=1e-6)
         conn.set_mode("OFFBOARD")  # mavutil's own PX4 mode mapping (param1 = 29, target component 0)
         ack = wait_for(conn, "COMMAND_ACK", lambda m: m.command == MAV.MAV_CMD_DO_SET_MODE, 1.5)
         assert ack.result == MAV.MAV_RESULT_ACCEPTED
         assert wait_for(conn, "HEARTBEAT", lambda m: m.custom_mode == OFFBOARD_MODE, 1.0) is not None
         stream_rates(conn, 1.2, 0.6)
-        climbed_m = handle.emulator.ground.states[0][2]
+        climbed_m = handle.emulator.physics.states[0][2]
         assert climbed_m > 1.0
         lpos = wait_for(conn, "LOCAL_POSITION_NED", lambda m: m.z < -0.8, timeout_s=1.0)
         assert lpos is not None and lpos.vz < 0.0  # NED: up is negative z

@@ -151,14 +151,14 @@ def _emulate(mission, tmp_path, faults, seconds, *, listen_api=False):
     emulator = Emulator(mission, cfg, run_dir=tmp_path / "emu")
     emulator.start()
     try:
-        while emulator.world.time_s < seconds:
+        while emulator.time_s < seconds:
             for k, receiver in enumerate(receivers):
                 for data, _ in receiver.receive():
                     for msg in codec.decode(data).messages:
                         frames[k].append(decode_mocap_pose(msg))
             if api is not None:
                 for data, _ in api.receive():
-                    api_messages += [(emulator.world.time_s, m) for m in codec.decode(data).messages]
+                    api_messages += [(emulator.time_s, m) for m in codec.decode(data).messages]
             time.sleep(0.002)
     finally:
         summary = emulator.stop()
@@ -218,7 +218,7 @@ def test_emulator_ground_truth_is_on_disk_while_it_runs(mission, tmp_path):
     emulator = Emulator(mission, cfg, run_dir=tmp_path)
     emulator.start()
     try:
-        while emulator.world.time_s < 1.3:
+        while emulator.time_s < 1.3:
             time.sleep(0.01)
         with (tmp_path / "ground_truth.csv").open() as stream:
             rows = list(csv.reader(stream))

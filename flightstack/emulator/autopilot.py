@@ -38,7 +38,6 @@ from flightstack.config import VehicleConfig
 from flightstack.emulator.control import (
     RATE_LOOP_STATE_SIZE,
     PositionGains,
-    attitude_rates_frd,
     compiled_rate_loop,
     inner_command,
     position_control,
@@ -192,6 +191,9 @@ class Autopilot:
         self._mode_yaw_rad = self.home_yaw_rad
         self._rate_sp_frd = np.zeros(3)
         self._collective = 0.0
+        self._q_sp: Array | None = None  # attitude setpoint of the outer loops (None: rates commanded directly)
+        self._yaw_rate_ff_frd = 0.0
+        self._last_outer_s: float | None = None
         self._step_count = 0
         self.params_changed()
 
@@ -201,8 +203,6 @@ class Autopilot:
         p = self.params
         #: The rate loop's parameter vector (``THR_MDL_FAC`` and the ``MC_*RATE_*`` gains).
         self.rate_params = rate_loop_params(p)
-        self._att_gains = np.array([p["MC_ROLL_P"], p["MC_PITCH_P"], p["MC_YAW_P"]])
-        self._rate_max = np.radians([p["MC_ROLLRATE_MAX"], p["MC_PITCHRATE_MAX"], p["MC_YAWRATE_MAX"]])
         xy_p, z_p = p["MPC_XY_P"], p["MPC_Z_P"]
         xy_v, z_v = p["MPC_XY_VEL_P_ACC"], p["MPC_Z_VEL_P_ACC"]
         self._pos_gains = PositionGains(
@@ -391,6 +391,7 @@ class Autopilot:
                                          rel_thrust=sp.rel_thrust, landed=self.landed)
             return True
         if sp.kind == KIND_BODY_RATE:
+            self._q_sp = None
             self._rate_sp_frd = sp.rates_frd
             self._collective = sp.thrust
             self.command = inner_command(armed=True, actuator=False, rate_sp_frd=sp.rates_frd, collective=sp.thrust,
@@ -461,7 +462,8 @@ class Autopilot:
             if self.armed:
                 self._outer_loops(now_s)
             self.command = inner_command(armed=self.armed, actuator=False, rate_sp_frd=self._rate_sp_frd,
-                                         collective=self._collective, rel_thrust=np.zeros(4), landed=self.landed)
+                                         collective=self._collective, rel_thrust=np.zeros(4), landed=self.landed,
+                                         q_sp_enu_flu=self._q_sp, yaw_rate_ff_frd=self._yaw_rate_ff_frd)
         return self.command
 
     def step(self, now_s: float, state: Array, on_ground: bool) -> Array:
@@ -487,7 +489,7 @@ class Autopilot:
             self.update(now_s, state, on_ground)
         self._step_count += 1
         rate_loop = compiled_rate_loop(self.vehicle, self.plant_dt_s)
-        thrust, memory = rate_loop(self.rate_memory, self.command, state[10:13], self.rate_params)
+        thrust, memory = rate_loop(self.rate_memory, self.command, state, self.rate_params)
         self.rate_memory = memory.reshape(-1).copy()
         return thrust.reshape(-1).copy()
 
@@ -541,21 +543,24 @@ class Autopilot:
             self._disarm("no takeoff")
 
     def _outer_loops(self, now_s: float) -> None:
-        """Attitude and position control of the active mode: sets the rate setpoint and the collective."""
+        """Position control of the active mode: sets the attitude setpoint (the attitude loop runs in the rate
+        loop, at every plant step) and the collective."""
         state = self.state
-        pos, vel, q = state[0:3], state[3:6], state[6:10]
+        pos, vel = state[0:3], state[3:6]
         sp = self.setpoint
         target = self._mode_target_enu_m
         idle = False
+        period_s = self.plant_dt_s * OUTER_LOOP_DIVIDER if self._last_outer_s is None else now_s - self._last_outer_s
+        self._last_outer_s = now_s
+        self._yaw_rate_ff_frd = 0.0
         if self.mode == MODE_OFFBOARD and sp is not None:
             if sp.kind == KIND_ATTITUDE and sp.q_enu_flu is not None:
-                self._rate_sp_frd = attitude_rates_frd(q, sp.q_enu_flu, self._att_gains, self._rate_max,
-                                                       float(sp.rates_frd[2]))
+                self._q_sp, self._yaw_rate_ff_frd = sp.q_enu_flu, float(sp.rates_frd[2])
                 self._collective = sp.thrust
                 return
             yaw = sp.yaw_enu_rad if sp.yaw_enu_rad is not None else self._mode_yaw_rad
             if sp.yaw_enu_rad is None and sp.yaw_rate_enu_rad_s is not None:
-                self._mode_yaw_rad += sp.yaw_rate_enu_rad_s * self.plant_dt_s
+                self._mode_yaw_rad += sp.yaw_rate_enu_rad_s * period_s
                 yaw = self._mode_yaw_rad
             collective, q_sp = position_control(pos, vel, sp.pos_enu_m, sp.vel_enu_m_s, sp.acc_enu_m_s2, yaw,
                                                 self._pos_gains)
@@ -591,8 +596,7 @@ class Autopilot:
             collective, q_sp = position_control(pos, vel, target, None, None, self._mode_yaw_rad, self._pos_gains)
             idle = self.landed
         if idle:
-            self._rate_sp_frd = np.zeros(3)
-            self._collective = 0.0
+            self._q_sp, self._rate_sp_frd, self._collective = None, np.zeros(3), 0.0
             return
-        self._rate_sp_frd = attitude_rates_frd(q, q_sp, self._att_gains, self._rate_max)
+        self._q_sp = q_sp
         self._collective = collective

@@ -6,10 +6,10 @@ These are small stand-ins for PX4's ``mc_rate_control``, ``control_allocator``, 
 - :class:`MotorModel`: PX4's relative thrust -> newtons through the curves of :mod:`flightstack.model.motors`.
 - :class:`Mixer`: normalized collective + FRD torque -> per-motor relative thrust, PX4 quad-X order, with
   roll/pitch-before-yaw desaturation and motor saturation.
-- :func:`rate_loop_expression`: PID per FRD axis (``MC_*RATE_P/I/D/FF/K``, integrator limits), the mixer and
-  the thrust curve, one plant step, as CasADi expressions; :func:`compiled_rate_loop` is it in generated C (the
+- :func:`rate_loop_expression`: the attitude loop (quaternion error -> body-rate setpoint, ``MC_*_P``,
+  ``MC_*RATE_MAX``), the rate PID per FRD axis (``MC_*RATE_P/I/D/FF/K``, integrator limits), the mixer and the
+  thrust curve, one plant step, as CasADi expressions; :func:`compiled_rate_loop` is it in generated C (the
   emulator's physics runs the same expressions fused with the plant, :mod:`flightstack.emulator.physics`).
-- :func:`attitude_rates_frd`: quaternion attitude error -> body-rate setpoint (``MC_*_P``, ``MC_*RATE_MAX``).
 - :func:`position_control`: position/velocity -> collective and attitude setpoint (``MPC_*``).
 
 Inside, world vectors are ENU and body vectors FLU, except the rate loop, which works in FRD like PX4.
@@ -172,10 +172,10 @@ class Mixer:
 #: set (1) and whether the mixer saturated in the previous step (1).
 RATE_LOOP_STATE_SIZE = 8
 #: The command the flight logic hands the rate loop (:func:`inner_command`).
-INNER_COMMAND_SIZE = 11
+INNER_COMMAND_SIZE = 17
 #: The rate loop's parameters (:func:`rate_loop_params`): ``THR_MDL_FAC``, then ``P, I, D, FF, K`` and the
-#: integrator limit, each per FRD axis.
-RATE_PARAM_SIZE = 19
+#: integrator limit, each per FRD axis, then the attitude gains ``MC_*_P`` and the rate limits (rad/s).
+RATE_PARAM_SIZE = 25
 _RATE_PARAM_NAMES = (("MC_ROLLRATE_P", "MC_PITCHRATE_P", "MC_YAWRATE_P"),
                      ("MC_ROLLRATE_I", "MC_PITCHRATE_I", "MC_YAWRATE_I"),
                      ("MC_ROLLRATE_D", "MC_PITCHRATE_D", "MC_YAWRATE_D"),
@@ -186,11 +186,15 @@ _RATE_PARAM_NAMES = (("MC_ROLLRATE_P", "MC_PITCHRATE_P", "MC_YAWRATE_P"),
 
 def rate_loop_params(params: Mapping[str, float]) -> Array:
     """The rate loop's parameter vector from the autopilot's parameters, shape (RATE_PARAM_SIZE,)."""
-    return np.array([params["THR_MDL_FAC"], *(params[name] for group in _RATE_PARAM_NAMES for name in group)])
+    attitude = [params["MC_ROLL_P"], params["MC_PITCH_P"], params["MC_YAW_P"]]
+    rate_max = np.radians([params["MC_ROLLRATE_MAX"], params["MC_PITCHRATE_MAX"], params["MC_YAWRATE_MAX"]])
+    return np.array([params["THR_MDL_FAC"], *(params[name] for group in _RATE_PARAM_NAMES for name in group),
+                     *attitude, *rate_max])
 
 
 def inner_command(*, armed: bool, actuator: bool, rate_sp_frd: ArrayLike, collective: float,
-                  rel_thrust: ArrayLike, landed: bool) -> Array:
+                  rel_thrust: ArrayLike, landed: bool, q_sp_enu_flu: ArrayLike | None = None,
+                  yaw_rate_ff_frd: float = 0.0) -> Array:
     """The command vector of the rate loop, shape (INNER_COMMAND_SIZE,); non-finite entries become 0.
 
     Parameters
@@ -207,16 +211,39 @@ def inner_command(*, armed: bool, actuator: bool, rate_sp_frd: ArrayLike, collec
         Relative thrust per motor for ``actuator``.
     landed : bool
         The integrators are frozen on the ground.
+    q_sp_enu_flu : array_like, shape (4,), optional
+        An attitude setpoint (FLU -> ENU): the attitude loop turns it into the rate setpoint at every plant step,
+        plus ``yaw_rate_ff_frd`` (rad/s) about the FRD z axis; ``rate_sp_frd`` is then not used.
     """
+    q_sp = [1.0, 0.0, 0.0, 0.0] if q_sp_enu_flu is None else np.asarray(q_sp_enu_flu, dtype=float).reshape(4).tolist()
     values = [float(armed), float(actuator), *np.asarray(rate_sp_frd, dtype=float).reshape(3).tolist(),
-              float(collective), *np.asarray(rel_thrust, dtype=float).reshape(4).tolist(), float(landed)]
+              float(collective), *np.asarray(rel_thrust, dtype=float).reshape(4).tolist(), float(landed),
+              float(q_sp_enu_flu is not None), *q_sp, float(yaw_rate_ff_frd)]
     return np.array([v if math.isfinite(v) else 0.0 for v in values])
 
 
-def rate_loop_expression(vehicle: VehicleConfig, plant_dt_s: float, memory: Any, command: Any, omega_flu: Any,
+def _attitude_rates_frd(q_enu_flu: Any, q_sp_enu_flu: Any, gains: Any, rate_max: Any, yaw_rate_ff: Any,
+                        signs: Any) -> Any:
+    """Body-rate setpoint (FRD) that turns ``q`` towards ``q_sp``: P control on the body-frame quaternion error."""
+    import casadi as ca
+
+    w, x, y, z = q_enu_flu[0], q_enu_flu[1], q_enu_flu[2], q_enu_flu[3]
+    sw, sx, sy, sz = q_sp_enu_flu[0], q_sp_enu_flu[1], q_sp_enu_flu[2], q_sp_enu_flu[3]
+    # conj(q) ⊗ q_sp
+    ew = w * sw + x * sx + y * sy + z * sz
+    err = ca.vertcat(w * sx - x * sw - y * sz + z * sy, w * sy + x * sz - y * sw - z * sx,
+                     w * sz - x * sy + y * sx - z * sw)
+    err = ca.if_else(ew < 0.0, -err, err)
+    rates = signs * (2.0 * gains * err) + ca.vertcat(0.0, 0.0, yaw_rate_ff)
+    return ca.fmin(ca.fmax(rates, -rate_max), rate_max)
+
+
+def rate_loop_expression(vehicle: VehicleConfig, plant_dt_s: float, memory: Any, command: Any, state: Any,
                          params: Any) -> tuple[Any, Any]:
     """One step of PX4's rate loop, mixer and thrust curve as CasADi expressions.
 
+    With an attitude setpoint, the rate setpoint is ``2 MC_*_P q_err[1:4]`` (the body-frame quaternion error, on
+    its short side), in FRD, plus the yaw-rate feed-forward, clipped to the rate limits. Then
     ``torque = K (P e + I_int - D d(omega)/dt) + FF omega_sp`` per FRD axis; the integral of ``K I e`` is bounded
     by the integrator limit and frozen while the mixer saturated in the previous step or the vehicle is landed.
     Disarmed, the motors get their minimum thrust and the memory is cleared; with actuator setpoints the relative
@@ -230,8 +257,8 @@ def rate_loop_expression(vehicle: VehicleConfig, plant_dt_s: float, memory: Any,
         Step, s.
     memory : casadi.SX, shape (RATE_LOOP_STATE_SIZE,)
     command : casadi.SX, shape (INNER_COMMAND_SIZE,)
-    omega_flu : casadi.SX, shape (3,)
-        Body rates, FLU, rad/s.
+    state : casadi.SX, shape (13,)
+        Rigid-body state (the attitude and the body rates, FLU, are used).
     params : casadi.SX, shape (RATE_PARAM_SIZE,)
 
     Returns
@@ -244,11 +271,17 @@ def rate_loop_expression(vehicle: VehicleConfig, plant_dt_s: float, memory: Any,
     import casadi as ca
 
     motors = MotorModel.for_vehicle(vehicle)
-    armed, actuator, rate_sp, collective = command[0], command[1], command[2:5], command[5]
-    rel_direct, landed = command[6:10], command[10]
+    armed, actuator, collective = command[0], command[1], command[5]
+    rel_direct, landed, attitude_mode, q_sp, yaw_ff = command[6:10], command[10], command[11], command[12:16], \
+        command[16]
     integral, prev_rate, has_prev, saturated = memory[0:3], memory[3:6], memory[6], memory[7]
-    p_gain, i_gain, d_gain, ff_gain, k_gain, int_lim = (params[1 + 3 * j:4 + 3 * j] for j in range(6))
-    rate = ca.DM(frames.FLU_TO_FRD_SIGNS) * omega_flu
+    p_gain, i_gain, d_gain, ff_gain, k_gain, int_lim, att_gain, rate_max = (params[1 + 3 * j:4 + 3 * j]
+                                                                            for j in range(8))
+    signs = ca.DM(frames.FLU_TO_FRD_SIGNS)
+    rate_sp = ca.if_else(attitude_mode > 0.5,
+                         _attitude_rates_frd(state[6:10], q_sp, att_gain, rate_max, yaw_ff, signs),
+                         command[2:5])
+    rate = signs * state[10:13]
     err = rate_sp - rate
     rate_dot = ca.if_else(has_prev > 0.5, (rate - prev_rate) / plant_dt_s, ca.DM.zeros(3))
     torque = k_gain * (p_gain * err - d_gain * rate_dot) + integral + ff_gain * rate_sp
@@ -277,50 +310,21 @@ def compiled_rate_loop(vehicle: VehicleConfig, plant_dt_s: float) -> Callable[..
     Returns
     -------
     callable
-        ``f(memory (8,), command (11,), omega_flu (3,), params (19,)) -> [motor_thrust_n (4, 1), memory (8, 1)]``;
+        ``f(memory (8,), command (17,), state (13,), params (25,)) -> [motor_thrust_n (4, 1), memory (8, 1)]``;
         the outputs are buffers overwritten by the next call.
     """
     import casadi as ca
 
     def make() -> Any:
         memory, command = ca.SX.sym("memory", RATE_LOOP_STATE_SIZE), ca.SX.sym("command", INNER_COMMAND_SIZE)
-        omega, params = ca.SX.sym("omega", 3), ca.SX.sym("params", RATE_PARAM_SIZE)
-        thrust, memory_next = rate_loop_expression(vehicle, plant_dt_s, memory, command, omega, params)
-        return ca.Function("fs_emu_rate_loop", [memory, command, omega, params], [thrust, memory_next])
+        state, params = ca.SX.sym("state", 13), ca.SX.sym("params", RATE_PARAM_SIZE)
+        thrust, memory_next = rate_loop_expression(vehicle, plant_dt_s, memory, command, state, params)
+        return ca.Function("fs_emu_rate_loop", [memory, command, state, params], [thrust, memory_next])
 
     fn, _ = build_function(make, rate_loop_key(vehicle, plant_dt_s), "fs_emu_rate_loop",
-                           [(RATE_LOOP_STATE_SIZE, 1), (INNER_COMMAND_SIZE, 1), (3, 1), (RATE_PARAM_SIZE, 1)],
+                           [(RATE_LOOP_STATE_SIZE, 1), (INNER_COMMAND_SIZE, 1), (13, 1), (RATE_PARAM_SIZE, 1)],
                            [(4, 1), (RATE_LOOP_STATE_SIZE, 1)])
     return fn
-
-
-def attitude_rates_frd(q_enu_flu: Array, q_sp_enu_flu: Array, gains_rpy: Array, rate_max_rad_s: Array,
-                       yaw_rate_ff_frd: float = 0.0) -> Array:
-    """Body-rate setpoint that turns the attitude towards the setpoint (quaternion error, P control).
-
-    Parameters
-    ----------
-    q_enu_flu, q_sp_enu_flu : ndarray, shape (4,)
-        Current and desired attitude, FLU -> ENU.
-    gains_rpy : ndarray, shape (3,)
-        ``MC_ROLL_P``, ``MC_PITCH_P``, ``MC_YAW_P``, 1/s.
-    rate_max_rad_s : ndarray, shape (3,)
-        Rate limits per axis, rad/s.
-    yaw_rate_ff_frd : float
-        Yaw-rate feed-forward (FRD), rad/s.
-
-    Returns
-    -------
-    ndarray, shape (3,)
-        Rate setpoint, FRD, rad/s.
-    """
-    q_err = frames.quat_multiply(frames.quat_conjugate(q_enu_flu), q_sp_enu_flu)  # body-frame error
-    if q_err[0] < 0.0:
-        q_err = -q_err
-    rates_flu = 2.0 * gains_rpy * q_err[1:4]
-    rates_frd = frames.flu_to_frd(rates_flu)
-    rates_frd[2] += yaw_rate_ff_frd
-    return np.clip(rates_frd, -rate_max_rad_s, rate_max_rad_s)
 
 
 @dataclass(frozen=True)

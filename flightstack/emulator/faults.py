@@ -85,7 +85,7 @@ class VehicleFaults:
                     spec if spec is not None else "(fault clock starts)", t_s)
 
     def update(self, t_s: float) -> None:
-        """Advance the faults to world time ``t_s`` (called before every physics step)."""
+        """Advance the faults to world time ``t_s`` (called before every batch of physics steps)."""
         if self.takeoff_s is None and self.vehicle.autopilot.has_taken_off:
             self.takeoff_s = t_s
             self._event(None, "takeoff", t_s)

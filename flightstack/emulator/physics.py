@@ -159,7 +159,7 @@ def _step_expression(vehicle: VehicleConfig, dt_s: float, floor_z_m: float, z: A
     import casadi as ca
 
     x, thrust, memory, on_ground = z[_X], z[_THRUST], z[_MEMORY], z[_ON_GROUND]
-    thrust_cmd, memory_next = rate_loop_expression(vehicle, dt_s, memory, command, x[10:13], params)
+    thrust_cmd, memory_next = rate_loop_expression(vehicle, dt_s, memory, command, x, params)
     x_free, thrust_next = plant_step_expression(vehicle, dt_s, x, thrust, thrust_cmd)
     x_next, below = _floor_contact(x_free, floor_z_m)
     touch_down = ca.logic_and(below, on_ground < 0.5)
