@@ -396,8 +396,8 @@ def _recover_from_a_tumble(vehicle, setpoint_mode: str, even_split: bool = False
         elif attitude is not None:
             ap.set_setpoint(Setpoint(KIND_ATTITUDE, t, q_enu_flu=attitude, thrust=conv.collective(thrusts)))
         else:
-            ap.set_setpoint(Setpoint(KIND_BODY_RATE, t, rates_frd=body_rates_frd(out.predicted_states, 0.1, lookahead_s),
-                                     thrust=conv.collective(thrusts)))
+            rates = body_rates_frd(out.predicted_states, 0.1, lookahead_s)
+            ap.set_setpoint(Setpoint(KIND_BODY_RATE, t, rates_frd=rates, thrust=conv.collective(thrusts)))
         for j in range(10):
             plant.step(ap.step(t + j * 0.001, plant.state[0], False)[None, :], 0.001)
         q = plant.state[0, 6:10]
