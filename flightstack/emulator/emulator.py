@@ -270,8 +270,8 @@ class Emulator:
         self._faults = [VehicleFaults(self.vehicles[k], specs, lambda vid: self.physics.states[ids.index(vid)])
                         for k, specs in sorted(faults_by_vehicle(cfg.faults, ids).items())]
         #: ``stall`` faults not fired yet (world time, wall seconds), soonest first.
-        self._stalls = sorted((float(f.at_s), float(f.for_s)) for f in cfg.faults if f.kind == "stall")
-        self._stall_events: list[dict[str, float]] = []
+        self._stalls = sorted((float(f.at_s), float(f.for_s), str(f)) for f in cfg.faults if f.kind == "stall")
+        self._stall_events: list[dict[str, Any]] = []
         for faults in self._faults:
             if faults.vehicle.mocap is not None:
                 faults.vehicle.mocap.frame_filter = faults.mocap_frame
@@ -454,9 +454,10 @@ class Emulator:
         t = self.time_s
         physics = self.physics
         if self._stalls and t >= self._stalls[0][0]:
-            _, wall_s = self._stalls.pop(0)
+            _, wall_s, spec = self._stalls.pop(0)
             log.warning("fault injection: the emulator loop stalls for %.3f s at world time %.3f s", wall_s, t)
-            self._stall_events.append({"t_world_s": t, "stall_s": wall_s})
+            self._stall_events.append({"fault": spec, "event": "fired", "t_world_s": t, "t_unix_s": time.time(),
+                                       "stall_s": wall_s})
             time.sleep(wall_s)
         for faults in self._faults:
             faults.update(t)
@@ -613,7 +614,7 @@ class Emulator:
         }
         if self._faults or self._stall_events:
             out["faults"] = [{"vehicle": f.vehicle.name, **event} for f in self._faults for event in f.events]
-            out["faults"] += [{"fault": "stall", "event": "fired", **event} for event in self._stall_events]
+            out["faults"] += self._stall_events
         return out
 
 

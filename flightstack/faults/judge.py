@@ -41,6 +41,7 @@ __all__ = [
     "Verdict",
     "check_counter",
     "check_emulator_counter",
+    "check_emulator_loop",
     "check_ended_within",
     "check_hard_landing",
     "check_mode",
@@ -247,7 +248,10 @@ def fault_evidence(run: Run, spec: FaultSpec) -> str | None:
                       and e.get("event") in ("start", "fired")), None)
         if event is None:
             return None
-        assert spec.vehicle is not None
+        if spec.vehicle is None:  # the emulator's own (stall)
+            loop = (run.emulator.get("loop") or {}) if run.emulator else {}
+            return (f"{spec.kind} at world time {event['t_world_s']:.1f} s; {loop.get('slipped_s', 0.0):.3f} s "
+                    f"given up in {loop.get('slips', 0)} slip(s)")
         t0 = run.mission_t0(spec.vehicle)
         if t0 is None or event.get("t_unix_s") is None:
             return f"{spec.kind} at world time {event['t_world_s']:.1f} s (no mission start)"
@@ -298,6 +302,14 @@ def check_emulator_counter(vehicle_id: int, key: str, op: str, value: float, lab
     def check(run: Run) -> CheckResult:
         seen = _value(run.emulator, ("vehicle_counters", vehicle_name(vehicle_id), key))
         return CheckResult(_OPS[op](seen, value), f"{vehicle_name(vehicle_id)} {label} {seen:g}")
+    return check
+
+
+def check_emulator_loop(key: str, op: str, value: float, label: str) -> Check:
+    """A figure of the emulator's loop (its summary's ``loop``, absent = 0) compared with ``value``."""
+    def check(run: Run) -> CheckResult:
+        seen = _value(run.emulator, ("loop", key))
+        return CheckResult(_OPS[op](seen, value), f"emulator {label} {seen:g}")
     return check
 
 

@@ -289,6 +289,16 @@ SCENARIOS: tuple[Scenario, ...] = (
                       reasons={"v0": ("link_lost_final",), "v1": ("link_lost_final",)},
                       checks=(j.check_ended_within(0, _KILL_EMULATOR, 16.0),
                               j.check_ended_within(1, _KILL_EMULATOR, 16.0)))),
+    # ------------------------------------------------------------------------------------------ host
+    Scenario(
+        "emulator-stall", "host", "The emulator's loop stops for 0.3 s of wall time at world time 14 s, with both "
+        "vehicles in the air (an overloaded or suspended host).", ("stall:at_s=14,for_s=0.3",),
+        "The world catches up 0.1 s and gives up the other 0.2 s (logged, counted); every stamp it sends moves on "
+        "with it, so the onboard estimators see late mocap, not a lost one, and neither vehicle fails safe. "
+        + _NORMAL,
+        _nominal(j.check_emulator_loop("slips", ">=", 1, "slips"),
+                 j.check_emulator_loop("slipped_s", "<", 0.3, "seconds given up"),
+                 j.check_phase(0, "failsafe", present=False), j.check_phase(1, "failsafe", present=False))),
     # ------------------------------------------------------------------------------------------ combined
     Scenario("baseline-lab", "none", "No fault (the reference run of missions/lab_demo.yaml, three vehicles).", (),
              "Every vehicle flies its 4 legs and lands; no barrier violation, no collision; every process exits 0 "
