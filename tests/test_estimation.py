@@ -342,3 +342,58 @@ def test_estimate_never_raises(hovering: Estimator, monkeypatch: pytest.MonkeyPa
 def test_config_is_validated(key: str, value: object) -> None:
     with pytest.raises(ConfigError, match=re.escape(f"estimator.{key}")):
         EstimatorConfig(**{key: value})
+
+
+def test_the_generated_imu_step_and_mocap_update_are_the_kalman_filters():
+    """The estimator's generated C steps against filterpy's predict and update on the same matrices (the
+    error-state transition written out here once more, as the reference)."""
+    from filterpy.kalman import predict as kf_predict
+    from filterpy.kalman import update as kf_update
+
+    from flightstack.estimation.ekf_steps import imu_step, mocap_update
+
+    rng = np.random.default_rng(11)
+
+    def skew(v):
+        return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+    for _ in range(10):
+        x = np.concatenate([rng.normal(0, 1, 6), frames.quat_normalize(rng.normal(0, 1, 4)), rng.normal(0, 0.01, 6)])
+        root = rng.normal(0, 0.05, (15, 15))
+        cov = root @ root.T + 1e-4 * np.eye(15)
+        u0, u1 = rng.normal(0, 2, 6), rng.normal(0, 2, 6)
+        dt, q_rate = 0.01, rng.uniform(1e-6, 1e-3, 15)
+        x_c, cov_c = imu_step(x, cov, u0, u1, dt, q_rate)
+        u = 0.5 * (u0 + u1)
+        f, w = u[0:3] - x[13:16], u[3:6] - x[10:13]
+        rot = frames.quat_to_rotmat(x[6:10])
+        fmat = np.eye(15)
+        fmat[0:3, 3:6] = np.eye(3) * dt
+        fmat[3:6, 6:9] = -(rot @ skew(f)) * dt
+        fmat[3:6, 12:15] = -rot * dt
+        fmat[6:9, 6:9] = np.eye(3) - skew(w * dt)
+        fmat[6:9, 9:12] = -np.eye(3) * dt
+        _, cov_ref = kf_predict(np.zeros(15), cov, fmat, np.diag(q_rate * dt))
+        np.testing.assert_allclose(cov_c, cov_ref, rtol=1e-9, atol=1e-12)
+        acc = rot @ f - np.array([0.0, 0.0, 9.81])
+        np.testing.assert_allclose(x_c[0:6], np.concatenate([x[0:3] + x[3:6] * dt + 0.5 * acc * dt * dt,
+                                                              x[3:6] + acc * dt]), atol=1e-12)
+        dq = frames.quat_from_axis_angle(w * dt, float(np.linalg.norm(w * dt)))
+        q_ref = frames.quat_multiply(x[6:10], dq)
+        np.testing.assert_allclose(x_c[6:10], q_ref / np.linalg.norm(q_ref), atol=1e-12)
+        # The update: a pose near the state, innovation, gate distances, Joseph-form correction.
+        pos = x[0:3] + rng.normal(0, 0.01, 3)
+        q_meas = frames.quat_multiply(x[6:10], frames.quat_from_axis_angle(rng.normal(0, 1, 3), 0.01))
+        r_diag = np.array([4e-6] * 3 + [3.6e-5] * 3)
+        x_u, cov_u, residual, d2_pos, d2_att = mocap_update(x, cov, pos, q_meas, r_diag)
+        h = np.zeros((6, 15))
+        h[0:3, 0:3] = np.eye(3)
+        h[3:6, 6:9] = np.eye(3)
+        dx, cov_ref = kf_update(np.zeros(15), cov, residual, np.diag(r_diag), h)
+        np.testing.assert_allclose(cov_u, 0.5 * (cov_ref + cov_ref.T), rtol=1e-7, atol=1e-12)
+        np.testing.assert_allclose(x_u[0:6], x[0:6] + dx[0:6], atol=1e-12)
+        np.testing.assert_allclose(x_u[10:16], x[10:16] + dx[9:15], atol=1e-12)
+        np.testing.assert_allclose(residual[0:3], pos - x[0:3], atol=1e-15)
+        s = h @ cov @ h.T + np.diag(r_diag)
+        assert d2_pos == pytest.approx(residual[0:3] @ np.linalg.solve(s[0:3, 0:3], residual[0:3]), rel=1e-9)
+        assert d2_att == pytest.approx(residual[3:6] @ np.linalg.solve(s[3:6, 3:6], residual[3:6]), rel=1e-9)

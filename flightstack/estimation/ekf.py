@@ -5,9 +5,11 @@ Design
 *Nominal state* (16): position ``p`` and velocity ``v`` (ENU, m, m/s), attitude ``q`` (FLU -> ENU, ``[w, x, y, z]``)
 and two auxiliary 3-vectors whose meaning depends on the process model (below). *Error state* (15), the Kalman
 filter's: ``[dp, dv, dtheta, daux1, daux2]`` with the attitude error a small rotation in the body frame,
-``q_true = q ⊗ exp(dtheta)``. The covariance predict and update are filterpy's (:func:`filterpy.kalman.predict`,
-:func:`filterpy.kalman.update`, Joseph form); after each update the error is injected into the nominal state and
-reset to zero.
+``q_true = q ⊗ exp(dtheta)``. The Kalman filter's predict ``P' = F P F^T + Q`` and its Joseph-form update, and the
+error injected into the nominal state after each update (then reset to zero), run for the IMU model and the mocap
+update as generated C (:mod:`flightstack.estimation.ekf_steps`, held against filterpy's
+:func:`filterpy.kalman.predict` and :func:`filterpy.kalman.update` in the tests); the mocap-only model predicts with
+filterpy.
 
 Two process models, switched automatically (and logged):
 
@@ -61,12 +63,12 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from filterpy.common import Q_continuous_white_noise
 from filterpy.kalman import predict as kf_predict
-from filterpy.kalman import update as kf_update
 from numpy.typing import ArrayLike, NDArray
 from scipy.stats import chi2
 
 from flightstack import frames
 from flightstack.config import ConfigError
+from flightstack.estimation.ekf_steps import imu_step, mocap_update
 from flightstack.model.flatness import flat_attitude
 from flightstack.model.quadrotor import GRAVITY_M_S2
 
@@ -85,9 +87,6 @@ _N = 15  # error-state size
 _COVARIANCE_FREE_PREDICTION_S = 0.025
 _P, _V, _TH, _AUX1, _AUX2 = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15)
 _I3 = np.eye(3)
-_H = np.zeros((6, _N))
-_H[0:3, _P] = _I3
-_H[3:6, _TH] = _I3
 #: Error-state indices of the (position, velocity, acceleration) chain and the (attitude, rate) chain, in the order
 #: of filterpy's ``Q_continuous_white_noise(..., block_size=3, order_by_dim=False)``.
 _TRANSLATION_CHAIN = np.r_[0:6, 12:15]
@@ -270,10 +269,6 @@ class _Event:
         self.q = q
 
 
-def _skew(v: Array) -> Array:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
 def _quat_exp(rotvec: Array) -> Array:
     """Unit quaternion of a rotation vector (rad)."""
     angle = float(np.linalg.norm(rotvec))
@@ -316,12 +311,11 @@ class Estimator:
         cfg = self.config
         self.counters: Counter[str] = Counter()
         self._gate = float(chi2.ppf(cfg.gate_probability, 3))
-        self._r = np.diag([cfg.mocap_pos_std_m ** 2] * 3 + [cfg.mocap_att_std_rad ** 2] * 3)
+        self._r_diag = np.array([cfg.mocap_pos_std_m ** 2] * 3 + [cfg.mocap_att_std_rad ** 2] * 3)
         self._imu_q_rate = np.concatenate([np.zeros(3), np.full(3, cfg.accel_noise_m_s2_rt_hz ** 2),
                                            np.full(3, cfg.gyro_noise_rad_s_rt_hz ** 2),
                                            np.full(3, cfg.gyro_bias_walk_rad_s2_rt_hz ** 2),
                                            np.full(3, cfg.accel_bias_walk_m_s3_rt_hz ** 2)])
-        self._imu_q_density = np.diag(self._imu_q_rate)  # (15, 15): times dt, the IMU model's process noise
         self._bias_prior_cov = np.diag([cfg.gyro_bias_std_rad_s ** 2] * 3 + [cfg.accel_bias_std_m_s2 ** 2] * 3)
         self._motion_prior_cov = np.diag([cfg.init_rate_std_rad_s ** 2] * 3 + [cfg.init_accel_std_m_s2 ** 2] * 3)
         self._events: list[_Event] = []
@@ -433,13 +427,13 @@ class Estimator:
         if before.t_s == t and before.kind != "imu":
             return MocapVerdict.DUPLICATE
         predicted = self._predict(before.node, t, self._next_imu(i))
-        residual = self._residual(predicted, pos, q)
-        if not self._gate_passes(predicted, residual):
+        corrected, residual, gate_passes = self._update(predicted, pos, q)
+        if not gate_passes:
             return self._on_gated(t, pos, q, residual)
         self._gated.clear()
         if t < self._last_capture_s:
             self.counters["out_of_order"] += 1
-        self._insert(i, _Event(t, "mocap", self._correct(predicted, residual), pos=pos, q=q))
+        self._insert(i, _Event(t, "mocap", corrected, pos=pos, q=q))
         self._last_capture_s = max(self._last_capture_s, t)
         self._fused_since_init += 1
         return MocapVerdict.ACCEPTED
@@ -525,7 +519,7 @@ class Estimator:
                 ev.node = self._imu_node(prev, ev.t_s, ev.u)
             else:
                 predicted = self._predict(prev, ev.t_s, self._next_imu(k + 1))
-                ev.node = self._correct(predicted, self._residual(predicted, ev.pos, ev.q))
+                ev.node = self._update(predicted, ev.pos, ev.q)[0]
         cut = min(bisect.bisect_left(self._times, self._times[-1] - self.config.history_s), len(self._times) - 1)
         if cut > 0:
             del self._events[:cut]
@@ -570,18 +564,6 @@ class Estimator:
         self._fused_since_init = 1
         self._gated.clear()
         self._reported_mode = node.mode
-
-    def _residual(self, node: _Node, pos: Array, q: Array) -> Array:
-        att = _quat_log(frames.quat_multiply(frames.quat_conjugate(node.x[6:10]), q))
-        return np.concatenate([pos - node.x[0:3], att])
-
-    def _gate_passes(self, node: _Node, residual: Array) -> bool:
-        """Chi-square test of the position and the attitude innovation, each on its ``H P H^T + R``."""
-        s_pos = node.cov[_P, _P] + self._r[0:3, 0:3]
-        s_att = node.cov[_TH, _TH] + self._r[3:6, 3:6]
-        d2_pos = float(residual[0:3] @ np.linalg.solve(s_pos, residual[0:3]))
-        d2_att = float(residual[3:6] @ np.linalg.solve(s_att, residual[3:6]))
-        return d2_pos <= self._gate and d2_att <= self._gate
 
     def _on_gated(self, t_s: float, pos: Array, q: Array, residual: Array) -> MocapVerdict:
         self._gated.append((t_s, pos))
@@ -628,31 +610,13 @@ class Estimator:
         return node
 
     def _imu_step(self, node: _Node, t_s: float, u_end: Array, *, covariance: bool = True) -> _Node:
+        """The IMU model over ``[node.t_s, t_s]`` (input: the average of ``node.u`` and ``u_end``), in generated C
+        (:func:`flightstack.estimation.ekf_steps.imu_step`); without ``covariance`` the covariance is kept."""
         dt = t_s - node.t_s
         if dt <= 0.0:
             return node.replace(u=u_end)
-        x = node.x
-        u = 0.5 * (node.u + u_end)
-        f = u[0:3] - x[13:16]
-        w = u[3:6] - x[10:13]
-        rot = frames.quat_to_rotmat(x[6:10])
-        acc = rot @ f
-        acc[2] -= GRAVITY_M_S2
-        dq = _quat_exp(w * dt)
-        x_new = x.copy()
-        x_new[0:3] = x[0:3] + x[3:6] * dt + 0.5 * acc * dt * dt
-        x_new[3:6] = x[3:6] + acc * dt
-        x_new[6:10] = _unit(frames.quat_multiply(x[6:10], dq))
-        if not covariance:
-            return node.replace(t_s=t_s, x=x_new, u=u_end)
-        fmat = np.eye(_N)
-        fmat[_P, _V] = _I3 * dt
-        fmat[_V, _TH] = -(rot @ _skew(f)) * dt
-        fmat[_V, _AUX2] = -rot * dt
-        fmat[_TH, _TH] = _I3 - _skew(w * dt)  # exp(-[w]x dt) to first order (|w dt| ~ 0.01 rad)
-        fmat[_TH, _AUX1] = -_I3 * dt
-        _, cov = kf_predict(np.zeros(_N), node.cov, fmat, self._imu_q_density * dt)
-        return node.replace(t_s=t_s, x=x_new, cov=cov, u=u_end)
+        x_new, cov = imu_step(node.x, node.cov, node.u, u_end, dt, self._imu_q_rate)
+        return node.replace(t_s=t_s, x=x_new, cov=cov if covariance else node.cov, u=u_end)
 
     def _mocap_only_step(self, node: _Node, t_s: float, *, covariance: bool = True) -> _Node:
         dt = t_s - node.t_s
@@ -718,13 +682,11 @@ class Estimator:
             cov[9:15, 9:15] = node.bias_cov
         return node.replace(x=x, cov=cov, mode=MODE_IMU, u=u, bias=None, bias_cov=None)
 
-    def _correct(self, node: _Node, residual: Array) -> _Node:
-        dx, cov = kf_update(np.zeros(_N), node.cov, residual, self._r, _H)
-        x = node.x.copy()
-        x[0:6] += dx[0:6]
-        x[6:10] = _unit(frames.quat_multiply(x[6:10], _quat_exp(dx[_TH])))
-        x[10:16] += dx[9:15]
-        return node.replace(x=x, cov=0.5 * (cov + cov.T))
+    def _update(self, node: _Node, pos: Array, q: Array) -> tuple[_Node, Array, bool]:
+        """The mocap update of ``node`` (generated C, :func:`flightstack.estimation.ekf_steps.mocap_update`): the
+        corrected node, the innovation (6,) and whether it passes the chi-square gate on position and attitude."""
+        x, cov, residual, d2_pos, d2_att = mocap_update(node.x, node.cov, pos, q, self._r_diag)
+        return node.replace(x=x, cov=cov), residual, d2_pos <= self._gate and d2_att <= self._gate
 
 
 # --------------------------------------------------------------------------------------------------------------------
