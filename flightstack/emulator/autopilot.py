@@ -75,7 +75,7 @@ KIND_POSITION = "position"
 KIND_VELOCITY = "velocity"
 KIND_ACTUATOR = "actuator"
 
-#: The flight logic and the attitude and position loops run every 5th physics step (200 Hz at 1 kHz): in
+#: The flight logic and the position loop run every 5th physics step (200 Hz at 1 kHz): in
 #: :meth:`Autopilot.step`, and in the emulator once per batch of physics steps (:mod:`flightstack.emulator.physics`).
 OUTER_LOOP_DIVIDER = 5
 _TAKEOFF_REACHED_M = 0.15
@@ -436,7 +436,8 @@ class Autopilot:
 
     # ------------------------------------------------------------------ stepping
     def update(self, now_s: float, state: Array, on_ground: bool) -> Array:
-        """Run the flight logic and the attitude and position loops once; sets :attr:`command` for the rate loop.
+        """Run the flight logic and the position loop once; sets :attr:`command` for the rate loop (which runs the
+        attitude loop at every plant step).
 
         Called once per outer-loop period (the emulator: once per batch of physics steps).
 
@@ -469,16 +470,8 @@ class Autopilot:
     def step(self, now_s: float, state: Array, on_ground: bool) -> Array:
         """One physics step of the autopilot alone, for a plant outside the emulator (tests, tools).
 
-        :meth:`update` every :data:`OUTER_LOOP_DIVIDER` steps, then one step of the generated rate loop.
-
-        Parameters
-        ----------
-        now_s : float
-            World time, s.
-        state : ndarray, shape (13,)
-            True rigid-body state (ENU/FLU).
-        on_ground : bool
-            Whether the vehicle rests on the floor.
+        :meth:`update` every :data:`OUTER_LOOP_DIVIDER` steps, then one step of the generated rate loop (the
+        parameters are those of :meth:`update`).
 
         Returns
         -------
