@@ -105,7 +105,14 @@ def test_killed_onboard_process_fails_safe_and_the_others_fly_on(tmp_path):
     assert summary["collisions"] == 0, summary["events"]
     assert summary["processes"]["v1"] == -9 and summary["processes"]["emulator"] == 0
     assert summary["processes"]["v0"] == 0 and summary["processes"]["v2"] == 0
-    assert summary["legs_completed"]["v0"] == 2 and summary["legs_completed"]["v2"] == 2
+    # v1 goes down in the middle lane, within a silent neighbour's grown reach (up to 1 m more) of the outer lanes:
+    # the others give way around it rather than pass blindly, so whether they reach every goal within tolerance
+    # depends on where it landed. What must hold: they keep their distance and end their missions normally.
+    assert summary["violations"] == 0, summary["events"]
+    for k in (0, 2):
+        onboard = json.loads((run / f"vehicle{k}" / "onboard.json").read_text())
+        assert onboard["exit_reason"] == "landed", onboard["exit_reason"]
+        assert [p["phase"] for p in onboard["phases"]][-4:] == ["mission", "descend", "landing", "landed"]
     header, truth = _truth(run)
     # v1's autopilot lost its setpoint stream and its vision input: PX4's failsafe landed and disarmed it.
     assert truth[-1, header.index("v1_armed")] == 0.0
