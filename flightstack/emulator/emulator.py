@@ -12,7 +12,7 @@ of the state it describes on the stamp clock ``unix0 + given_up + (t - t0)``, wh
 world keeps up and moves on by every slip (``given_up``, the wall time given up so far). A frame is therefore sent
 at or after its stamp (late by the lag, at most ``max_catch_up_s`` plus one batch), never before, and the world
 never falls further behind the stamps' clock than that: what a stalled world gives up is said in the log, counted
-in the summary (``loop.slips``, ``loop.slipped_s``) and in the ground truth's ``clock_unix_s`` column.
+in the summary (``loop.slips``, ``loop.slipped_s``) and in the ground truth's ``clock_unix_us`` column.
 
 The run folder gets ``vehicle<k>_api.tlog``, ``vehicle<k>_gcs.tlog`` and ``vehicle<k>_mocap.tlog`` (both
 directions of the MAVLink links, the mocap frames sent), ``ground_truth.csv`` (true states, motor thrusts, armed
