@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
-import os
-import signal
+import subprocess
 from pathlib import Path
 
 import pytest
 
+from flightstack import hil
 from flightstack.cli import main
 
 
@@ -39,20 +40,8 @@ def test_bench_nmpc_rejects_an_unknown_override(capsys):
     assert "relative_velocity" in capsys.readouterr().err
 
 
-def _busy_processes() -> list[int]:
-    """Pids of the benchmark's busy-loop processes still running."""
-    found = []
-    for entry in Path("/proc").glob("[0-9]*"):
-        try:
-            if b"while True" in (entry / "cmdline").read_bytes():
-                found.append(int(entry.name))
-        except OSError:  # ended meanwhile
-            continue
-    return found
-
-
 @pytest.mark.slow
-def test_bench_hil_reports_every_process_with_a_busy_process_beside_the_flight(tmp_path, capsys):
+def test_bench_hil_reports_every_process_with_a_busy_process_beside_the_flight(tmp_path, capsys, monkeypatch):
     """``bench hil`` flies through ``fly`` (separate processes over UDP) with one busy process beside it and
     reports each process's CPU share, the loops and the verdict; the busy process is gone afterwards."""
     mission = tmp_path / "hop.yaml"
@@ -61,6 +50,16 @@ def test_bench_hil_reports_every_process_with_a_busy_process_beside_the_flight(t
                        "arena: {min_m: [-4, -3, 0], max_m: [4, 3, 3]}\n"
                        "reference: {legs: 1, hover_s: 1.0, peak_speed_m_s: 0.6}\n"
                        "vehicles:\n  - {id: 0, start_m: [0.0, 0.0, 1.0], goal_m: [1.5, 0.5, 1.3]}\n")
+    started: list[subprocess.Popen[bytes]] = []
+    real_load = hil.background_load
+
+    @contextlib.contextmanager
+    def recorded_load(processes: int):
+        with real_load(processes) as procs:
+            started.extend(procs)
+            yield procs
+
+    monkeypatch.setattr(hil, "background_load", recorded_load)
     code = main(["bench", "hil", str(mission), "--background-load", "1", "--out", str(tmp_path / "run"), "--json"])
     report = json.loads(capsys.readouterr().out)
     assert code == 0, report
@@ -72,7 +71,5 @@ def test_bench_hil_reports_every_process_with_a_busy_process_beside_the_flight(t
     assert report["total_cpu_share"] == pytest.approx(sum(p["cpu_share"] for p in report["processes"].values()))
     assert report["violations"] == 0 and report["all_legs_completed"] and report["all_exit_zero"]
     assert 0.9 < report["real_time_factor"] < 1.1
-    busy = _busy_processes() if Path("/proc").is_dir() else []
-    for pid in busy:  # none should be left; clean up rather than leave a spinning process behind
-        os.kill(pid, signal.SIGKILL)
-    assert busy == []
+    # The busy process it started ran beside the flight and was stopped and reaped afterwards.
+    assert len(started) == 1 and started[0].returncode is not None
