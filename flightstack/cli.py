@@ -14,7 +14,7 @@ import signal
 import sys
 from pathlib import Path
 
-from flightstack.config import ConfigError
+from flightstack.config import CONTROLLER_PROFILES, ConfigError
 
 log = logging.getLogger("flightstack")
 
@@ -60,7 +60,11 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     from flightstack.sim.run import apply_controller_overrides
 
     mission = load_mission(args.mission or DEFAULT_MISSION)
-    variants = {"mission": mission}
+    base = "mission"
+    if args.profile is not None:
+        base = f"profile={args.profile}"
+        mission = apply_controller_overrides(mission, {"profile": args.profile})
+    variants = {base: mission}
     if args.set:
         overrides = parse_overrides(args.set)
         variants[override_tag(overrides)] = apply_controller_overrides(mission, overrides)
@@ -266,6 +270,7 @@ def _cmd_experiment_detection_range(args: argparse.Namespace) -> int:
     result = run_detection_range_experiment(out, resolution_m=args.resolution, workers=args.workers,
                                             progress=not args.no_progress,
                                             log_level=_worker_log_level(args.verbose))
+    print("controller profile: paper (the paper's formulation)")
     print(format_detection_table(result["rows"]))
     print(f"{sum(r['runs'] for r in result['rows'])} runs in {result['wall_s']:.0f} s")
     for failure in result["failed"]:
@@ -280,7 +285,8 @@ def _cmd_experiment_lab(args: argparse.Namespace) -> int:
     out = args.out or Path("runs") / "lab-experiment"
     result = run_lab_experiment(out, mission_path=args.mission or LAB_MISSION, setpoint_modes=args.setpoints)
     for f in result["flights"]:
-        print(f"{f['setpoint_mode']}: {'ok' if f['ok'] else 'FAILED'}: violations {f['violations']}, collisions "
+        print(f"{f['setpoint_mode']} (controller profile {f['controller'].get('profile')}): "
+              f"{'ok' if f['ok'] else 'FAILED'}: violations {f['violations']}, collisions "
               f"{f['collisions']}, legs {f['legs_completed']} of {f['legs_total']}")
     print("\n".join(result["files"]))
     return 0 if all(f["ok"] for f in result["flights"]) else 1
@@ -518,6 +524,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--steps", type=int, default=400, help="timed control steps per constraint count")
     b.add_argument("--constraints", type=int, nargs="+", default=[0, 3, 10, 30], help="constraint counts")
     b.add_argument("--mission", type=Path, default=None, help="take controller settings from this mission")
+    b.add_argument("--profile", choices=tuple(CONTROLLER_PROFILES), default=None,
+                   help="time the mission's controller under this profile (paper: the paper's formulation); "
+                        "default: as the mission says (the default profile unless it names one)")
     b.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="also time the controller with this override, side by side in the same run (repeatable; "
                         "e.g. relative_velocity=exact)")

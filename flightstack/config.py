@@ -48,6 +48,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
@@ -55,6 +56,7 @@ import yaml
 from numpy.typing import NDArray
 
 __all__ = [
+    "CONTROLLER_PROFILES",
     "DEADLOCK_MODES",
     "MAX_FILE_BYTES",
     "MOTION_KINDS",
@@ -86,6 +88,13 @@ REFERENCE_KINDS = ("minimum_jerk",)
 #: Allowed ``controller.deadlock`` values (see :mod:`flightstack.control.deadlock`).
 DEADLOCK_MODES = ("detect", "right_hand", "off")
 RELATIVE_VELOCITY_MODES = ("conservative", "exact")
+#: ``controller.profile`` values and the settings each gives the keys a mission leaves out: ``default``, the
+#: flightstack controller (the true relative velocity in the barrier, deadlock detection, a 5 cm barrier margin);
+#: ``paper``, exactly the paper's formulation.
+CONTROLLER_PROFILES: Mapping[str, Mapping[str, Any]] = MappingProxyType({
+    "default": MappingProxyType({"relative_velocity": "exact", "deadlock": "detect", "barrier_margin_m": 0.05}),
+    "paper": MappingProxyType({"relative_velocity": "conservative", "deadlock": "off", "barrier_margin_m": 0.0}),
+})
 
 _GRAVITY_M_S2 = 9.81  # the same value as flightstack.model.quadrotor (which imports this module)
 _RATIO_TOLERANCE = 1e-9  # how close horizon/dt and control period/plant step must be to an integer
@@ -359,6 +368,7 @@ class _Waypoints(_Rule):
 class _Text(_Rule):
     choices: tuple[str, ...] = ()
     empty_ok: bool = False
+    none_ok: bool = False
 
     def describe(self) -> str:
         if self.choices:
@@ -366,6 +376,8 @@ class _Text(_Rule):
         return "a text string"
 
     def check(self, value: Any, path: str) -> Any:
+        if value is None and self.none_ok:
+            return None
         if isinstance(value, bool):
             # YAML 1.1 reads a bare off/on (and no/yes) as a boolean: take it back as the word it was meant to be.
             word = "on" if value else "off"
@@ -609,10 +621,15 @@ class ControllerConfig(_Validated):
         roots (Theorem 1).
     safety_distance_quad_m, safety_distance_obstacle_m : float
         ``d_s`` between quadrotors and ``d_so`` to obstacles, m (surface to surface).
+    profile : str
+        ``'default'`` (the flightstack controller) or ``'paper'`` (exactly the paper's formulation): the values of
+        ``relative_velocity``, ``deadlock`` and ``barrier_margin_m`` where the mission leaves them out
+        (:data:`CONTROLLER_PROFILES`). Built with ``None`` for one of those keys, the key takes the profile's value.
     barrier_margin_m : float
-        Constraint tightening beyond the paper, m (default 0, the paper): the NMPC's barriers keep ``D + margin``
-        instead of ``D``, to absorb what its model leaves out (the barrier is enforced at the shooting nodes only,
-        neighbours are predicted at constant velocity, the motors lag). Violations are still counted against ``D``.
+        Constraint tightening beyond the paper, m (profile ``default``: 0.05; ``paper``: 0): the NMPC's barriers
+        keep ``D + margin`` instead of ``D``, to absorb what its model leaves out (the barrier is enforced at the
+        shooting nodes only, neighbours are predicted at constant velocity, the motors lag). Violations are still
+        counted against ``D``.
     v_max_m_s, a_max_m_s2 : float
         Speed and acceleration limits, m/s and m/s^2.
     detection_range_quad_m, detection_range_obstacle_m : float
@@ -631,13 +648,14 @@ class ControllerConfig(_Validated):
     ecbf : bool
         ``False`` removes the barrier constraints (tests use it to show that the barrier keeps vehicles apart).
     deadlock : str
-        ``'off'`` (default): the paper's controller as published; ``'right_hand'``: each vehicle shifts its own
-        reference to the right of entities in its way, to break head-on stand-offs without communication;
-        ``'detect'``: a vehicle detected as stuck (slow, behind its reference, a barrier close) side-steps to a
-        temporary goal to its right, and again from there while it stays stuck (:mod:`flightstack.control.deadlock`).
+        ``'detect'`` (profile ``default``): a vehicle detected as stuck (slow, behind its reference, a barrier
+        close) side-steps to a temporary goal to its right, and again from there while it stays stuck
+        (:mod:`flightstack.control.deadlock`); ``'off'`` (profile ``paper``): the paper's controller as published;
+        ``'right_hand'``: each vehicle shifts its own reference to the right of entities in its way, to break
+        head-on stand-offs without communication.
     relative_velocity : str
-        ``'conservative'`` (default, the paper's ``v~ = -|v_rel| p_rel / |p_rel|``) or ``'exact'`` (the true
-        relative velocity in the barrier's first derivative; :mod:`flightstack.control.ecbf`).
+        ``'exact'`` (profile ``default``: the true relative velocity in the barrier's first derivative) or
+        ``'conservative'`` (profile ``paper``: ``v~ = -|v_rel| p_rel / |p_rel|``); :mod:`flightstack.control.ecbf`.
     weights : WeightsConfig
         Cost weights.
     """
@@ -649,7 +667,8 @@ class ControllerConfig(_Validated):
     alpha2: float = field(default=22.0, metadata=_rule(_POSITIVE))
     safety_distance_quad_m: float = field(default=0.4, metadata=_rule(_NON_NEGATIVE))
     safety_distance_obstacle_m: float = field(default=0.2, metadata=_rule(_NON_NEGATIVE))
-    barrier_margin_m: float = field(default=0.0, metadata=_rule(_NON_NEGATIVE))
+    profile: str = field(default="default", metadata=_rule(_Text(tuple(CONTROLLER_PROFILES))))
+    barrier_margin_m: float = field(default=None, metadata=_rule(_Number(ge=0.0, none_ok=True)))  # type: ignore[assignment]
     v_max_m_s: float = field(default=1.5, metadata=_rule(_POSITIVE))
     a_max_m_s2: float = field(default=2.0, metadata=_rule(_POSITIVE))
     detection_range_quad_m: float = field(default=math.inf, metadata=_rule(_RANGE))
@@ -660,8 +679,9 @@ class ControllerConfig(_Validated):
     max_sqp_iterations: int = field(default=2, metadata=_rule(_Number(integer=True, ge=1, le=20)))
     ecbf_nodes: int | None = field(default=None, metadata=_rule(_Number(integer=True, ge=1, le=1000, none_ok=True)))
     ecbf: bool = field(default=True, metadata=_rule(_Flag()))
-    deadlock: str = field(default="off", metadata=_rule(_Text(DEADLOCK_MODES)))
-    relative_velocity: str = field(default="conservative", metadata=_rule(_Text(RELATIVE_VELOCITY_MODES)))
+    deadlock: str = field(default=None, metadata=_rule(_Text(DEADLOCK_MODES, none_ok=True)))  # type: ignore[assignment]
+    relative_velocity: str = field(default=None,  # type: ignore[assignment]
+                                   metadata=_rule(_Text(RELATIVE_VELOCITY_MODES, none_ok=True)))
     weights: WeightsConfig = field(default_factory=WeightsConfig, metadata=_rule(_Section(WeightsConfig)))
 
     @property
@@ -670,6 +690,9 @@ class ControllerConfig(_Validated):
         return round(self.horizon_s / self.dt_s)
 
     def _check(self) -> None:
+        for key, value in CONTROLLER_PROFILES[self.profile].items():
+            if getattr(self, key) is None:
+                object.__setattr__(self, key, value)
         ratio = self.horizon_s / self.dt_s
         if round(ratio) < 1 or abs(ratio - round(ratio)) > _RATIO_TOLERANCE:
             raise ConfigError("horizon_s is not a whole number of dt_s steps", key_path="dt_s", value=self.dt_s,

@@ -1,8 +1,9 @@
 # The bundled demo of `flightstack fly`: three quadrotors fly back and forth on three lanes 1.8 m apart in a
 # 8 x 6 x 3 m mocap room, the middle one against the others, past two static obstacles that sit between the
 # lanes (0.9 m from each, 0.35 m more than the 0.55 m the barrier keeps). Each lane is 4 m, flown 4 times
-# (2 back-and-forth motions) at a peak speed of 0.6 m/s, so that neighbours passing each other stay inside
-# the feasible set of the paper's conservative barrier (see docs/reproduction.md for what happens at 1.5 m/s).
+# (2 back-and-forth motions) at a peak speed of 0.6 m/s, slow enough that neighbours passing each other stay
+# inside the feasible set of the paper's conservative barrier too (`controller.profile: paper`; see
+# docs/reproduction.md for what happens at 1.5 m/s).
 #
 # Detection ranges: `auto`, the non-conservative discrete bounds of Propositions 1 and 2 for these speeds.
 # Duration: each 4 m leg lasts max(1.875 * 4 / 0.6, sqrt(5.7735 * 4 / 2)) = 12.5 s; 4 legs + 3 hovers of 2 s

@@ -13,12 +13,12 @@
 # 1.7 + dt v_max = 1.85 m to obstacles (`auto` would give 1.9986 m to these obstacles: see
 # flightstack/control/bounds.py for the discrepancy).
 #
-# Barrier: the true relative velocity (`relative_velocity: exact`), not the paper's conservative
-# v~ = -|v_rel| p_rel/|p_rel|. On this layout every leg passes an obstacle 0.56 m from its centre and crosses two
-# teammates, and the conservative barrier (which counts sideways motion as approach) cannot be satisfied there:
-# in `flightstack sim` it completes 0 of 10 legs per vehicle with 64% of the control steps relaxed, against 10 of
-# 10 legs with 1% relaxed for the exact one (seed 0). Both forms coincide head-on, so the detection-range bounds
-# hold for either. Remove the line to fly the paper's form.
+# Controller: the default profile (the true relative velocity in the barrier, deadlock detection, a 5 cm barrier
+# margin). With `profile: paper` (the paper's conservative v~ = -|v_rel| p_rel/|p_rel|, which counts sideways
+# motion as approach) the barrier cannot be satisfied on this layout, where every leg passes an obstacle 0.56 m
+# from its centre and crosses two teammates: `flightstack sim` completes 0 of 10 legs per vehicle with 64% of the
+# control steps relaxed, against 10 of 10 legs with 1% relaxed for the exact barrier (seed 0). Both forms
+# coincide head-on, so the detection-range bounds hold for either.
 #
 # Duration: each 5.6 m leg lasts T = max(1.875 * 5.6 / 1.5, sqrt(5.7735 * 5.6 / 2)) = max(7.0, 4.02) = 7.0 s;
 # 10 legs + 9 hovers of 2 s + 10 s margin = 70 + 18 + 10 = 98 s, rounded up to 100 s.
@@ -41,7 +41,6 @@ controller:
   a_max_m_s2: 2.0
   detection_range_quad_m: 3.9
   detection_range_obstacle_m: 1.85
-  relative_velocity: exact
 
 reference:
   kind: minimum_jerk

@@ -1,7 +1,7 @@
 # A deadlock on purpose: one quadrotor flies 6 m along x straight at a wall of nine spheres (radius 1 m) that spans
 # y = -2.5 .. 2.5 m and the whole height of the arena (z = -0.5 .. 4.5 m against a 0 .. 4 m arena). The only way
 # to the goal is around the side of the wall, 3.5 m off the straight line. With `controller.deadlock: off` the
-# barrier stops the vehicle in front of the wall and it stays there; with `detect` it finds itself stuck and
+# barrier stops the vehicle in front of the wall and it stays there; with `detect` (the default) it finds itself stuck and
 # side-steps to its right until the wall is behind it.
 name: wall
 duration_s: 30
@@ -9,8 +9,6 @@ vehicle_file: ../vehicles/voxl2_quad.yaml
 arena: {min_m: [-6, -6, 0], max_m: [6, 6, 4]}
 
 controller:
-  relative_velocity: exact
-  deadlock: detect
   detection_range_quad_m: auto
   detection_range_obstacle_m: auto
 

@@ -1288,7 +1288,8 @@ def write_report(out_dir: str | os.PathLike[str]) -> dict[str, Any]:
             f"d_s + 2 r_q + {scene['clearance_margin_m']:g} m apart and r_o + r_q + d_so + "
             f"{scene['clearance_margin_m']:g} m from every obstacle; arena walls {scene['arena_margin_m']:g} m "
             f"outside the box, z in {scene['arena_z_m']} m.",
-            f"- Controller: {', '.join(f'{k} {v:g}' for k, v in manifest['controller'].items())}"
+            f"- Controller: profile {overrides.get('profile', 'default')}, "
+            f"{', '.join(f'{k} {v:g}' for k, v in manifest['controller'].items())}"
             + (f"; overrides: {tag}" if tag else "") + ".",
             f"- Time limit per run: the end of the slowest minimum-jerk reference + {grid['extra_time_s']:g} s{cap}; "
             + ("a run stops 1 s after every vehicle is at its goal." if grid["stop_at_goal"] else

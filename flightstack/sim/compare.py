@@ -168,8 +168,8 @@ def compare_campaigns(baseline_dir: str | os.PathLike[str], feature_dir: str | o
     base_groups = summarise(base_rows[k] for k in common)
     feat_groups = summarise(feat_rows[k] for k in common)
     checks = comparison_checks(base_groups, feat_groups)
-    base_tag = override_tag(base_over) or "paper (no overrides)"
-    feat_tag = override_tag(feat_over) or "paper (no overrides)"
+    base_tag = override_tag(base_over) or "profile default (no overrides)"
+    feat_tag = override_tag(feat_over) or "profile default (no overrides)"
     bench = _bench(base_over, feat_over, bench_steps) if bench_steps > 0 else None
     grid = manifest.get("grid", {})
     lines = [
@@ -215,5 +215,5 @@ def _bench(base_over: Mapping[str, Any], feat_over: Mapping[str, Any], steps: in
     from flightstack.sim.run import apply_controller_overrides
 
     mission = load_mission(DEFAULT_MISSION)
-    variants = {(override_tag(o) or "paper"): apply_controller_overrides(mission, o) for o in (base_over, feat_over)}
+    variants = {(override_tag(o) or "default"): apply_controller_overrides(mission, o) for o in (base_over, feat_over)}
     return run_nmpc_benchmark(steps=steps, variants=variants)

@@ -97,8 +97,8 @@ _CSV_COLUMNS = ("v_max_m_s", "simulated_min_range_m", "conservative_discrete_m",
 def _controller(v_max_m_s: float, detection_range_quad_m: float) -> ControllerConfig:
     from flightstack.sim.campaign import PAPER_CONTROLLER
 
-    return ControllerConfig(**{**PAPER_CONTROLLER, "v_max_m_s": v_max_m_s, "a_max_m_s2": A_MAX_M_S2,
-                               "detection_range_quad_m": detection_range_quad_m})
+    return ControllerConfig(**{**PAPER_CONTROLLER, "profile": "paper", "v_max_m_s": v_max_m_s,
+                               "a_max_m_s2": A_MAX_M_S2, "detection_range_quad_m": detection_range_quad_m})
 
 
 def swap_bounds(v_max_m_s: float, vehicle_radius_m: float = 0.2) -> dict[str, float]:
@@ -401,7 +401,8 @@ def write_detection_range_outputs(out_dir: str | os.PathLike[str], rows: Sequenc
             writer.writerow([";".join(f"{x:.4g}" for x in row[c]) if isinstance(row[c], list) else
                              ("" if row[c] is None else (f"{row[c]:.6g}" if isinstance(row[c], float) else row[c]))
                              for c in _CSV_COLUMNS])
-    meta = {"a_max_m_s2": A_MAX_M_S2, "lateral_offset_m": LATERAL_OFFSET_M, "altitude_m": ALTITUDE_M,
+    meta = {"controller_profile": "paper", "a_max_m_s2": A_MAX_M_S2, "lateral_offset_m": LATERAL_OFFSET_M,
+            "altitude_m": ALTITUDE_M,
             "speed_fraction_at_detection": SPEED_FRACTION_AT_DETECTION, "extra_time_s": EXTRA_TIME_S,
             "checks_above": CHECKS_ABOVE, "seed": SEED, "resolution_m": resolution_m, "workers": workers,
             "wall_s": wall_s}
@@ -453,7 +454,8 @@ def run_lab_experiment(out_dir: str | os.PathLike[str], *, mission_path: str | o
     -------
     dict
         ``mission``, ``flights`` (per flight: ``setpoint_mode``, ``run_dir``, ``ok``, ``violations``,
-        ``collisions``, ``legs_completed``, ``legs_total``, ``pairs`` and ``onboard`` loop figures) and ``files``.
+        ``collisions``, ``legs_completed``, ``legs_total``, ``pairs``, ``controller`` (the settings the run's summary
+        records, its profile among them) and ``onboard`` loop figures) and ``files``.
         A flight stopped by Ctrl-C ends the experiment: the flights so far are written.
     """
     from flightstack.fly import FlyConfig, fly
@@ -469,7 +471,7 @@ def run_lab_experiment(out_dir: str | os.PathLike[str], *, mission_path: str | o
             "ok": bool(summary["violations"] == 0 and summary["collisions"] == 0 and summary["all_legs_completed"]),
             "violations": summary["violations"], "collisions": summary["collisions"],
             "legs_completed": summary["legs_completed"], "legs_total": summary["legs_total"],
-            "pairs": summary.get("pairs") or {},
+            "pairs": summary.get("pairs") or {}, "controller": summary.get("controller") or {},
             "onboard": {name: {"achieved_rate_hz": o.get("achieved_rate_hz"),
                                "loop_dt_p99_ms": (o.get("loop_dt_ms") or {}).get("p99"),
                                "latency_p50_ms": (o.get("latency_ms") or {}).get("median"),
@@ -497,7 +499,10 @@ def _lab_markdown(result: dict[str, Any]) -> str:
     lines = [f"# Lab experiment (paper Fig. 4): `{Path(result['mission']).name}` through `flightstack fly`", ""]
     for f in result["flights"]:
         legs = ", ".join(f"{name} {count}/{f['legs_total']}" for name, count in f["legs_completed"].items())
+        ctrl = f["controller"]
         lines += [f"## Setpoints: {f['setpoint_mode']} ({'ok' if f['ok'] else 'FAILED'})", "",
+                  f"- Controller: profile {ctrl.get('profile')} (relative velocity {ctrl.get('relative_velocity')}, "
+                  f"deadlock {ctrl.get('deadlock')}, barrier margin {_number(ctrl.get('barrier_margin_m'))} m).",
                   f"- Violations {f['violations']}, collisions {f['collisions']}; legs {legs}.",
                   f"- Distances over time: `{Path(f['run_dir']).name}/distances.png`.", "",
                   "| pair | kind | required (m) | closest (m) | margin (m) | violations |", "|---|---|---|---|---|---|"]

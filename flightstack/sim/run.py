@@ -30,7 +30,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from flightstack.config import ConfigError, ControllerConfig, MissionConfig, VehicleEntry, auto_detection_ranges
+from flightstack.config import (
+    CONTROLLER_PROFILES,
+    ConfigError,
+    ControllerConfig,
+    MissionConfig,
+    VehicleEntry,
+    auto_detection_ranges,
+)
 from flightstack.control.nmpc import ControlOutput, EcbfNmpc
 from flightstack.control.reference import MinimumJerkReference
 from flightstack.model.quadrotor import hover_state
@@ -86,7 +93,8 @@ def apply_controller_overrides(mission: MissionConfig, overrides: Mapping[str, A
     overrides : mapping, optional
         ``ControllerConfig`` field names to new values, e.g. ``{"ecbf": False, "detection_range_quad_m": 2.0}``;
         ``"weights"`` may be a mapping of ``WeightsConfig`` fields. Detection ranges whose spec is ``auto`` are
-        recomputed for the new settings.
+        recomputed for the new settings. ``"profile"`` also resets the keys that profile governs
+        (:data:`flightstack.config.CONTROLLER_PROFILES`) to its values, unless the overrides name them too.
 
     Returns
     -------
@@ -106,6 +114,10 @@ def apply_controller_overrides(mission: MissionConfig, overrides: Mapping[str, A
         if key not in allowed:
             raise ConfigError("unknown controller override", key_path=f"controller.{key}",
                               allowed=f"one of {', '.join(allowed)}")
+    if "profile" in changes:
+        # A new profile gives its own values to the keys it governs, unless the overrides set them too.
+        profile_keys = CONTROLLER_PROFILES.get(changes["profile"], {})
+        changes = {**{key: None for key in profile_keys}, **changes}
     if isinstance(changes.get("weights"), Mapping):
         changes["weights"] = dataclasses.replace(ctrl.weights, **changes["weights"])
     for key in _DETECTION_KEYS:
@@ -538,6 +550,10 @@ def _summary(mission: MissionConfig, *, seed: int, limit_s: float, t_end: float,
 def controller_summary(ctrl: ControllerConfig) -> dict[str, Any]:
     """The controller settings a run's ``summary.json`` records (infinite ranges as ``None``)."""
     return {
+        "profile": ctrl.profile,
+        "relative_velocity": ctrl.relative_velocity,
+        "deadlock": ctrl.deadlock,
+        "barrier_margin_m": ctrl.barrier_margin_m,
         "ecbf": ctrl.ecbf,
         "rate_hz": ctrl.rate_hz,
         "detection_range_quad_m": _json_number(ctrl.detection_range_quad_m),
