@@ -92,8 +92,10 @@ RELATIVE_VELOCITY_MODES = ("conservative", "exact")
 #: flightstack controller (the true relative velocity in the barrier, deadlock detection, a 5 cm barrier margin);
 #: ``paper``, exactly the paper's formulation.
 CONTROLLER_PROFILES: Mapping[str, Mapping[str, Any]] = MappingProxyType({
-    "default": MappingProxyType({"relative_velocity": "exact", "deadlock": "detect", "barrier_margin_m": 0.05}),
-    "paper": MappingProxyType({"relative_velocity": "conservative", "deadlock": "off", "barrier_margin_m": 0.0}),
+    "default": MappingProxyType({"relative_velocity": "exact", "deadlock": "detect", "barrier_margin_m": 0.05,
+                                 "ecbf_first_node": True}),
+    "paper": MappingProxyType({"relative_velocity": "conservative", "deadlock": "off", "barrier_margin_m": 0.0,
+                               "ecbf_first_node": True}),
 })
 
 _GRAVITY_M_S2 = 9.81  # the same value as flightstack.model.quadrotor (which imports this module)
@@ -401,10 +403,14 @@ _TEXT = _Text()
 
 @dataclass(frozen=True)
 class _Flag(_Rule):
+    none_ok: bool = False
+
     def describe(self) -> str:
-        return "true or false"
+        return "true or false" + (" or null" if self.none_ok else "")
 
     def check(self, value: Any, path: str) -> Any:
+        if value is None and self.none_ok:
+            return None
         if not isinstance(value, (bool, np.bool_)):
             raise self.error(f"wrong type: {type(value).__name__}, not true/false", value, path)
         return bool(value)
@@ -643,8 +649,11 @@ class ControllerConfig(_Validated):
         Trust-region SQP iterations per control step, 1..20 (see :mod:`flightstack.control.nmpc`; the paper uses
         acados' one-iteration SQP-RTI). The default 2 gives a rejected first step a second chance.
     ecbf_nodes : int or None
-        Shooting nodes 1..ecbf_nodes that carry the ECBF constraints (at most ``n_intervals - 1``); ``None`` (the
+        Shooting nodes up to ``ecbf_nodes`` carry the ECBF constraints (at most ``n_intervals - 1``); ``None`` (the
         default, as in the paper) puts them on every node that has an input.
+    ecbf_first_node : bool
+        Whether node 0 (the measured state under the input applied now) carries the ECBF too, as in the paper
+        (both profiles: true); ``False`` starts at node 1.
     ecbf : bool
         ``False`` removes the barrier constraints (tests use it to show that the barrier keeps vehicles apart).
     deadlock : str
@@ -678,6 +687,7 @@ class ControllerConfig(_Validated):
     max_constraints: int = field(default=30, metadata=_rule(_Number(integer=True, ge=1, le=64)))
     max_sqp_iterations: int = field(default=2, metadata=_rule(_Number(integer=True, ge=1, le=20)))
     ecbf_nodes: int | None = field(default=None, metadata=_rule(_Number(integer=True, ge=1, le=1000, none_ok=True)))
+    ecbf_first_node: bool = field(default=None, metadata=_rule(_Flag(none_ok=True)))  # type: ignore[assignment]
     ecbf: bool = field(default=True, metadata=_rule(_Flag()))
     deadlock: str = field(default=None, metadata=_rule(_Text(DEADLOCK_MODES, none_ok=True)))  # type: ignore[assignment]
     relative_velocity: str = field(default=None,  # type: ignore[assignment]

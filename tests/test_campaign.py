@@ -366,7 +366,7 @@ def test_comparison_matches_runs_by_key_and_checks_the_feature(tmp_path):
     assert report["matched_runs"] == len(base) and report["unmatched_runs"] == 1
     assert [c["verdict"] for c in report["checks"]] == ["holds"] * 4
     text = (tmp_path / "cmp.md").read_text()
-    assert "paper (no overrides) vs relative_velocity=exact" in text
+    assert "profile default (no overrides) vs relative_velocity=exact" in text
     assert "| 10 | 20 | bounds | 2 | 4 -> 1 |" in text
     assert "baseline 0 in 0 run(s); feature 12 in 1 run(s)" in text
     assert json.loads((tmp_path / "cmp.json").read_text())["matched_runs"] == len(base)

@@ -355,6 +355,31 @@ def test_bare_off_is_the_word_not_a_boolean(folder: Path) -> None:
     assert err.key_path == "controller.relative_velocity" and "quote it" in str(err)
 
 
+def test_a_mission_without_switches_flies_the_default_profile_and_one_key_gives_the_papers(folder: Path) -> None:
+    from flightstack.config import CONTROLLER_PROFILES
+    from flightstack.sim.run import apply_controller_overrides
+
+    default = load_mission(_write(folder, _mission_dict()))
+    governed = {key: getattr(default.controller, key) for key in CONTROLLER_PROFILES["paper"]}
+    assert default.controller.profile == "default"
+    assert governed == {"relative_velocity": "exact", "deadlock": "detect", "barrier_margin_m": 0.05,
+                        "ecbf_first_node": True}
+    text = _write(folder, _mission_dict()).read_text().replace("controller:\n", "controller:\n  profile: paper\n")
+    paper = load_mission(_write(folder, text)).controller
+    assert {key: getattr(paper, key) for key in governed} == dict(CONTROLLER_PROFILES["paper"])
+    assert paper.relative_velocity == "conservative" and paper.deadlock == "off" and paper.barrier_margin_m == 0.0
+    # A key the mission sets itself wins over its profile.
+    mixed = load_mission(_write(folder, text.replace("profile: paper\n", "profile: paper\n  deadlock: detect\n")))
+    assert mixed.controller.deadlock == "detect" and mixed.controller.relative_velocity == "conservative"
+    # An override of the profile resets what the profile governs (campaign --set profile=paper).
+    over = apply_controller_overrides(default, {"profile": "paper"}).controller
+    assert {key: getattr(over, key) for key in governed} == dict(CONTROLLER_PROFILES["paper"])
+    back = apply_controller_overrides(dataclasses.replace(default, controller=paper), {"profile": "default"})
+    assert back.controller.barrier_margin_m == 0.05 and back.controller.relative_velocity == "exact"
+    err = _mission_error(folder, text.replace("profile: paper", "profile: papr"))
+    assert err.key_path == "controller.profile" and "did you mean 'paper'" in str(err)
+
+
 def test_bool_is_not_a_number(folder: Path) -> None:
     err = _vehicle_error(folder, {"mass_kg": True})
     assert "vehicle.yaml: mass_kg:" in str(err) and "true/false is not a number" in str(err)

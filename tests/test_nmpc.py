@@ -102,8 +102,10 @@ def test_detection_ranges_and_slot_order(nmpc: EcbfNmpc) -> None:
               Other(np.array([0.0, -2.6, 1.5]), np.zeros(3), 0.3, False, "obstacle-out")]
     slots, chosen = nmpc.slot_parameters(x0, others)
     assert [o.ident for o in chosen] == ["obstacle-in", "quad-in"]  # closest margin first
-    assert slots[6, 0] == pytest.approx(CONTROLLER.safety_distance_obstacle_m + 0.2 + 0.3)
-    assert slots[6, 1] == pytest.approx(CONTROLLER.safety_distance_quad_m + 0.4)
+    margin = CONTROLLER.barrier_margin_m  # the default profile's 5 cm
+    assert margin == pytest.approx(0.05)
+    assert slots[6, 0] == pytest.approx(CONTROLLER.safety_distance_obstacle_m + 0.2 + 0.3 + margin)
+    assert slots[6, 1] == pytest.approx(CONTROLLER.safety_distance_quad_m + 0.4 + margin)
 
 
 def test_ecbf_switch_removes_the_constraints() -> None:
@@ -198,13 +200,14 @@ def test_exact_barrier_lets_a_vehicle_fly_beside_a_teammate() -> None:
     """With ``relative_velocity = exact`` a teammate moving alongside no longer makes the constraint infeasible (the
     paper's form counts it as approaching); stopping before an obstacle is tested for both forms below."""
     exact = replace(CONTROLLER, relative_velocity="exact")
+    paper = replace(CONTROLLER, relative_velocity="conservative")
     # A teammate 1.2 m to the side, moving parallel at the ego's speed: no approach at all.
     state = hover_state([0.0, 0.0, 1.5])
     state[3] = 1.2
     mate = Other(np.array([0.0, 1.2, 1.5]), np.array([1.2, 0.0, 0.0]), 0.2, True, "mate")
     cruise = MinimumJerkReference([0, 0, 1.5], [20, 0, 1.5], peak_speed_m_s=1.2, a_max_m_s2=2.0)
     statuses = {}
-    for name, config in (("paper", replace(CONTROLLER, detection_range_quad_m=4.0)), ("exact", exact)):
+    for name, config in (("paper", paper), ("exact", exact)):
         ctrl = EcbfNmpc(VEHICLE, config, arena_min_m=[-5, -5, 0], arena_max_m=[30, 5, 4])
         out = ctrl.step(8.0, state, cruise, [mate])
         statuses[name] = (out.status, out.min_g)
@@ -230,6 +233,32 @@ def test_barrier_stops_the_vehicle_before_a_static_obstacle(relative_velocity: s
             plant.step(out.thrusts_n[None, :], 1e-3)
             closest = min(closest, float(np.linalg.norm(plant.state[0, 0:3] - obstacle.pos_enu_m)))
     assert closest >= required
+
+
+@pytest.mark.parametrize("relative_velocity", ["conservative", "exact"])
+def test_the_applied_input_keeps_the_barrier_at_the_first_node(relative_velocity: str) -> None:
+    """Node 0 carries the ECBF (``ecbf_first_node``): every command the NMPC applies without a slack satisfies
+    ``G >= 0`` at the measured state, where ``G`` is linear in the input, so the QP's row is exact there."""
+    ref = MinimumJerkReference([0, 0, 1.5], [6, 0.3, 1.5], peak_speed_m_s=1.5, a_max_m_s2=2.0)
+    obstacle = Other(np.array([3.0, 0.0, 1.5]), np.zeros(3), 0.3, False, "pillar")
+    config = replace(CONTROLLER, relative_velocity=relative_velocity, ecbf_first_node=True)
+    ctrl = EcbfNmpc(VEHICLE, config, arena_min_m=[-5, -5, 0], arena_max_m=[10, 5, 4])
+    assert ctrl.ecbf_nodes[0] == 0
+    plant = QuadrotorPlant(VEHICLE, hover_state([0, 0, 1.5])[None, :])
+    checked = 0
+    for k in range(400):
+        x0 = plant.state[0].copy()
+        out = ctrl.step(k * 0.01, x0, ref, [obstacle])
+        if out.status == "ok" and out.n_constraints:
+            acc = numpy_xdot(VEHICLE, x0, out.thrusts_n)[3:6]
+            required = ctrl.slot_parameters(x0, [obstacle])[0][6, 0]
+            g = ecbf.ecbf_constraint(np, obstacle.pos_enu_m - x0[0:3], -x0[3:6], acc, required, config.alpha1,
+                                     config.alpha2, conservative=relative_velocity == "conservative")
+            assert float(g) / config.alpha1 >= -1e-3, (k, float(g))
+            checked += 1
+        for _ in range(10):
+            plant.step(out.thrusts_n[None, :], 1e-3)
+    assert checked >= 50
 
 
 def test_braking_controller_stops_a_fast_vehicle_and_holds_height() -> None:

@@ -9,10 +9,11 @@ Optimal control problem (one vehicle, horizon ``N`` intervals of ``dt``; paper s
   (position, velocity, the flat attitude of the reference acceleration) and ``u*`` its flat thrust;
 - constraints: motor thrusts, tilt, body rates and the arena (floor, walls, ceiling) are hard (the flight envelope
   in which the model holds); the speed limit ``|v_k| <= v_max`` has one slack (and is linearized along a direction,
-  see :meth:`EcbfNmpc._speed_rows`); one ECBF ``G_jk >= 0`` per
-  detected neighbour ``j`` at the nodes ``k = 1 .. N-1``, with the conservative relative velocity and
-  constant-velocity neighbours
-  (:mod:`flightstack.control.ecbf`), softened by one slack per neighbour. The slacks carry exact L1 penalties: the
+  see :meth:`EcbfNmpc._speed_rows`); one ECBF ``G_jk >= 0`` per detected neighbour ``j`` at the nodes
+  ``k = 0 .. N-1`` (node 0: the measured state under the applied input, where ``G`` is linear in the input;
+  ``controller.ecbf_first_node = false`` leaves it out), with the true or the paper's conservative relative
+  velocity and constant-velocity neighbours (:mod:`flightstack.control.ecbf`), softened by one slack per
+  neighbour. The slacks carry exact L1 penalties: the
   solution equals the hard-constrained one whenever that is feasible.
 
 Neighbours enter through a fixed number of constraint slots (``max_constraints``), so the compiled problem never
@@ -79,7 +80,7 @@ Array = NDArray[np.float64]
 #: RK4 steps per shooting interval (one step over 0.1 s keeps rotations at 6 rad/s accurate to ~1e-3).
 RK4_SUBSTEPS = 1
 #: Bump when the generated functions change so cached compiled code is rebuilt.
-FORMULATION_VERSION = "condensed-ss-v12"
+FORMULATION_VERSION = "condensed-ss-v13"
 #: Slot parameters: other entity's position (3), velocity (3), required distance D (1).
 SLOT_PARAMS = 7
 #: Exact (L1) penalties of the slack variables, which are shared by the merit function so that the QP minimizes a
@@ -331,8 +332,10 @@ class EcbfNmpc:
         self.dt = controller.dt_s
         self.m_slots = controller.max_constraints
         last = self.n - 1 if controller.ecbf_nodes is None else controller.ecbf_nodes
-        self.ecbf_nodes = np.arange(1, last + 1)  # nodes that carry the ECBF (they have an input)
+        # Nodes that carry the ECBF (they have an input); node 0 is the measured state under the applied input.
+        self.ecbf_nodes = np.arange(0 if controller.ecbf_first_node else 1, last + 1)
         self.n_ecbf_nodes = len(self.ecbf_nodes)
+        self._first_predicted = int(controller.ecbf_first_node)  # index of the first ECBF node after node 0
         self.nu_total = 4 * self.n
         self._hover_n = quadrotor.hover_thrust_n(vehicle)
         self._umin = vehicle.motor_thrust_min_n
@@ -388,7 +391,7 @@ class EcbfNmpc:
         self._diag = np.diag_indices(self.nu_total)
         n, k = self.n, self.n_ecbf_nodes
         # ECBF row of node k and slot j: d G / dU = dG/dx_k S_k + dG/du_k E_k, computed as one batched product
-        # with the augmented sensitivity [S_k; E_k] (17 x 4N) whose E_k part never changes.
+        # with the augmented sensitivity [S_k; E_k] (17 x 4N) whose E_k part never changes (nor does S_0 = 0).
         self._s_aug = np.zeros((k, 17, self.nu_total))
         for kk, node in enumerate(self.ecbf_nodes):
             self._s_aug[kk, 13:17, 4 * node: 4 * node + 4] = np.eye(4)
@@ -425,8 +428,8 @@ class EcbfNmpc:
                             [(13, n), (13 * n, 4 * n), (4 * n, 1), (8 * n, 4 * n), (13, n), (4, n), (8, n), (1, 1),
                              (1, 1)]),
             "fs_nmpc_roll": ([(13, 1), (4, n), (13, n), (4, n), (6, 1)], [(13, n), (1, 1), (1, 1)]),
-            "fs_nmpc_ecbf": ([(13, n), (4, n), (SLOT_PARAMS, m)], [(m * k, 1), (m * k, 17)]),
-            "fs_nmpc_ecbf_value": ([(13, n), (4, n), (SLOT_PARAMS, m)], [(m * k, 1)]),
+            "fs_nmpc_ecbf": ([(13, 1), (13, n), (4, n), (SLOT_PARAMS, m)], [(m * k, 1), (m * k, 17)]),
+            "fs_nmpc_ecbf_value": ([(13, 1), (13, n), (4, n), (SLOT_PARAMS, m)], [(m * k, 1)]),
         }
         makers = {"fs_nmpc_lin": lambda: self._make_rollout(True), "fs_nmpc_roll": lambda: self._make_rollout(False),
                   "fs_nmpc_ecbf": lambda: self._make_barrier(True),
@@ -540,7 +543,10 @@ class EcbfNmpc:
         return ca.Function("fs_nmpc_lin", [x0, U, ref, yaw_half, arena], [ca.densify(o) for o in outputs])
 
     def _make_barrier(self, with_gradient: bool):
-        """``(X, U, slots) -> G [, dG]``: ECBF of every slot at the ECBF nodes, and its gradient in ``(x_k, u_k)``."""
+        """``(x0, X, U, slots) -> G [, dG]``: ECBF of every slot at the ECBF nodes, and its gradient in ``(x_k, u_k)``.
+
+        ``x0`` is the state at node 0, ``X`` (13, N) the states at nodes 1..N.
+        """
         import casadi as ca
 
         f = quadrotor.casadi_dynamics(self.vehicle)
@@ -556,20 +562,21 @@ class EcbfNmpc:
         outs = [g_expr, ca.jacobian(g_expr, ca.vertcat(xk, uk))] if with_gradient else [g_expr]
         g_fun = ca.Function("g_slot", [xk, uk, prm, tk], outs)
         m, nodes = self.m_slots, self.ecbf_nodes
+        x0 = ca.MX.sym("x0", 13)
         X = ca.MX.sym("X", 13, self.n)
         U = ca.MX.sym("U", 4, self.n)
         slots = ca.MX.sym("slots", SLOT_PARAMS, m)
         # Columns in node-major order: column kk * m + j is slot j at node nodes[kk].
-        xk_all = ca.horzcat(*[ca.repmat(X[:, k - 1], 1, m) for k in nodes])
+        xk_all = ca.horzcat(*[ca.repmat(x0 if k == 0 else X[:, k - 1], 1, m) for k in nodes])
         uk_all = ca.horzcat(*[ca.repmat(U[:, k], 1, m) for k in nodes])
         prm_all = ca.repmat(slots, 1, len(nodes))
         t_all = ca.DM(np.repeat(nodes * self.dt, m)).T
         res = g_fun.map(m * len(nodes))(xk_all, uk_all, prm_all, t_all)
         if not with_gradient:
-            return ca.Function("fs_nmpc_ecbf_value", [X, U, slots], [ca.densify(res.T)])
+            return ca.Function("fs_nmpc_ecbf_value", [x0, X, U, slots], [ca.densify(res.T)])
         g_all, grad_all = res
         grad = ca.reshape(grad_all, 17, m * len(nodes)).T
-        return ca.Function("fs_nmpc_ecbf", [X, U, slots], [ca.densify(g_all.T), ca.densify(grad)])
+        return ca.Function("fs_nmpc_ecbf", [x0, X, U, slots], [ca.densify(g_all.T), ca.densify(grad)])
 
     # ------------------------------------------------------------------ helpers
     def _log(self, level: int, key: str, msg: str, *args: object, exc_info: bool = False) -> None:
@@ -858,8 +865,8 @@ class EcbfNmpc:
         X = X.T.copy()
         G = self._no_rows
         if ctx.n_active:
-            G = self._ecbf_value(X.T, U.T, ctx.slots)[0].reshape(self.n_ecbf_nodes, self.m_slots)[:, :ctx.n_active]
-            G = G.copy()
+            G = self._ecbf_value(ctx.x0, X.T, U.T, ctx.slots)[0].reshape(self.n_ecbf_nodes, self.m_slots)
+            G = G[:, :ctx.n_active].copy()
         return _Plan(U=U, X=X, cost=float(cost[0, 0]), state_penalty=float(penalty[0, 0]), G=G)
 
     def _linearize(self, x0: Array, U: Array, ref: Array, slots: Array,
@@ -870,7 +877,7 @@ class EcbfNmpc:
         X = X.T.copy()
         G, dG = self._no_rows, self._no_grad
         if n_active:
-            G, dG = self._ecbf(X.T, U.T, slots)
+            G, dG = self._ecbf(x0, X.T, U.T, slots)
             k, m = self.n_ecbf_nodes, self.m_slots
             G = G.reshape(k, m)[:, :n_active].copy()
             dG = dG.reshape(k, m, 17)[:, :n_active, :].copy()
@@ -882,7 +889,7 @@ class EcbfNmpc:
         _, S, grad, rows, _, _, C, _, _ = self._lin(ctx.x0, plan.U.T, ctx.ref, self._yaw_half, self._arena_param)
         dG = self._no_grad
         if ctx.n_active:
-            _, dG = self._ecbf(plan.X.T, plan.U.T, ctx.slots)
+            _, dG = self._ecbf(ctx.x0, plan.X.T, plan.U.T, ctx.slots)
             dG = dG.reshape(self.n_ecbf_nodes, self.m_slots, 17)[:, :ctx.n_active, :].copy()
         return self._state_rows(S, grad, rows, C.T, dG, plan.X, ctx.ref)
 
@@ -976,7 +983,8 @@ class EcbfNmpc:
         lo[n:ns] = lin.lower[n:]
         up[n:ns] = lin.upper[n:]
         if n_active:
-            self._s_aug[:, :13, :] = lin.S.reshape(n, 13, nu)[self.ecbf_nodes - 1]
+            k0 = self._first_predicted
+            self._s_aug[k0:, :13, :] = lin.S.reshape(n, 13, nu)[self.ecbf_nodes[k0:] - 1]
             A[ns:, :nu] = np.matmul(lin.dG, self._s_aug).reshape(-1, nu)
             A[ns:, nu: nu + n_active] = self._slack_columns(n_active)
             lo[ns:] = -plan.G.reshape(-1)
