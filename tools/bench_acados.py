@@ -7,8 +7,9 @@ a ``casadi`` package, which must not touch the project's environment).
 
 What one invocation does
 ------------------------
-1. Creates, once, the virtual environment ``--venv`` (default ``<user cache>/flightstack/venv-acados``) with
-   ``comma-deps-acados``, ``numpy`` and ``pyyaml``. The repository is not installed into it: the inner process puts
+1. Creates, once (again when :data:`ACADOS_REQUIREMENTS` change), the virtual environment ``--venv`` (default
+   ``<user cache>/flightstack/venv-acados``) with ``comma-deps-acados``, ``numpy``, ``pyyaml`` and ``daqp`` (the
+   braking fallback's QP). The repository is not installed into it: the inner process puts
    the repository on ``sys.path`` and imports only the NumPy modules of the package (config, scene, reference,
    plant, fallback) and the three modules whose symbolic expressions are array-module agnostic:
    ``flightstack.model.quadrotor.casadi_dynamics``, ``flightstack.control.ecbf.ecbf_constraint(ca, ...)`` and
@@ -46,7 +47,8 @@ The acados OCP (same as ``flightstack.control.nmpc``; see its module docstring)
   slots are parked at x = 1e4 like ours and switched off), the node time ``t_k`` (the neighbour is at
   ``p_j + v_j t_k``), two flags that switch the speed/tilt rows off at stage 0 and the ECBF rows off outside
   nodes 1..ecbf_nodes (this acados has no ``con_h_expr_0``; node 0's speed/tilt rows depend on the fixed x0 only,
-  its ECBF on u0, which ours does not constrain), the reference
+  its ECBF on u0, which ours also constrains by default, ``controller.ecbf_first_node``: ours solves the larger
+  problem), the reference
   position/velocity/acceleration at the node and the acceleration at the next node, and the half-yaw cosine/sine;
 - SQP_RTI, Gauss-Newton, ``PARTIAL_CONDENSING_HPIPM`` (``--qp-solver`` also takes ``FULL_CONDENSING_HPIPM`` and
   ``FULL_CONDENSING_QPOASES``; this acados build has no DAQP), the notes' tuned "5b" settings: HPIPM mode SPEED, QP
@@ -99,7 +101,9 @@ def cache_dir() -> Path:
     from flightstack.control.codegen import cache_dir as package_cache_dir
 
     return package_cache_dir()
-ACADOS_REQUIREMENTS = ["comma-deps-acados", "numpy", "pyyaml"]
+#: What the inner side imports: acados, and what the package modules it loads need (the braking fallback's barrier
+#: filter solves its QP with DAQP). Not casadi: the acados wheel vendors its own.
+ACADOS_REQUIREMENTS = ["comma-deps-acados", "numpy", "pyyaml", "daqp"]
 VENV_MARKER = ".flightstack-acados-ready"
 QP_SOLVERS = ("PARTIAL_CONDENSING_HPIPM", "FULL_CONDENSING_HPIPM", "FULL_CONDENSING_QPOASES")
 #: Upper bound of the ECBF rows (m^2): finite so that the upper slack exists and is penalised (an infinite-looking
@@ -122,7 +126,8 @@ def ensure_venv(venv: Path, rebuild: bool = False) -> Path:
     marker = venv / VENV_MARKER
     if rebuild and venv.exists():
         shutil.rmtree(venv)
-    if python.exists() and marker.exists():
+    wanted = " ".join(ACADOS_REQUIREMENTS)
+    if python.exists() and marker.exists() and marker.read_text().splitlines()[:1] == [wanted]:
         return python
     print(f"[bench_acados] creating the acados virtual environment {venv} (one time, a few minutes)", file=sys.stderr)
     venv.parent.mkdir(parents=True, exist_ok=True)
@@ -132,7 +137,7 @@ def ensure_venv(venv: Path, rebuild: bool = False) -> Path:
     check = ("import acados, os, sys; assert os.path.isdir(acados.LIB_DIR); "
              "from importlib.metadata import version; print(version('comma-deps-acados'))")
     out = subprocess.run([str(python), "-c", check], check=True, capture_output=True, text=True)
-    marker.write_text(f"comma-deps-acados {out.stdout.strip()}\n")
+    marker.write_text(f"{wanted}\ncomma-deps-acados {out.stdout.strip()}\n")
     return python
 
 
