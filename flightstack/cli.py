@@ -14,7 +14,8 @@ import signal
 import sys
 from pathlib import Path
 
-from flightstack.config import CONTROLLER_PROFILES, ConfigError
+from flightstack.config import CONTROLLER_PROFILES
+from flightstack.errors import FlightstackError
 
 log = logging.getLogger("flightstack")
 
@@ -80,7 +81,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 def _cmd_emulate(args: argparse.Namespace) -> int:
     from flightstack.config import load_mission, load_vehicle
-    from flightstack.emulator.emulator import Emulator, EmulatorConfig, EmulatorError, default_run_dir, line_mission
+    from flightstack.emulator.emulator import Emulator, EmulatorConfig, default_run_dir, line_mission
     from flightstack.emulator.mocap import MocapConfig
     from flightstack.faults.spec import parse_faults
 
@@ -109,11 +110,7 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
         mocap=MocapConfig(rate_hz=args.mocap_rate, latency_s=args.mocap_latency, pos_noise_m=args.mocap_noise,
                           dropout=args.mocap_dropout))
     run_dir = args.out or default_run_dir(mission)
-    try:
-        emulator = Emulator(mission, config, run_dir=run_dir)
-    except EmulatorError as exc:
-        print(f"flightstack emulate: {exc}", file=sys.stderr)
-        return 2
+    emulator = Emulator(mission, config, run_dir=run_dir)
     log.warning("emulating %d vehicle(s) of %s; run folder %s; Ctrl-C stops", len(emulator.vehicles), mission.name,
                 run_dir)
 
@@ -136,7 +133,7 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
 def _cmd_onboard(args: argparse.Namespace) -> int:
     from flightstack.config import load_mission
     from flightstack.faults.spec import parse_faults
-    from flightstack.onboard import Onboard, OnboardConfig, OnboardError, default_links
+    from flightstack.onboard import Onboard, OnboardConfig, default_links
 
     mission = load_mission(args.mission)
     index = [e.id for e in mission.vehicles].index(args.vehicle) if args.vehicle in [e.id for e in mission.vehicles] \
@@ -160,12 +157,7 @@ def _cmd_onboard(args: argparse.Namespace) -> int:
     for h in root.handlers:
         if h is not handler and isinstance(h, logging.StreamHandler):
             h.setLevel(logging.WARNING - 10 * min(args.verbose, 2))
-    try:
-        onboard = Onboard(config)
-    except OnboardError as exc:
-        print(f"flightstack onboard: {exc}", file=sys.stderr)
-        return 2
-    return onboard.run()
+    return Onboard(config).run()
 
 
 def _cmd_fly(args: argparse.Namespace) -> int:
@@ -230,9 +222,6 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
                                            scheduler=args.scheduler, resume=args.resume, overrides=overrides,
                                            keep_runs=args.keep_runs, progress=not args.no_progress,
                                            log_level=_worker_log_level(args.verbose))
-    except campaign.CampaignError as exc:
-        print(f"flightstack campaign: {exc}", file=sys.stderr)
-        return 2
     except KeyboardInterrupt:
         print(f"flightstack campaign: interrupted; finished runs are in {out}/runs.jsonl, continue with --resume",
               file=sys.stderr)
@@ -247,14 +236,9 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
 
 
 def _cmd_campaign_compare(args: argparse.Namespace) -> int:
-    from flightstack.sim.campaign import CampaignError
     from flightstack.sim.compare import compare_campaigns
 
-    try:
-        report = compare_campaigns(args.baseline, args.feature, args.out, bench_steps=args.bench_steps)
-    except CampaignError as exc:
-        print(f"flightstack campaign-compare: {exc}", file=sys.stderr)
-        return 2
+    report = compare_campaigns(args.baseline, args.feature, args.out, bench_steps=args.bench_steps)
     print(f"{report['matched_runs']} runs matched; {report['baseline']['overrides']} -> "
           f"{report['feature']['overrides']}")
     for check in report["checks"]:
@@ -316,16 +300,12 @@ def _cmd_bench_hil(args: argparse.Namespace) -> int:
 def _cmd_mocap_relay(args: argparse.Namespace) -> int:
     import datetime
 
-    from flightstack.lab.relay import MocapRelay, RelayError
+    from flightstack.lab.relay import MocapRelay
     from flightstack.lab.site import load_site
 
     site = load_site(args.site)
     logging.getLogger("flightstack.lab.relay").setLevel(logging.INFO)
-    try:
-        relay = MocapRelay(site, vehicle_ids=args.vehicles, report_every_s=args.report_every)
-    except RelayError as exc:
-        print(f"flightstack mocap-relay: {exc}", file=sys.stderr)
-        return 2
+    relay = MocapRelay(site, vehicle_ids=args.vehicles, report_every_s=args.report_every)
     previous = {sig: signal.signal(sig, lambda signum, frame: relay.stop()) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         summary = relay.run(duration_s=args.duration)
@@ -384,15 +364,11 @@ def _cmd_install_service(args: argparse.Namespace) -> int:
 
 def _cmd_replay(args: argparse.Namespace) -> int:
     from flightstack.config import load_mission
-    from flightstack.sim.replay import ReplayError, load_run, write_replay
+    from flightstack.sim.replay import load_run, write_replay
 
     mission = load_mission(args.mission) if args.mission is not None else None
-    try:
-        result = write_replay(load_run(args.run_dir, mission), args.out or args.run_dir / "replay.gif",
-                              fps=args.fps, speed=args.speed)
-    except ReplayError as exc:
-        print(f"flightstack replay: {exc}", file=sys.stderr)
-        return 2
+    result = write_replay(load_run(args.run_dir, mission), args.out or args.run_dir / "replay.gif",
+                          fps=args.fps, speed=args.speed)
     print(f"wrote {result['path']}: {result['frames']} frames, {result['t_start_s']:.1f}..{result['t_end_s']:.1f} s"
           f" of run time, {result['violation_frames']} frames with pairs closer than required")
     return 0
@@ -426,17 +402,13 @@ def _cmd_fleet(args: argparse.Namespace) -> int:
 def _cmd_netem(args: argparse.Namespace) -> int:
     import threading
 
-    from flightstack.comms.netem import ImpairmentConfig, ImpairmentProxy, NetemError, parse_address
+    from flightstack.comms.netem import ImpairmentConfig, ImpairmentProxy, parse_address
 
     config = ImpairmentConfig(loss=args.loss, delay_s=args.delay * 1e-3, jitter_s=args.jitter * 1e-3,
                               duplicate=args.duplicate, reorder=args.reorder, corrupt=args.corrupt, seed=args.seed)
     listen, forward = parse_address(args.listen, "--listen"), parse_address(args.forward, "--forward")
     logging.getLogger("flightstack.comms.netem").setLevel(logging.INFO)
-    try:
-        proxy = ImpairmentProxy(listen, forward, config, stats_every_s=args.stats_every)
-    except NetemError as exc:
-        print(f"flightstack netem: {exc}", file=sys.stderr)
-        return 2
+    proxy = ImpairmentProxy(listen, forward, config, stats_every_s=args.stats_every)
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda signum, frame: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
@@ -770,6 +742,12 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _command_name(args: argparse.Namespace) -> str:
+    """The subcommand as typed: ``fly``, ``bench nmpc``, ``experiment lab``."""
+    nested = getattr(args, args.command.replace("-", "_"), None) if args.command in ("bench", "experiment") else None
+    return f"{args.command} {nested}" if isinstance(nested, str) else args.command
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``flightstack`` console script."""
     parser = build_parser()
@@ -778,8 +756,9 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         return int(args.func(args) or 0)
-    except ConfigError as exc:
-        print(f"flightstack: {exc}", file=sys.stderr)
+    except FlightstackError as exc:
+        # Every deliberate error ends here, once: bad input, a missing file, a peer that cannot be reached.
+        print(f"flightstack {_command_name(args)}: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("flightstack: interrupted", file=sys.stderr)

@@ -55,6 +55,8 @@ import numpy as np
 import yaml
 from numpy.typing import NDArray
 
+from flightstack.errors import FlightstackError
+
 __all__ = [
     "CONTROLLER_PROFILES",
     "DEADLOCK_MODES",
@@ -142,7 +144,7 @@ def _short_repr(value: Any, limit: int = 100) -> str:
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
-class ConfigError(Exception):
+class ConfigError(FlightstackError):
     """A configuration file or dictionary is invalid: unknown key, wrong type, impossible value.
 
     ``str(error)`` is one line, ``"<file>: <key.path>: <what is wrong>, got <value!r>; <what is allowed>"``; parts

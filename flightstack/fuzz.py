@@ -88,6 +88,7 @@ from flightstack.comms.neighbours import (
 from flightstack.config import load_vehicle
 from flightstack.emulator.emulator import Emulator, EmulatorConfig, line_mission
 from flightstack.emulator.testing import free_udp_port
+from flightstack.errors import FlightstackError
 from flightstack.estimation.mocap import UdpMocapSource
 
 __all__ = ["TARGETS", "FuzzReport", "format_reports", "run_target"]
@@ -211,7 +212,7 @@ def _examples(garbage: SearchStrategy[bytes], hostile: SearchStrategy[Input]) ->
 # Harnesses
 
 
-class FuzzCheckError(AssertionError):
+class FuzzCheckError(FlightstackError, AssertionError):
     """A check of a fuzz target failed."""
 
 

@@ -82,6 +82,7 @@ from flightstack.comms.team_start import START_MODES, StartListener
 from flightstack.config import ConfigError, MissionConfig, VehicleEntry, require_positive
 from flightstack.control.nmpc import ControlOutput, EcbfNmpc, Other
 from flightstack.control.reference import MinimumJerkReference
+from flightstack.errors import FlightstackError
 from flightstack.estimation.ekf import Estimate, Estimator, EstimatorConfig
 from flightstack.estimation.mocap import MocapSourceError, open_mocap_source
 from flightstack.faults.onboard import OnboardFaults
@@ -103,7 +104,7 @@ _LOG_FLUSH_S = 1.0
 _PHASES_FLYING = ("takeoff", "ready", "mission", "descend")
 
 
-class OnboardError(Exception):
+class OnboardError(FlightstackError):
     """The onboard process cannot start (a link cannot be opened, the run folder cannot be written)."""
 
 

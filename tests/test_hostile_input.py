@@ -416,7 +416,7 @@ def test_sim_command_prints_one_line_for_each_hostile_file(folder, capsys):
     for label, (path, phrase) in _hostile_missions(folder).items():
         assert main(["sim", str(path), "--no-progress"]) == 2, label
         err = capsys.readouterr().err
-        assert err.startswith("flightstack: ") and err.count("\n") == 1 and phrase in err, label
+        assert err.startswith("flightstack sim: ") and err.count("\n") == 1 and phrase in err, label
         assert "Traceback" not in err
 
 

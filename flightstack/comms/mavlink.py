@@ -39,6 +39,7 @@ from numpy.typing import ArrayLike, NDArray
 from pymavlink.dialects.v20 import common as _dialect
 
 from flightstack import frames
+from flightstack.errors import FlightstackError
 
 __all__ = [
     "MOCAP_COMPONENT_ID",
@@ -138,7 +139,7 @@ MOCAP_COMPONENT_ID = _dialect.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY
 _HEADER_LEN_V1 = 6
 
 
-class MavlinkError(Exception):
+class MavlinkError(FlightstackError):
     """A MAVLink link cannot be set up (socket bind, file) or a value cannot be encoded."""
 
 

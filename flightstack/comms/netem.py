@@ -54,6 +54,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from flightstack.config import ConfigError
+from flightstack.errors import FlightstackError
 
 __all__ = [
     "COUNTER_NAMES",
@@ -83,7 +84,7 @@ _MAX_DATAGRAM = 65535
 _DRAWS = 7  # random numbers drawn per datagram (see _Direction.admit)
 
 
-class NetemError(Exception):
+class NetemError(FlightstackError):
     """The proxy cannot start: an address cannot be resolved or bound."""
 
 

@@ -25,12 +25,14 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from flightstack.errors import FlightstackError
+
 log = logging.getLogger(__name__)
 
 Array = NDArray[np.float64]
 
 
-class CodegenError(RuntimeError):
+class CodegenError(FlightstackError, RuntimeError):
     """Generating, compiling or loading a CasADi function failed."""
 
 

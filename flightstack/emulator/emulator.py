@@ -64,6 +64,7 @@ from flightstack.emulator.params import ParameterError, ParameterStore, default_
 from flightstack.emulator.physics import BATCH_STEPS, VehiclePhysics, ground_states
 from flightstack.emulator.telemetry import ImuNoise
 from flightstack.emulator.vehicle import API_LINK_RATES_HZ, GCS_LINK_RATES_HZ, EmulatedVehicle, GlobalOrigin, Link
+from flightstack.errors import FlightstackError
 from flightstack.faults.spec import FaultSpec, check_faults
 from flightstack.sim import run as sim_run
 from flightstack.sim.metrics import SafetyMonitor
@@ -81,7 +82,7 @@ _REPORT_EVERY_S = 10.0
 _TRUTH_FLUSH_S = 1.0
 
 
-class EmulatorError(Exception):
+class EmulatorError(FlightstackError):
     """The emulator cannot start (a port is taken, the run folder cannot be written)."""
 
 

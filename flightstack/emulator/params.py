@@ -11,12 +11,13 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
+from flightstack.errors import FlightstackError
 from flightstack.model.quadrotor import GRAVITY_M_S2
 
 ParamKind = Literal["int32", "float"]
 
 
-class ParameterError(Exception):
+class ParameterError(FlightstackError):
     """Unknown parameter name, wrong type or value outside the parameter's range."""
 
 

@@ -48,6 +48,7 @@ from numpy.typing import NDArray
 from flightstack import frames
 from flightstack.comms.mavlink import MavlinkCodec, MavlinkError, UdpEndpoint, decode_mocap_pose
 from flightstack.config import ConfigError
+from flightstack.errors import FlightstackError
 
 log = logging.getLogger(__name__)
 
@@ -95,7 +96,7 @@ class MocapSample:
     body: str
 
 
-class MocapSourceError(Exception):
+class MocapSourceError(FlightstackError):
     """A mocap source cannot be opened (socket, missing system, library error)."""
 
 

@@ -36,6 +36,7 @@ from flightstack.comms.mavlink import (
     encode_mocap_pose,
 )
 from flightstack.config import ConfigError
+from flightstack.errors import FlightstackError
 from flightstack.estimation.mocap import MocapSource, MocapSourceError, open_mocap_source
 from flightstack.lab.site import SiteConfig, VehicleSite
 from flightstack.sim.metrics import sample_stats
@@ -48,7 +49,7 @@ log = logging.getLogger(__name__)
 _KEEP_LATENCIES = 100_000
 
 
-class RelayError(Exception):
+class RelayError(FlightstackError):
     """The relay cannot start (mocap system unreachable, address not local)."""
 
 

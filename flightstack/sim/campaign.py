@@ -81,6 +81,7 @@ from flightstack.config import (
     auto_detection_ranges,
     load_vehicle,
 )
+from flightstack.errors import FlightstackError
 from flightstack.sim.metrics import EVENT_VIOLATION
 
 if TYPE_CHECKING:
@@ -152,11 +153,11 @@ _DETECTION_KEYS = ("detection_range_quad_m", "detection_range_obstacle_m")
 _TRACEBACK_LINES = 12
 
 
-class CampaignError(Exception):
+class CampaignError(FlightstackError):
     """A campaign cannot start or be reported as asked (existing output without resume, mismatching grid, ...)."""
 
 
-class SceneError(RuntimeError):
+class SceneError(FlightstackError, RuntimeError):
     """No scene satisfying the clearance rules was found in the allowed number of draws."""
 
 

@@ -33,6 +33,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from flightstack.config import MissionConfig, load_mission
+from flightstack.errors import FlightstackError
 from flightstack.sim.world import PairSet, vehicle_name
 
 __all__ = ["ReplayError", "RunData", "load_run", "write_replay"]
@@ -49,7 +50,7 @@ _DEFAULT_RADIUS_M = 0.2
 _PAIR = re.compile(r"^(v\d+)-(.+)$")
 
 
-class ReplayError(Exception):
+class ReplayError(FlightstackError):
     """The run folder cannot be read, or the animation cannot be written."""
 
 
