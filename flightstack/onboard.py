@@ -47,7 +47,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from flightstack.bridge.offboard import OffboardConfig, OffboardStateMachine
+from flightstack.bridge.offboard import OffboardConfig, OffboardState, OffboardStateMachine
 from flightstack.bridge.px4 import Px4Link
 from flightstack.bridge.setpoints import (
     SETPOINT_MODES,
@@ -101,7 +101,7 @@ Array = NDArray[np.float64]
 NEIGHBOUR_MCAST = f"mcast:239.255.145.51:{PORT_NEIGHBOURS}"
 
 _LOG_FLUSH_S = 1.0
-_PHASES_FLYING = ("takeoff", "ready", "mission", "descend")
+_PHASES_FLYING = frozenset({Phase.TAKEOFF, Phase.READY, Phase.MISSION, Phase.DESCEND})
 
 
 class OnboardError(FlightstackError):
@@ -301,8 +301,8 @@ class Onboard:
         self.ctrl_cfg = self.mission.controller
         self.period_s = 1.0 / self.ctrl_cfg.rate_hz
         self.counters: Counter[str] = Counter()
-        self.phase = "idle"
-        self.phase_log: list[tuple[float, str]] = []
+        self.phase: Phase = Phase.IDLE
+        self.phase_log: list[tuple[float, Phase]] = []
         self._stop_requests = 0
         self._closed = False
         self._opened: list[Any] = []
@@ -370,7 +370,7 @@ class Onboard:
             for state in self.channel.poll(now_s=now):
                 self.table.update(state, now)
             for msg, sender in self.channel.take_commands():
-                answer = self.starts.handle(msg, now, Phase(self.phase), self._mission_t0)
+                answer = self.starts.handle(msg, now, self.phase, self._mission_t0)
                 if answer is not None:
                     self.channel.send_message(answer.message(self.channel.codec, msg), sender, now)
 
@@ -436,7 +436,7 @@ class Onboard:
                     break
         finally:
             self.close()
-        return 0 if self.exit_reason == "landed" else 1
+        return 0 if self.exit_reason == OffboardState.LANDED.value else 1
 
     def _wait(self, timeout_s: float) -> None:
         try:
@@ -450,15 +450,15 @@ class Onboard:
     def _finished(self, now: float) -> bool:
         off = self.offboard
         if off.final:
-            self.exit_reason = off.state
-            if off.state == "landed" and self.phase != "landed":
+            self.exit_reason = str(off.state)
+            if off.state is OffboardState.LANDED and self.phase is not Phase.LANDED:
                 self.exit_reason = f"landed after {self.phase}"
             return True
         if now >= self._deadline:
             self.exit_reason = "time limit"
             log.error("%s: time limit reached in phase %s / %s", self.name, self.phase, off.state)
             return True
-        if self._stop_requests and not (off.flying or off.state == "landing"):
+        if self._stop_requests and not (off.flying or off.state is OffboardState.LANDING):
             self.exit_reason = "stopped"
             return True
         if self._stop_requests > 1:
@@ -474,7 +474,7 @@ class Onboard:
             est = self.faults.estimate(self._mission_time(now), est)
         self._preflight_requests(now)
         # A healthy estimate is needed to start the sequence; once it runs, a short mocap dropout does not undo it.
-        healthy = ("ok", "late") if self.offboard.state in ("wait_autopilot", "preflight") \
+        healthy = ("ok", "late") if self.offboard.state in (OffboardState.WAIT_AUTOPILOT, OffboardState.PREFLIGHT) \
             else ("ok", "late", "dropout")
         ready = est.health in healthy and self.converter is not None and not self._stop_requests
         self.offboard.update(now, ready=ready)
@@ -486,7 +486,7 @@ class Onboard:
         motors = np.full(4, math.nan)
         if self.offboard.streaming and self.converter is not None:
             attitude = None
-            if self.offboard.flying or self.offboard.state == "landing":
+            if self.offboard.flying or self.offboard.state is OffboardState.LANDING:
                 out, ref_pos, ref_vel = self._control(now, est)
                 rates = body_rates_frd(out.predicted_states, self.ctrl_cfg.dt_s, self.config.rate_lookahead_s)
                 thrusts, attitude = setpoint_thrusts(out.thrusts_n, out.attitude_target_wxyz, out.collective_n,
@@ -519,7 +519,7 @@ class Onboard:
             self.px4.set_message_rate(message_id, rate_hz, now)
 
     # ------------------------------------------------------------------ phases
-    def _set_phase(self, phase: str, now: float, why: str = "") -> None:
+    def _set_phase(self, phase: Phase, now: float, why: str = "") -> None:
         if phase != self.phase:
             log.info("%s: phase %s -> %s%s", self.name, self.phase, phase, f" ({why})" if why else "")
             self.phase = phase
@@ -538,50 +538,50 @@ class Onboard:
         t = self._clock(now)
         pos = est.state[0:3]
         ctrl = self.ctrl_cfg
-        if off.state == "released":
-            self._set_phase("failsafe" if self.phase == "failsafe" else "released", now, off.reason)
+        if off.state is OffboardState.RELEASED:
+            self._set_phase(Phase.FAILSAFE if self.phase is Phase.FAILSAFE else Phase.RELEASED, now, off.reason)
             return
-        if off.state == "landed":
-            if self.phase in ("landing", "descend"):
-                self._set_phase("landed", now, "disarmed on the ground")
+        if off.state is OffboardState.LANDED:
+            if self.phase in (Phase.LANDING, Phase.DESCEND):
+                self._set_phase(Phase.LANDED, now, "disarmed on the ground")
             return
-        if off.state == "landing":
-            if self.phase != "failsafe":
-                self._set_phase("landing", now, off.reason)
+        if off.state is OffboardState.LANDING:
+            if self.phase is not Phase.FAILSAFE:
+                self._set_phase(Phase.LANDING, now, off.reason)
             return
         if not off.flying:
             return
         if est.health == "lost":
-            self._set_phase("failsafe", now, f"state estimate lost (mocap age {est.mocap_age_s:.2f} s)")
+            self._set_phase(Phase.FAILSAFE, now, f"state estimate lost (mocap age {est.mocap_age_s:.2f} s)")
             if self.config.mocap_lost_action == "hold":
                 off.request_hold(now)
             else:
                 off.request_land(now)
             return
-        if self._stop_requests and self.phase in _PHASES_FLYING and self.phase != "descend":
+        if self._stop_requests and self.phase in _PHASES_FLYING and self.phase is not Phase.DESCEND:
             self._start_descent(now, pos, "stop requested")
             return
-        if self.phase == "idle":
+        if self.phase is Phase.IDLE:
             self._reference = MinimumJerkReference(pos, self.entry.start_m,
                                                    peak_speed_m_s=self.config.takeoff_speed_m_s,
                                                    a_max_m_s2=ctrl.a_max_m_s2, start_time_s=t + 0.2)
-            self._set_phase("takeoff", now, f"climbing to the start {np.round(self.entry.start_m, 2).tolist()}")
-        elif self.phase == "takeoff":
+            self._set_phase(Phase.TAKEOFF, now, f"climbing to the start {np.round(self.entry.start_m, 2).tolist()}")
+        elif self.phase is Phase.TAKEOFF:
             assert self._reference is not None
             if t >= self._reference.end_time_s and np.linalg.norm(pos - self._reference.final_goal_m) \
                     <= self.mission.goal_tolerance_m:
                 self._ready_since = now
-                self._set_phase("ready", now, "at the start")
-        elif self.phase == "ready":
+                self._set_phase(Phase.READY, now, "at the start")
+        elif self.phase is Phase.READY:
             start_at = self._team_start(now)
             if start_at is not None and now >= start_at:
                 self._mission_t0 = start_at
                 self._reference = mission_reference(self.entry, self.mission, self._clock(start_at))
-                self._set_phase("mission", now, f"mission clock starts at {start_at:.3f}")
+                self._set_phase(Phase.MISSION, now, f"mission clock starts at {start_at:.3f}")
             elif self.config.start == "operator" and start_at is None \
                     and now - self._ready_since >= self.config.start_wait_s:
                 self._start_descent(now, pos, f"no team start within {self.config.start_wait_s:g} s")
-        elif self.phase == "mission":
+        elif self.phase is Phase.MISSION:
             assert self._reference is not None and self._mission_t0 is not None
             at_goal = np.linalg.norm(pos - self._reference.final_goal_m) <= self.mission.goal_tolerance_m
             if t < self._reference.end_time_s or not at_goal:
@@ -595,10 +595,10 @@ class Onboard:
                                               "ended")
             elif now - self._mission_t0 >= self.mission.duration_s:
                 self._start_descent(now, pos, "mission duration limit")
-        elif self.phase == "descend":
+        elif self.phase is Phase.DESCEND:
             assert self._land_target is not None and self._reference is not None
             if t >= self._reference.end_time_s and np.linalg.norm(pos - self._land_target) <= 0.15:
-                self._set_phase("landing", now, "handing over to PX4's land mode")
+                self._set_phase(Phase.LANDING, now, "handing over to PX4's land mode")
                 off.request_land(now)
 
     def _start_descent(self, now: float, pos: Array, why: str) -> None:
@@ -607,7 +607,7 @@ class Onboard:
         self._reference = MinimumJerkReference(pos, self._land_target, peak_speed_m_s=self.config.takeoff_speed_m_s,
                                                a_max_m_s2=self.ctrl_cfg.a_max_m_s2,
                                                start_time_s=self._clock(now))
-        self._set_phase("descend", now, why)
+        self._set_phase(Phase.DESCEND, now, why)
 
     def _team_start(self, now: float) -> float | None:
         if self.config.start_at_unix_s is not None:
@@ -644,9 +644,9 @@ class Onboard:
         if reference is None:  # landing requested before any phase reference: hold where we are
             reference = MinimumJerkReference(est.state[0:3], est.state[0:3], peak_speed_m_s=1.0, a_max_m_s2=1.0)
             self._reference = reference
-        if self.phase == "takeoff":  # from the ground: the floor limit follows the vehicle up
+        if self.phase is Phase.TAKEOFF:  # from the ground: the floor limit follows the vehicle up
             self.nmpc.lower_floor(float(est.state[2]) - 0.05)
-        elif self.phase in ("descend", "landing") and self._land_target is not None:
+        elif self.phase in (Phase.DESCEND, Phase.LANDING) and self._land_target is not None:
             self.nmpc.lower_floor(float(self._land_target[2]) - 0.1)
         else:
             self.nmpc.lower_floor(None)
@@ -687,7 +687,7 @@ class Onboard:
         quality = {"ok": 100, "late": 75, "dropout": 50}.get(est.health, -1)
         self.channel.send(NeighbourState(vehicle_id=self.entry.id, t_s=now, pos_enu_m=est.state[0:3].copy(),
                                          vel_enu_m_s=est.state[3:6].copy(), radius_m=self.entry.vehicle.radius_m,
-                                         quality=quality, phase=Phase(self.phase)))
+                                         quality=quality, phase=self.phase))
 
     def _log_row(self, now: float, est: Estimate, ref_pos: Array, ref_vel: Array, out: ControlOutput | None,
                  rates: Array, collective: float, motors: Array, loop_dt_ms: float, latency_ms: float) -> None:

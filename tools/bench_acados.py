@@ -41,8 +41,9 @@ The acados OCP (same as ``flightstack.control.nmpc``; see its module docstring)
 - soft (``con_h_expr``, exact L1 penalty + ``SLACK_QUADRATIC`` quadratic term, both slack sides penalised, finite
   bounds): speed ``|v|^2 / v_max^2 <= 1`` and tilt ``(1 - 2 (qx^2 + qy^2) - cos(max_tilt)) / (1 - cos(max_tilt))
   >= 0`` at nodes 1..N with ``LIMIT_PENALTY`` (the relative scaling of ours); the ECBF ``G / alpha1 >= 0`` of each
-  of the M slots at the nodes ours uses, 1..``controller.ecbf_nodes`` (1..N-1 when it is ``None`` or absent),
-  with ``ECBF_PENALTY``;
+  of the M slots at the nodes 1..``controller.ecbf_nodes`` (1..N-1 when it is ``None`` or absent), with
+  ``ECBF_PENALTY``, in the mission's form (``controller.relative_velocity``) and with its required distance plus
+  ``controller.barrier_margin_m``, as ours;
 - parameters per stage: for each slot the position at t0, velocity, required distance and an in-use flag (unused
   slots are parked at x = 1e4 like ours and switched off), the node time ``t_k`` (the neighbour is at
   ``p_j + v_j t_k``), two flags that switch the speed/tilt rows off at stage 0 and the ECBF rows off outside
@@ -325,6 +326,9 @@ class AcadosNmpc:
             raise RuntimeError(f"nmpc.RK4_SUBSTEPS = {c['RK4_SUBSTEPS']}; this script assumes 1 (ERK 1 step)")
         self.np = np
         self.vehicle, self.config = vehicle, controller
+        # The barrier form and its margin as ours has them (older configs without the fields: the paper's).
+        self.conservative = getattr(controller, "relative_velocity", "conservative") == "conservative"
+        self.margin_m = float(getattr(controller, "barrier_margin_m", 0.0) or 0.0)
         self.n = n = controller.n_intervals
         self.dt = controller.dt_s
         self.m = m = m_slots
@@ -380,7 +384,8 @@ class AcadosNmpc:
             s = p[8 * j: 8 * j + 8]
             p_other = s[0:3] + s[3:6] * t_k
             g = ecbf.ecbf_constraint(ca, p_other - x[0:3], s[3:6] - x[3:6], acc, s[6],
-                                     controller.alpha1, controller.alpha2) / controller.alpha1
+                                     controller.alpha1, controller.alpha2,
+                                     conservative=self.conservative) / controller.alpha1
             gate = p[i_ecbf] * s[7]
             h_rows.append(gate * g + (1.0 - gate))
         model.con_h_expr = ca.vertcat(*h_rows)
@@ -486,7 +491,7 @@ class AcadosNmpc:
             rng = cfg.detection_range_quad_m if is_quad else cfg.detection_range_obstacle_m
             if dist <= rng:
                 d_s = cfg.safety_distance_quad_m if is_quad else cfg.safety_distance_obstacle_m
-                required = d_s + self.vehicle.radius_m + radius
+                required = d_s + self.vehicle.radius_m + radius + self.margin_m
                 candidates.append((dist - required, pos, vel, required))
         candidates.sort(key=lambda item: item[0])
         slots = self._empty_slots()

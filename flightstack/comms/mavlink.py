@@ -19,7 +19,6 @@ and convert with :mod:`flightstack.frames`.
 
 from __future__ import annotations
 
-import enum
 import errno
 import hashlib
 import hmac
@@ -39,6 +38,7 @@ from numpy.typing import ArrayLike, NDArray
 from pymavlink.dialects.v20 import common as _dialect
 
 from flightstack import frames
+from flightstack.enums import TextEnum
 from flightstack.errors import FlightstackError
 
 __all__ = [
@@ -787,7 +787,7 @@ def split_packets(datagram: bytes) -> tuple[list[bytes], bool]:
     return packets, False
 
 
-class Verdict(str, enum.Enum):
+class Verdict(TextEnum):
     """What :meth:`SignatureVerifier.verify` decided about a packet (the values double as counter names)."""
 
     ACCEPTED = "accepted"

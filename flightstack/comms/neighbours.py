@@ -62,7 +62,6 @@ makes :meth:`NeighbourChannel.poll` raise. The stream table and the neighbour ta
 from __future__ import annotations
 
 import dataclasses
-import enum
 import ipaddress
 import logging
 import math
@@ -92,6 +91,7 @@ from flightstack.comms.mavlink import (
 )
 from flightstack.config import ConfigError
 from flightstack.control.nmpc import Other
+from flightstack.enums import TextEnum
 from flightstack.sim.world import vehicle_name
 
 __all__ = [
@@ -136,7 +136,7 @@ _MAX_COMMANDS = 64
 # What a vehicle says about itself
 
 
-class Phase(str, enum.Enum):
+class Phase(TextEnum):
     """What a vehicle is doing; the onboard process's phases (this is their single definition).
 
     The wire carries :attr:`code` in ``DEBUG_VECT.y``.
@@ -847,7 +847,7 @@ class NeighbourChannel:
 # The neighbour table
 
 
-class NeighbourStatus(str, enum.Enum):
+class NeighbourStatus(TextEnum):
     """How a neighbour is handed to the controller (see :class:`NeighbourTable`)."""
 
     #: Extrapolated at constant velocity from its newest good state.

@@ -53,7 +53,6 @@ The velocity claim is measured by :func:`evaluate_velocity_rmse` on a synthetic 
 from __future__ import annotations
 
 import bisect
-import enum
 import logging
 import math
 from collections import Counter
@@ -68,6 +67,7 @@ from scipy.stats import chi2
 
 from flightstack import frames
 from flightstack.config import ConfigError
+from flightstack.enums import TextEnum
 from flightstack.estimation.ekf_steps import imu_step, mocap_update
 from flightstack.model.flatness import flat_attitude
 from flightstack.model.quadrotor import GRAVITY_M_S2
@@ -183,7 +183,7 @@ class EstimatorConfig:
                               value=self.lost_after_s, allowed=f"> {self.dropout_after_s}")
 
 
-class MocapVerdict(str, enum.Enum):
+class MocapVerdict(TextEnum):
     """What :meth:`Estimator.on_mocap` did with a sample (the value is also its counter's key)."""
 
     ACCEPTED = "accepted"
