@@ -21,7 +21,7 @@ log = logging.getLogger("flightstack")
 
 
 def _cmd_bounds(args: argparse.Namespace) -> int:
-    from flightstack.control import bounds
+    from flightstack import bounds
 
     v_rel = args.v_max if args.static else 2.0 * args.v_max
     safety = args.safety_distance
@@ -132,6 +132,7 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
 
 def _cmd_onboard(args: argparse.Namespace) -> int:
     from flightstack.config import load_mission
+    from flightstack.faults.onboard import OnboardFaults
     from flightstack.faults.spec import parse_faults
     from flightstack.onboard import Onboard, OnboardConfig, default_links
 
@@ -145,8 +146,9 @@ def _cmd_onboard(args: argparse.Namespace) -> int:
                            neighbours=args.neighbours, key_file=args.key_file, out_dir=out,
                            setpoint_mode=args.setpoints, start_at_unix_s=args.start_at, start=args.start,
                            start_wait_s=args.start_wait,
-                           mocap_lost_action=args.mocap_lost, time_limit_s=args.time_limit,
-                           faults=parse_faults(args.fault))
+                           mocap_lost_action=args.mocap_lost, time_limit_s=args.time_limit)
+    faults = parse_faults(args.fault)
+    injector = OnboardFaults(faults, args.vehicle) if faults else None
     out.mkdir(parents=True, exist_ok=True)
     handler = logging.FileHandler(out / "onboard.log")
     handler.setLevel(logging.INFO)
@@ -157,7 +159,7 @@ def _cmd_onboard(args: argparse.Namespace) -> int:
     for h in root.handlers:
         if h is not handler and isinstance(h, logging.StreamHandler):
             h.setLevel(logging.WARNING - 10 * min(args.verbose, 2))
-    return Onboard(config).run()
+    return Onboard(config, faults=injector).run()
 
 
 def _cmd_fly(args: argparse.Namespace) -> int:

@@ -55,6 +55,7 @@ import numpy as np
 import yaml
 from numpy.typing import NDArray
 
+from flightstack import bounds
 from flightstack.errors import FlightstackError
 
 __all__ = [
@@ -79,6 +80,7 @@ __all__ = [
     "load_vehicle",
     "mission_from_dict",
     "vehicle_from_dict",
+    "vehicle_name",
 ]
 
 #: Configuration files larger than this are refused (bytes).
@@ -944,6 +946,11 @@ class VehicleConfig(_Validated):
                 allowed=f"motor_thrust_max_n > mass_kg g / 4 = {weight_n / 4.0:.4g} N (or a smaller mass_kg)")
 
 
+def vehicle_name(vehicle_id: int) -> str:
+    """Name of a mission's vehicle in pair names, logs, events and ``Other.ident``: ``'v<id>'``."""
+    return f"v{vehicle_id}"
+
+
 @dataclass(frozen=True, kw_only=True)
 class VehicleEntry(_Validated):
     """One vehicle of a mission.
@@ -1165,8 +1172,6 @@ def auto_detection_ranges(controller: ControllerConfig, *, max_vehicle_radius_m:
     ConfigError
         If the bounds cannot be computed for these settings.
     """
-    from flightstack.control import bounds  # lazily: flightstack.control imports this module
-
     common = {"alpha1": controller.alpha1, "alpha2": controller.alpha2, "a_max_m_s2": controller.a_max_m_s2,
               "dt_s": controller.dt_s}
     try:

@@ -62,13 +62,14 @@ from flightstack.comms.mavlink import (
     UdpEndpoint,
     mav,
 )
-from flightstack.config import ConfigError, MissionConfig, load_mission
+from flightstack.config import ConfigError, MissionConfig, load_mission, vehicle_name
 from flightstack.control.reference import MinimumJerkReference
 from flightstack.faults.network import FlyFaults, PortPlan, emulator_faults_args, onboard_faults_args
 from flightstack.faults.spec import FaultSpec, check_faults
-from flightstack.sim.metrics import sample_stats
-from flightstack.sim.run import controller_summary, default_run_dir, make_controller, mission_reference
-from flightstack.sim.world import PairSet, vehicle_name
+from flightstack.mission import make_controller, mission_reference
+from flightstack.sim.run import controller_summary, default_run_dir
+from flightstack.sim.world import PairSet
+from flightstack.stats import sample_stats
 
 __all__ = ["FlyConfig", "fly", "mission_t0_from_table", "summarize_run"]
 

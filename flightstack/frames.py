@@ -140,6 +140,26 @@ def quat_from_axis_angle(axis: ArrayLike, angle_rad: float) -> Array:
     return np.array([math.cos(angle_rad / 2), k * x, k * y, k * z])
 
 
+def quat_from_rotvec(rotvec_rad: ArrayLike) -> Array:
+    """Unit quaternion of a rotation vector (axis times angle, rad), shape (4,); first order below 1e-12 rad."""
+    v = np.asarray(rotvec_rad, dtype=float).reshape(3)
+    angle = float(np.linalg.norm(v))
+    if angle < 1e-12:
+        return np.array([1.0, 0.5 * v[0], 0.5 * v[1], 0.5 * v[2]])
+    return quat_from_axis_angle(v, angle)
+
+
+def quat_to_rotvec(q_wxyz: ArrayLike) -> Array:
+    """Rotation vector (rad, the shorter way round) of a unit quaternion, shape (3,)."""
+    q = np.asarray(q_wxyz, dtype=float).reshape(4)
+    if q[0] < 0.0:
+        q = -q
+    n = float(np.linalg.norm(q[1:]))
+    if n < 1e-12:
+        return 2.0 * q[1:]
+    return (2.0 * math.atan2(n, q[0]) / n) * q[1:]
+
+
 def enu_to_ned(vec_enu: ArrayLike) -> Array:
     """World vector ENU -> NED: ``(x, y, z)_ned = (y, x, -z)_enu``; shape (..., 3)."""
     v = np.asarray(vec_enu, dtype=float)

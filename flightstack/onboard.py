@@ -42,7 +42,7 @@ import time
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -79,17 +79,14 @@ from flightstack.comms.neighbours import (
     load_signing_key,
 )
 from flightstack.comms.team_start import START_MODES, StartListener
-from flightstack.config import ConfigError, MissionConfig, VehicleEntry, require_positive
+from flightstack.config import ConfigError, MissionConfig, VehicleEntry, require_positive, vehicle_name
 from flightstack.control.nmpc import ControlOutput, EcbfNmpc, Other
 from flightstack.control.reference import MinimumJerkReference
 from flightstack.errors import FlightstackError
 from flightstack.estimation.ekf import Estimate, Estimator, EstimatorConfig
 from flightstack.estimation.mocap import MocapSourceError, open_mocap_source
-from flightstack.faults.onboard import OnboardFaults
-from flightstack.faults.spec import FaultSpec, check_faults
-from flightstack.sim.metrics import sample_stats
-from flightstack.sim.run import GOAL_HOLD_S, make_controller, mission_reference
-from flightstack.sim.world import vehicle_name
+from flightstack.mission import GOAL_HOLD_S, make_controller, mission_reference
+from flightstack.stats import sample_stats
 
 __all__ = ["Onboard", "OnboardConfig", "OnboardError", "default_links"]
 
@@ -171,9 +168,6 @@ class OnboardConfig:
         Wall-clock limit of the whole process, s (default: the mission's duration + 60 s).
     estimator : EstimatorConfig
     offboard : OffboardConfig
-    faults : tuple of FaultSpec
-        Debug fault injection (``--fault``, onboard kinds of :mod:`flightstack.faults.spec`, injected by
-        :class:`flightstack.faults.onboard.OnboardFaults`); empty in normal runs.
     """
 
     mission: MissionConfig
@@ -200,7 +194,6 @@ class OnboardConfig:
     time_limit_s: float | None = None
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     offboard: OffboardConfig = field(default_factory=OffboardConfig)
-    faults: tuple[FaultSpec, ...] = ()
 
     def __post_init__(self) -> None:
         try:
@@ -233,7 +226,6 @@ class OnboardConfig:
         if not 0.0 <= self.rate_lookahead_s <= self.mission.controller.dt_s:
             raise ConfigError("out of range", key_path="rate_lookahead_s", value=self.rate_lookahead_s,
                               allowed=f"0 .. the NMPC step {self.mission.controller.dt_s:g} s")
-        check_faults(self.faults, vehicle_ids=[self.vehicle_id], layer="onboard")
 
     @property
     def entry(self) -> VehicleEntry:
@@ -273,12 +265,30 @@ _COLUMNS = (
 )
 
 
+class InputFaults(Protocol):
+    """Debug fault injection into the control step's inputs (``--fault``; the onboard kinds of
+    :mod:`flightstack.faults.spec`, injected by :class:`flightstack.faults.onboard.OnboardFaults`)."""
+
+    #: Control steps with an injected fault, by kind; merged into the process's counters.
+    counters: Counter[str]
+
+    def estimate(self, t_mission_s: float | None, estimate: Estimate) -> Estimate:
+        """The estimate as a faulty estimator would hand it over."""
+        ...
+
+    def arm_controller(self, nmpc: EcbfNmpc, t_mission_s: float | None) -> None:
+        """Prepare the controller for this control step (make its QP fail, or work again)."""
+        ...
+
+
 class Onboard:
     """One vehicle's flight stack process; :meth:`run` flies the mission and returns an exit status.
 
     Parameters
     ----------
     config : OnboardConfig
+    faults : InputFaults, optional
+        Fault injection for tests of the failure handling; ``None`` (the default) in normal runs.
 
     Raises
     ------
@@ -288,7 +298,7 @@ class Onboard:
         On a bad key file or mocap/neighbour specification.
     """
 
-    def __init__(self, config: OnboardConfig) -> None:
+    def __init__(self, config: OnboardConfig, *, faults: InputFaults | None = None) -> None:
         self.config = config
         self.mission = config.mission
         self.entry = config.entry
@@ -301,6 +311,7 @@ class Onboard:
         self.ctrl_cfg = self.mission.controller
         self.period_s = 1.0 / self.ctrl_cfg.rate_hz
         self.counters: Counter[str] = Counter()
+        self.faults = faults
         self.phase: Phase = Phase.IDLE
         self.phase_log: list[tuple[float, Phase]] = []
         self._stop_requests = 0
@@ -335,7 +346,6 @@ class Onboard:
             self.table = NeighbourTable(own_id=self.entry.id, v_max_m_s=self.ctrl_cfg.v_max_m_s,
                                         allowed_ids=[e.id for e in self.mission.vehicles])
         self.starts = StartListener(self.entry.id, mode=config.start)
-        self.faults = OnboardFaults(config.faults, self.entry.id, self.counters) if config.faults else None
         build_start = time.perf_counter()
         self.nmpc: EcbfNmpc = make_controller(self.entry, self.mission)
         self.build_s = time.perf_counter() - build_start
@@ -746,7 +756,7 @@ class Onboard:
             "latency_ms": self.latency_ms.summary() if hasattr(self, "latency_ms") else None,
             "solve_ms": self.solve_ms.summary() if hasattr(self, "solve_ms") else None,
             "build_s": self.build_s,
-            "counters": dict(self.counters),
+            "counters": dict(self.counters + (self.faults.counters if self.faults is not None else Counter())),
             "px4_counters": dict(self.px4.counters),
             "link": {"rx_bytes": self.px4.link.rx_bytes, "tx_packets": self.px4.link.tx_packets},
             "estimator_counters": dict(getattr(self.estimator, "counters", {})),

@@ -11,7 +11,7 @@
 #
 # Detection ranges as the paper printed them: 3.60 + 2 dt v_max = 3.9 m between quadrotors and
 # 1.7 + dt v_max = 1.85 m to obstacles (`auto` would give 1.9986 m to these obstacles: see
-# flightstack/control/bounds.py for the discrepancy).
+# flightstack/bounds.py for the discrepancy).
 #
 # Controller: the default profile (the true relative velocity in the barrier, deadlock detection, a 5 cm barrier
 # margin). With `profile: paper` (the paper's conservative v~ = -|v_rel| p_rel/|p_rel|, which counts sideways

@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from flightstack.control.bounds import DetectionRangeBounds, detection_range_bounds, ecbf_roots, format_table
+from flightstack.bounds import DetectionRangeBounds, detection_range_bounds, ecbf_roots, format_table
 
 PAPER = {"alpha1": 36.0, "alpha2": 22.0, "a_max_m_s2": 2.0, "dt_s": 0.1}
 V_MAX = 1.5

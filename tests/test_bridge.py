@@ -317,8 +317,8 @@ def _fly_through_rate_loop(vehicle, lookahead_s: float, delay_ticks: int) -> tup
     """Mean and max tracking error (m) of one back-and-forth leg pair flown through PX4's rate loop."""
     from flightstack.config import mission_from_dict
     from flightstack.control.reference import MinimumJerkReference
+    from flightstack.mission import make_controller
     from flightstack.model.quadrotor import QuadrotorPlant
-    from flightstack.sim.run import make_controller
 
     mission = mission_from_dict({
         "name": "rate_loop", "duration_s": 20, "vehicle_file": str(VEHICLE_FILE),
@@ -365,9 +365,9 @@ def _recover_from_a_tumble(vehicle, setpoint_mode: str, even_split: bool = False
     5 rad/s of body rate."""
     from flightstack.control.reference import MinimumJerkReference
     from flightstack.emulator.autopilot import KIND_ATTITUDE
+    from flightstack.mission import make_controller
     from flightstack.model.quadrotor import QuadrotorPlant
     from flightstack.onboard import OnboardConfig
-    from flightstack.sim.run import make_controller
 
     lookahead_s = OnboardConfig.__dataclass_fields__["rate_lookahead_s"].default  # what the onboard process flies
 

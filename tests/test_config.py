@@ -4,11 +4,9 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import importlib
 import math
 import pickle
 import shutil
-import sys
 import types
 from pathlib import Path
 from typing import Any
@@ -17,7 +15,7 @@ import numpy as np
 import pytest
 import yaml
 
-import flightstack.control
+import flightstack.config
 from flightstack.config import (
     MAX_FILE_BYTES,
     ConfigError,
@@ -38,18 +36,6 @@ DEFAULT_VEHICLE = REPO / "vehicles" / "voxl2_quad.yaml"
 #: name -> number of vehicles
 SHIPPED_MISSIONS = {"two_swap": 2, "paper_real_world": 3, "crowded": 10, "intruder": 1, "lab_demo": 3, "faults_pass": 2,
                     "faults_close": 2, "wall": 1}
-
-
-def _bounds_available() -> bool:
-    try:
-        importlib.import_module("flightstack.control.bounds")
-    except ImportError:
-        return False
-    return True
-
-
-needs_bounds = pytest.mark.skipif(not _bounds_available(),
-                                  reason="flightstack.control.bounds (needed by 'auto' detection ranges) is missing")
 
 
 def _leg_duration_s(length_m: float, v_m_s: float, a_m_s2: float) -> float:
@@ -129,8 +115,6 @@ def test_every_shipped_mission_is_tested() -> None:
 @pytest.mark.parametrize("name", sorted(SHIPPED_MISSIONS))
 def test_shipped_mission_loads(name: str) -> None:
     path = MISSIONS / f"{name}.yaml"
-    if "auto" in path.read_text() and not _bounds_available():
-        pytest.skip("mission uses 'auto' detection ranges and flightstack.control.bounds is missing")
     mission = load_mission(path)
     assert mission.name == name
     assert mission.source == path
@@ -148,7 +132,6 @@ def test_shipped_mission_loads(name: str) -> None:
         assert mission.duration_s >= legs * leg_s + (legs - 1) * mission.reference.hover_s
 
 
-@needs_bounds
 def test_two_swap_layout() -> None:
     mission = load_mission(MISSIONS / "two_swap.yaml")
     a, b = mission.vehicles
@@ -193,7 +176,6 @@ def test_paper_real_world_layout() -> None:
             assert np.linalg.norm(p + u * (q - p)) < 1.0
 
 
-@needs_bounds
 def test_intruder_meets_the_reference_at_mid_leg() -> None:
     mission = load_mission(MISSIONS / "intruder.yaml")
     (entry,) = mission.vehicles
@@ -208,7 +190,6 @@ def test_intruder_meets_the_reference_at_mid_leg() -> None:
     assert mission.duration_s == 20
 
 
-@needs_bounds
 def test_crowded_layout() -> None:
     mission = load_mission(MISSIONS / "crowded.yaml")
     assert mission.n_vehicles == 10 and len(mission.obstacles) == 10
@@ -226,7 +207,6 @@ def test_crowded_layout() -> None:
 # Detection ranges
 
 
-@needs_bounds
 def test_auto_resolves_to_more_than_the_required_distance(folder: Path) -> None:
     data = _mission_dict()
     data["controller"] = {"detection_range_quad_m": "auto"}  # obstacle range left out: auto too
@@ -246,10 +226,7 @@ def test_auto_passes_the_papers_worst_case(folder: Path, monkeypatch: pytest.Mon
         calls.append(kwargs)
         return types.SimpleNamespace(non_conservative_discrete_m=10 * kwargs["required_distance_m"])
 
-    fake = types.ModuleType("flightstack.control.bounds")
-    fake.detection_range_bounds = fake_bounds  # type: ignore[attr-defined]
-    monkeypatch.setitem(sys.modules, "flightstack.control.bounds", fake)
-    monkeypatch.setattr(flightstack.control, "bounds", fake, raising=False)
+    monkeypatch.setattr(flightstack.config.bounds, "detection_range_bounds", fake_bounds)
     data = _mission_dict()
     data["controller"] = {"v_max_m_s": 1.2, "a_max_m_s2": 2.5, "dt_s": 0.05, "detection_range_quad_m": "auto",
                           "detection_range_obstacle_m": "auto"}

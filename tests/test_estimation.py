@@ -18,10 +18,9 @@ from flightstack.estimation.ekf import (
     Estimator,
     EstimatorConfig,
     MocapVerdict,
-    evaluate_velocity_rmse,
-    truth_trajectory,
 )
 from flightstack.model.quadrotor import hover_state
+from flightstack.sim.ekf_evaluation import evaluate_velocity_rmse, truth_trajectory
 
 #: Unix-time origin of the synthetic scenarios (the estimator runs on time.time() seconds).
 T0 = 1.7e9

@@ -10,7 +10,6 @@ import socket
 import subprocess
 import sys
 import time
-from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -92,9 +91,9 @@ def test_faults_are_checked_against_the_mission_and_the_layer():
     with pytest.raises(ConfigError, match="qp-fail is injected by the onboard process, not by the emulator"):
         check_faults(parse_faults(["qp-fail:vehicle=0,at_s=1"]), layer="emulator")
     with pytest.raises(ConfigError, match="kill is injected by flightstack fly, not by the onboard process"):
-        OnboardFaults(parse_faults(["kill:vehicle=0,at_s=1"]), 0, Counter())
+        OnboardFaults(parse_faults(["kill:vehicle=0,at_s=1"]), 0)
     with pytest.raises(ConfigError, match="no such vehicle"):
-        OnboardFaults(parse_faults(["qp-fail:vehicle=1,at_s=1"]), 0, Counter())
+        OnboardFaults(parse_faults(["qp-fail:vehicle=1,at_s=1"]), 0)
     with pytest.raises(ConfigError, match="not by the emulator"):
         EmulatorConfig(faults=parse_faults(["kill-emulator:at_s=1"]))
 
@@ -246,9 +245,7 @@ def _estimate():
 
 
 def test_onboard_faults_act_in_their_window_on_the_mission_clock():
-    counters: Counter[str] = Counter()
-    faults = OnboardFaults(parse_faults(["nan-estimate:vehicle=0,at_s=2,for_s=0.5", "qp-fail:vehicle=0,at_s=3"]), 0,
-                           counters)
+    faults = OnboardFaults(parse_faults(["nan-estimate:vehicle=0,at_s=2,for_s=0.5", "qp-fail:vehicle=0,at_s=3"]), 0)
     est = _estimate()
     assert faults.estimate(None, est) is est and faults.estimate(1.99, est) is est
     assert np.all(np.isnan(faults.estimate(2.0, est).state)) and np.all(np.isnan(faults.estimate(2.49, est).state))
@@ -259,16 +256,16 @@ def test_onboard_faults_act_in_their_window_on_the_mission_clock():
         faults.arm_controller(solver, t)
         results.append(solver.step())
     assert results == ["solved", None, "solved", "solved"]
-    assert counters == {"fault_nan-estimate_steps": 2, "fault_qp-fail_steps": 1}
+    assert faults.counters == {"fault_nan-estimate_steps": 2, "fault_qp-fail_steps": 1}
 
 
 def test_a_failed_qp_is_handled_by_the_nmpc_and_never_raises(mission):
     from flightstack.control.reference import MinimumJerkReference
-    from flightstack.sim.run import make_controller
+    from flightstack.mission import make_controller
 
     entry = mission.vehicles[0]
     nmpc = make_controller(entry, mission)
-    faults = OnboardFaults(parse_faults(["qp-fail:vehicle=0,at_s=0.0,for_s=1"]), 0, Counter())
+    faults = OnboardFaults(parse_faults(["qp-fail:vehicle=0,at_s=0.0,for_s=1"]), 0)
     state = np.zeros(13)
     state[0:3], state[6] = entry.start_m, 1.0
     ref = MinimumJerkReference(np.asarray(entry.start_m), np.asarray(entry.goal_m), peak_speed_m_s=0.6,

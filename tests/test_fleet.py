@@ -36,8 +36,8 @@ from flightstack.emulator.emulator import EmulatorConfig, line_mission
 from flightstack.emulator.testing import HOST, EmulatorHandle, free_udp_port, running_emulator
 from flightstack.lab.fleet import ACTIONS, START_LEAD_S, Fleet, FleetConfig, VehicleRow, format_reports, format_table
 from flightstack.lab.site import onboard_argv, site_from_dict
+from flightstack.mission import make_controller
 from flightstack.onboard import OnboardConfig
-from flightstack.sim.run import make_controller
 
 VEHICLE = load_vehicle(Path(__file__).resolve().parents[1] / "vehicles" / "voxl2_quad.yaml")
 N = 3

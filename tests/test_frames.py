@@ -115,3 +115,19 @@ def test_mocap_wire_format_is_ned_frd_and_round_trips():
     pose = decode_mocap_pose(msg)
     assert pose.pos_enu_m == pytest.approx(state[0:3], abs=1e-6)
     assert frames.quat_normalize(pose.q_enu_flu_wxyz) == pytest.approx(frames.quat_normalize(state[6:10]), abs=1e-6)
+
+
+@pytest.mark.parametrize("rotvec", [[0.0, 0.0, 0.0], [1e-14, 0.0, -1e-14], [0.3, -0.2, 0.1], [0.0, 0.0, 3.0],
+                                    [2.0, 1.0, -1.5]])
+def test_rotation_vector_round_trips_through_the_quaternion(rotvec):
+    v = np.array(rotvec)
+    q = frames.quat_from_rotvec(v)
+    assert np.linalg.norm(q) == pytest.approx(1.0, abs=1e-12)
+    angle = np.linalg.norm(v)
+    back = frames.quat_to_rotvec(q)
+    # Beyond pi the shorter rotation comes back: the same rotation, angle 2 pi - |v| the other way.
+    expected = v if angle <= math.pi else v * (1.0 - 2.0 * math.pi / angle)
+    assert back == pytest.approx(expected, abs=1e-9)
+    assert frames.quat_to_rotvec(-q) == pytest.approx(expected, abs=1e-9)  # q and -q: one rotation
+    if angle > 1e-9:
+        assert q == pytest.approx(frames.quat_from_axis_angle(v, angle), abs=1e-12)

@@ -89,10 +89,9 @@ from flightstack.comms.mavlink import (
     mav,
     split_packets,
 )
-from flightstack.config import ConfigError
+from flightstack.config import ConfigError, vehicle_name
 from flightstack.control.nmpc import Other
 from flightstack.enums import TextEnum
-from flightstack.sim.world import vehicle_name
 
 __all__ = [
     "COMPANION_NAME",
@@ -1108,7 +1107,7 @@ class NeighbourTable:
         Returns
         -------
         list of Other
-            Quadrotors named :func:`~flightstack.sim.world.vehicle_name`; neighbours without a good state are
+            Quadrotors named :func:`~flightstack.config.vehicle_name`; neighbours without a good state are
             left out.
         """
         out: list[Other] = []

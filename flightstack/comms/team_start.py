@@ -58,7 +58,7 @@ from typing import Any
 
 from flightstack.comms.mavlink import MavlinkCodec, mav
 from flightstack.comms.neighbours import Phase
-from flightstack.sim.world import vehicle_name
+from flightstack.config import vehicle_name
 
 __all__ = [
     "MAX_LEAD_S",

@@ -56,6 +56,7 @@ from flightstack.config import (
     MissionConfig,
     VehicleConfig,
     VehicleEntry,
+    vehicle_name,
 )
 from flightstack.emulator.autopilot import Autopilot
 from flightstack.emulator.faults import VehicleFaults, faults_by_vehicle
@@ -68,7 +69,7 @@ from flightstack.errors import FlightstackError
 from flightstack.faults.spec import FaultSpec, check_faults
 from flightstack.sim import run as sim_run
 from flightstack.sim.metrics import SafetyMonitor
-from flightstack.sim.world import PairSet, vehicle_name
+from flightstack.sim.world import PairSet
 
 __all__ = ["COUNT_SPACING_M", "Emulator", "EmulatorConfig", "EmulatorError", "line_mission"]
 

@@ -28,11 +28,11 @@ from typing import Any
 import numpy as np
 
 from flightstack.comms.mavlink import read_tlog
-from flightstack.config import MissionConfig
+from flightstack.config import MissionConfig, vehicle_name
 from flightstack.faults.spec import FaultSpec
 from flightstack.fly import mission_t0_from_table
 from flightstack.sim.metrics import SafetyMonitor
-from flightstack.sim.world import PairSet, vehicle_name
+from flightstack.sim.world import PairSet
 
 __all__ = [
     "CheckResult",

@@ -44,8 +44,6 @@ class OnboardFaults:
     faults : sequence of FaultSpec
         Onboard faults of this vehicle.
     vehicle_id : int
-    counters : Counter
-        Where the injected steps are counted (the process's counters).
 
     Raises
     ------
@@ -53,10 +51,11 @@ class OnboardFaults:
         If a fault is not an onboard fault of this vehicle.
     """
 
-    def __init__(self, faults: Sequence[FaultSpec], vehicle_id: int, counters: Counter[str]) -> None:
+    def __init__(self, faults: Sequence[FaultSpec], vehicle_id: int) -> None:
         check_faults(faults, vehicle_ids=[vehicle_id], layer="onboard")
         self.faults = tuple(faults)
-        self.counters = counters
+        #: Injected control steps, ``fault_<kind>_steps`` (the onboard process reports them with its own).
+        self.counters: Counter[str] = Counter()
         self._steps: list[int] = [0] * len(self.faults)
 
     def _on(self, kind: str, t_mission_s: float | None) -> bool:

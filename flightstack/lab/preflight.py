@@ -731,8 +731,8 @@ def cpu_headroom(mission: MissionConfig, vehicle_id: int, *, steps: int = 300, n
     """
     from flightstack.control.nmpc import Other
     from flightstack.control.reference import MinimumJerkReference
+    from flightstack.mission import make_controller
     from flightstack.model.quadrotor import QuadrotorPlant, hover_state
-    from flightstack.sim.run import make_controller
 
     entry = mission.vehicle_by_id(vehicle_id)
     ctrl = mission.controller

@@ -39,7 +39,7 @@ from flightstack.config import ConfigError
 from flightstack.errors import FlightstackError
 from flightstack.estimation.mocap import MocapSource, MocapSourceError, open_mocap_source
 from flightstack.lab.site import SiteConfig, VehicleSite
-from flightstack.sim.metrics import sample_stats
+from flightstack.stats import sample_stats
 
 __all__ = ["MocapRelay", "RelayError"]
 

@@ -41,8 +41,8 @@ from typing import Any
 
 import numpy as np
 
+from flightstack.bounds import detection_range_bounds
 from flightstack.config import ArenaConfig, ControllerConfig, MissionConfig, VehicleConfig, VehicleEntry, load_vehicle
-from flightstack.control.bounds import detection_range_bounds
 from flightstack.control.reference import MinimumJerkReference
 
 __all__ = [

@@ -22,7 +22,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["EVENT_COLLISION", "EVENT_VIOLATION", "GoalMonitor", "SafetyEvent", "SafetyMonitor", "sample_stats"]
+__all__ = ["EVENT_COLLISION", "EVENT_VIOLATION", "GoalMonitor", "SafetyEvent", "SafetyMonitor"]
 
 Array = NDArray[np.float64]
 
@@ -329,32 +329,6 @@ class GoalMonitor:
     def time_to_goal_s(self) -> list[float | None]:
         """Per vehicle: first time it reached its goal (s, mission time), ``None`` if not at its goal now."""
         return [float(t) if ok else None for t, ok in zip(self.first_reach_s, self.at_goal, strict=True)]
-
-
-def sample_stats(values: ArrayLike, percentiles: Sequence[int] = (95,)) -> dict[str, float | None]:
-    """Median, the given percentiles (keys ``p95``, ``p99``, ...) and maximum of the finite ``values``.
-
-    Parameters
-    ----------
-    values : array_like
-        Samples (solve times, loop intervals, latencies, ...); non-finite ones are left out.
-    percentiles : sequence of int
-        Which percentiles besides the median.
-
-    Returns
-    -------
-    dict
-        ``None`` for every statistic when there is no finite sample.
-    """
-    a = np.asarray(values, dtype=float).reshape(-1)
-    a = a[np.isfinite(a)]
-    keys = ["median", *(f"p{p}" for p in percentiles), "max"]
-    if not a.size:
-        return dict.fromkeys(keys)
-    stats: dict[str, float | None] = {"median": float(np.median(a))}
-    stats.update({f"p{p}": float(np.percentile(a, p)) for p in percentiles})
-    stats["max"] = float(np.max(a))
-    return stats
 
 
 def _finite_or_none(value: float) -> float | None:

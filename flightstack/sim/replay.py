@@ -32,9 +32,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from flightstack.config import MissionConfig, load_mission
+from flightstack.config import MissionConfig, load_mission, vehicle_name
 from flightstack.errors import FlightstackError
-from flightstack.sim.world import PairSet, vehicle_name
+from flightstack.sim.world import PairSet
 
 __all__ = ["ReplayError", "RunData", "load_run", "write_replay"]
 

@@ -16,7 +16,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import datetime as _dt
-import inspect
 import json
 import logging
 import math
@@ -35,24 +34,22 @@ from flightstack.config import (
     ConfigError,
     ControllerConfig,
     MissionConfig,
-    VehicleEntry,
     auto_detection_ranges,
 )
-from flightstack.control.nmpc import ControlOutput, EcbfNmpc
+from flightstack.control.nmpc import ControlOutput
 from flightstack.control.reference import MinimumJerkReference
+from flightstack.mission import GOAL_HOLD_S, make_controller, mission_reference
 from flightstack.model.quadrotor import hover_state
-from flightstack.sim.metrics import GoalMonitor, SafetyMonitor, sample_stats
+from flightstack.sim.metrics import GoalMonitor, SafetyMonitor
 from flightstack.sim.world import World
+from flightstack.stats import sample_stats
 
 __all__ = [
-    "GOAL_HOLD_S",
     "MAX_SUMMARY_EVENTS",
     "apply_controller_overrides",
     "build_references",
     "controller_summary",
     "default_run_dir",
-    "make_controller",
-    "mission_reference",
     "run_simulation",
 ]
 
@@ -60,8 +57,6 @@ log = logging.getLogger(__name__)
 
 Array = NDArray[np.float64]
 
-#: Seconds the team keeps flying once every vehicle is at its goal, before the run stops.
-GOAL_HOLD_S = 1.0
 #: At most this many safety events are written into ``summary.json`` (``events_total`` counts them all).
 MAX_SUMMARY_EVENTS = 100
 
@@ -151,48 +146,6 @@ def build_references(mission: MissionConfig) -> list[MinimumJerkReference]:
     list of MinimumJerkReference
     """
     return [mission_reference(entry, mission) for entry in mission.vehicles]
-
-
-def mission_reference(entry: VehicleEntry, mission: MissionConfig, start_time_s: float = 0.0) -> MinimumJerkReference:
-    """One vehicle's mission reference, with mission time zero at ``start_time_s`` on the caller's clock.
-
-    Parameters
-    ----------
-    entry : VehicleEntry
-    mission : MissionConfig
-        Supplies the legs, hover, start delay, peak speed and acceleration limit.
-    start_time_s : float
-        When the mission starts on the caller's clock, s (the first leg begins ``reference.start_delay_s`` later).
-
-    Returns
-    -------
-    MinimumJerkReference
-    """
-    ref = mission.reference
-    return MinimumJerkReference(entry.start_m, entry.goal_m, peak_speed_m_s=mission.peak_speed_m_s,
-                                a_max_m_s2=mission.controller.a_max_m_s2, legs=ref.legs, hover_s=ref.hover_s,
-                                start_time_s=start_time_s + ref.start_delay_s)
-
-
-def make_controller(entry: VehicleEntry, mission: MissionConfig) -> EcbfNmpc:
-    """The ECBF-NMPC of one vehicle (with the arena box when the controller accepts one).
-
-    Parameters
-    ----------
-    entry : VehicleEntry
-    mission : MissionConfig
-        Supplies the controller settings and the arena.
-
-    Returns
-    -------
-    EcbfNmpc
-    """
-    kwargs: dict[str, Any] = {"yaw_rad": entry.yaw_rad}
-    params = inspect.signature(EcbfNmpc).parameters
-    if "arena_min_m" in params and "arena_max_m" in params:
-        kwargs["arena_min_m"] = mission.arena.min_m
-        kwargs["arena_max_m"] = mission.arena.max_m
-    return EcbfNmpc(entry.vehicle, mission.controller, **kwargs)
 
 
 def default_run_dir(mission: MissionConfig, *, root: str | os.PathLike[str] = "runs",

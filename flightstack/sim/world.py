@@ -26,13 +26,14 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from flightstack.config import vehicle_name
 from flightstack.control.nmpc import Other
 from flightstack.model.quadrotor import INPUT_SIZE, STATE_SIZE, QuadrotorPlant, hover_state, hover_thrust_n
 
 if TYPE_CHECKING:
     from flightstack.config import MissionConfig, VehicleConfig
 
-__all__ = ["PAIR_KIND_OBSTACLE", "PAIR_KIND_QUAD", "PairSet", "StepListener", "World", "vehicle_name"]
+__all__ = ["PAIR_KIND_OBSTACLE", "PAIR_KIND_QUAD", "PairSet", "StepListener", "World"]
 
 log = logging.getLogger(__name__)
 
@@ -48,11 +49,6 @@ PAIR_KIND_OBSTACLE = "obstacle"
 StepListener = Callable[[float, Array], None]
 
 _STEP_TOLERANCE = 1e-6  # how close a duration must be to a whole number of plant steps (in steps)
-
-
-def vehicle_name(vehicle_id: int) -> str:
-    """Name of a vehicle in pair names, events and ``Other.ident``: ``'v<id>'``."""
-    return f"v{vehicle_id}"
 
 
 @dataclass(frozen=True)
