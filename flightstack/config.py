@@ -97,7 +97,7 @@ RELATIVE_VELOCITY_MODES = ("conservative", "exact")
 #: ``paper``, exactly the paper's formulation.
 CONTROLLER_PROFILES: Mapping[str, Mapping[str, Any]] = MappingProxyType({
     "default": MappingProxyType({"relative_velocity": "exact", "deadlock": "detect", "barrier_margin_m": 0.05,
-                                 "ecbf_first_node": True}),
+                                 "ecbf_first_node": False}),
     "paper": MappingProxyType({"relative_velocity": "conservative", "deadlock": "off", "barrier_margin_m": 0.0,
                                "ecbf_first_node": True}),
 })
@@ -657,7 +657,10 @@ class ControllerConfig(_Validated):
         default, as in the paper) puts them on every node that has an input.
     ecbf_first_node : bool
         Whether node 0 (the measured state under the input applied now) carries the ECBF too, as in the paper
-        (both profiles: true); ``False`` starts at node 1.
+        (profile ``paper``: true). Profile ``default``: false, the barrier starts at node 1. At node 0 only the
+        collective thrust moves ``G`` (the attitude is the measured one), and with motor setpoints
+        (``--setpoints actuator``) the row's demands on it drove the lab mission's vehicles out of the flight
+        envelope (braking fallback, one collision) where the rate setpoints and node 1 onwards flew it clean.
     ecbf : bool
         ``False`` removes the barrier constraints (tests use it to show that the barrier keeps vehicles apart).
     deadlock : str

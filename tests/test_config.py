@@ -340,7 +340,7 @@ def test_a_mission_without_switches_flies_the_default_profile_and_one_key_gives_
     governed = {key: getattr(default.controller, key) for key in CONTROLLER_PROFILES["paper"]}
     assert default.controller.profile == "default"
     assert governed == {"relative_velocity": "exact", "deadlock": "detect", "barrier_margin_m": 0.05,
-                        "ecbf_first_node": True}
+                        "ecbf_first_node": False}
     text = _write(folder, _mission_dict()).read_text().replace("controller:\n", "controller:\n  profile: paper\n")
     paper = load_mission(_write(folder, text)).controller
     assert {key: getattr(paper, key) for key in governed} == dict(CONTROLLER_PROFILES["paper"])

@@ -48,8 +48,8 @@ The acados OCP (same as ``flightstack.control.nmpc``; see its module docstring)
   slots are parked at x = 1e4 like ours and switched off), the node time ``t_k`` (the neighbour is at
   ``p_j + v_j t_k``), two flags that switch the speed/tilt rows off at stage 0 and the ECBF rows off outside
   nodes 1..ecbf_nodes (this acados has no ``con_h_expr_0``; node 0's speed/tilt rows depend on the fixed x0 only,
-  its ECBF on u0, which ours also constrains by default, ``controller.ecbf_first_node``: ours solves the larger
-  problem), the reference
+  its ECBF on u0, which ours constrains only with ``controller.ecbf_first_node``, off in the default profile),
+  the reference
   position/velocity/acceleration at the node and the acceleration at the next node, and the half-yaw cosine/sine;
 - SQP_RTI, Gauss-Newton, ``PARTIAL_CONDENSING_HPIPM`` (``--qp-solver`` also takes ``FULL_CONDENSING_HPIPM`` and
   ``FULL_CONDENSING_QPOASES``; this acados build has no DAQP), the notes' tuned "5b" settings: HPIPM mode SPEED, QP

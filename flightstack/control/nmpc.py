@@ -10,8 +10,8 @@ Optimal control problem (one vehicle, horizon ``N`` intervals of ``dt``; paper s
 - constraints: motor thrusts, tilt, body rates and the arena (floor, walls, ceiling) are hard (the flight envelope
   in which the model holds); the speed limit ``|v_k| <= v_max`` has one slack (and is linearized along a direction,
   see :meth:`EcbfNmpc._speed_rows`); one ECBF ``G_jk >= 0`` per detected neighbour ``j`` at the nodes
-  ``k = 0 .. N-1`` (node 0: the measured state under the applied input, where ``G`` is linear in the input;
-  ``controller.ecbf_first_node = false`` leaves it out), with the true or the paper's conservative relative
+  ``k = 1 .. N-1``, and with ``controller.ecbf_first_node`` (the paper's form) also at node 0, the measured state
+  under the applied input, where ``G`` is linear in the input; with the true or the paper's conservative relative
   velocity and constant-velocity neighbours (:mod:`flightstack.control.ecbf`), softened by one slack per
   neighbour. The slacks carry exact L1 penalties: the
   solution equals the hard-constrained one whenever that is feasible.
