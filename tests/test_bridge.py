@@ -429,3 +429,44 @@ def test_setpoint_thrusts_splits_the_collective_only_for_an_attitude_setpoint():
         thrusts, attitude = setpoint_thrusts(motors, target, 7.0 if target is not None else None, mode)
         np.testing.assert_allclose(thrusts, motors)
         assert attitude is None
+
+
+def test_lost_heartbeats_with_telemetry_flowing_are_not_a_lost_link():
+    """On a lossy link a few heartbeats in a row may be lost while the autopilot's telemetry keeps arriving: the
+    link is alive. Only silence of every message is a lost link."""
+    import socket
+
+    from flightstack.emulator.testing import free_udp_port
+
+    port = free_udp_port()
+    companion = Px4Link(MavlinkLink(f"udpin:127.0.0.1:{port}", MavlinkCodec(1, mav.MAV_COMP_ID_ONBOARD_COMPUTER)),
+                        target_system=1)
+    machine = OffboardStateMachine(companion, OffboardConfig(heartbeat_timeout_s=0.5, link_lost_exit_s=5.0))
+    autopilot = MavlinkCodec(1, mav.MAV_COMP_ID_AUTOPILOT1)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    heartbeat = autopilot.encode(autopilot.mav.heartbeat_encode(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4, 0, 0,
+                                                                 mav.MAV_STATE_STANDBY))
+
+    def run_for(seconds: float, telemetry: bool) -> set[str]:
+        seen = set()
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            if telemetry:
+                sock.sendto(autopilot.encode(autopilot.mav.attitude_encode(0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)),
+                            ("127.0.0.1", port))
+            time.sleep(0.02)
+            now = time.time()
+            companion.poll(now)
+            machine.update(now, ready=False)
+            seen.add(str(machine.state))
+        return seen
+
+    try:
+        sock.sendto(heartbeat, ("127.0.0.1", port))
+        assert "preflight" in run_for(0.3, telemetry=True)
+        assert run_for(1.5, telemetry=True) == {"preflight"}  # three timeouts' worth of heartbeats lost, telemetry on
+        assert "link_lost" in run_for(1.0, telemetry=False)  # then silence: lost
+        assert run_for(0.2, telemetry=True) == {"preflight"}  # heard again
+    finally:
+        sock.close()
+        companion.close()

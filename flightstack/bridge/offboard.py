@@ -20,8 +20,9 @@
   (``COM_DISARM_LAND``); if it is still armed ``disarm_after_landed_s`` after reporting on-ground, a normal
   (not forced) disarm is sent.
 - ``landed``: disarmed after having flown (or never armed at all): the end.
-- ``link_lost``: no heartbeat for ``heartbeat_timeout_s``; if it comes back within ``link_lost_exit_s`` the
-  machine returns to where a vehicle in that mode belongs (``released`` when it had been flying), else it is final.
+- ``link_lost``: nothing from the autopilot (heartbeats or telemetry) for ``heartbeat_timeout_s``; if it comes
+  back within ``link_lost_exit_s`` the machine returns to where a vehicle in that mode belongs (``released`` when
+  it had been flying), else it is final.
 
 The machine only decides; :class:`~flightstack.bridge.px4.Px4Link` sends. Times are the caller's clock, s.
 """
@@ -83,7 +84,7 @@ class OffboardConfig:
     attempts : int
         Attempts at entering OFFBOARD and at arming before giving up.
     heartbeat_timeout_s : float
-        No autopilot heartbeat for this long means the link is lost, s.
+        Nothing from the autopilot for this long (no heartbeat and no telemetry) means the link is lost, s.
     link_lost_exit_s : float
         A lost link that stays lost this long is final, s.
     disarm_after_landed_s : float
@@ -199,10 +200,10 @@ class OffboardStateMachine:
                     back = OffboardState.RELEASED
                 else:
                     back = OffboardState.LANDED if self._flown and not st.armed else OffboardState.PREFLIGHT
-                self._go(back, now_s, "autopilot heartbeats are back")
+                self._go(back, now_s, "the autopilot is heard again")
             elif now_s - self._since_s >= cfg.link_lost_exit_s:
                 self._go(OffboardState.LINK_LOST_FINAL, now_s,
-                         f"no autopilot heartbeat for {now_s - st.last_heartbeat_s:.1f} s")
+                         f"nothing from the autopilot for {now_s - st.last_message_s:.1f} s")
             return
         if self.final:
             return
@@ -212,7 +213,7 @@ class OffboardStateMachine:
             return
         if not connected:
             self._state_before_loss = self.state
-            self._go(OffboardState.LINK_LOST, now_s, f"no autopilot heartbeat for {cfg.heartbeat_timeout_s:g} s")
+            self._go(OffboardState.LINK_LOST, now_s, f"nothing from the autopilot for {cfg.heartbeat_timeout_s:g} s")
             return
         handler = getattr(self, f"_update_{self.state}")
         handler(now_s, ready)

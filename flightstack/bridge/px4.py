@@ -73,6 +73,10 @@ class AutopilotStatus:
         The autopilot's MAVLink system id (``None`` until its first heartbeat).
     last_heartbeat_s : float
         Arrival time of its last heartbeat (``-inf`` before the first).
+    last_message_s : float
+        Arrival time of its last message of any kind, heartbeats included (``-inf`` before the first heartbeat):
+        what :meth:`connected` judges the link by, so that a few lost heartbeats on a lossy link with its telemetry
+        flowing are not a lost link.
     armed : bool
     main_mode, sub_mode : int
         PX4 mode (``custom_mode`` layout).
@@ -88,6 +92,7 @@ class AutopilotStatus:
 
     system_id: int | None = None
     last_heartbeat_s: float = -math.inf
+    last_message_s: float = -math.inf
     armed: bool = False
     main_mode: int = 0
     sub_mode: int = 0
@@ -102,8 +107,9 @@ class AutopilotStatus:
         return self.main_mode, self.sub_mode
 
     def connected(self, now_s: float, timeout_s: float) -> bool:
-        """Whether a heartbeat arrived within ``timeout_s``."""
-        return now_s - self.last_heartbeat_s <= timeout_s
+        """Whether a message of the autopilot (any kind, once its first heartbeat is in) arrived within
+        ``timeout_s``."""
+        return now_s - self.last_message_s <= timeout_s
 
 
 @dataclass(frozen=True)
@@ -190,6 +196,7 @@ class Px4Link:
         if not self._from_autopilot(msg):
             self.counters["foreign_messages"] += 1
             return
+        self.status.last_message_s = now_s
         if kind == "HIGHRES_IMU":
             self.status.last_imu_s = now_s
             if self.on_imu is not None:
@@ -251,10 +258,10 @@ class Px4Link:
         if armed != st.armed or mode != st.mode or int(msg.system_status) != st.system_status:
             log.info("autopilot: %s, mode %d.%d, status %d", "armed" if armed else "disarmed", *mode,
                      int(msg.system_status))
-        if not st.connected(now_s, 3.0 * HEARTBEAT_PERIOD_S) and st.last_heartbeat_s > -math.inf:
+        if now_s - st.last_heartbeat_s > 3.0 * HEARTBEAT_PERIOD_S and st.last_heartbeat_s > -math.inf:
             log.warning("autopilot heartbeats are back after %.1f s", now_s - st.last_heartbeat_s)
         st.armed, (st.main_mode, st.sub_mode), st.system_status = armed, mode, int(msg.system_status)
-        st.last_heartbeat_s = now_s
+        st.last_heartbeat_s = st.last_message_s = now_s
 
     def _on_ack(self, msg: Any) -> None:
         if int(msg.target_system) not in (0, self.codec.system_id):
