@@ -103,6 +103,25 @@ def rotmat_to_quat(rot: ArrayLike) -> Array:
     return quat_normalize(q)
 
 
+def quat_rotate_inverse(q_wxyz: ArrayLike, vec: ArrayLike) -> tuple[float, float, float]:
+    """A world vector in the body frame of a unit quaternion (body -> world): ``R(q)^T vec``.
+
+    Parameters
+    ----------
+    q_wxyz : array_like, shape (4,)
+    vec : array_like, shape (3,)
+
+    Returns
+    -------
+    tuple of 3 float
+    """
+    w, x, y, z = (float(c) for c in q_wxyz)
+    a, b, c = (float(c) for c in vec)
+    return ((1 - 2 * (y * y + z * z)) * a + 2 * (x * y + w * z) * b + 2 * (x * z - w * y) * c,
+            2 * (x * y - w * z) * a + (1 - 2 * (x * x + z * z)) * b + 2 * (y * z + w * x) * c,
+            2 * (x * z + w * y) * a + 2 * (y * z - w * x) * b + (1 - 2 * (x * x + y * y)) * c)
+
+
 def quat_from_euler(roll_rad: float, pitch_rad: float, yaw_rad: float) -> Array:
     """Quaternion of intrinsic z-y'-x'' (yaw, pitch, roll) Euler angles, shape (4,)."""
     cr, sr = np.cos(roll_rad / 2), np.sin(roll_rad / 2)
@@ -118,14 +137,19 @@ def quat_from_euler(roll_rad: float, pitch_rad: float, yaw_rad: float) -> Array:
     )
 
 
+def euler_of_quat(q_wxyz: tuple[float, ...] | list[float]) -> tuple[float, float, float]:
+    """:func:`quat_to_euler` of one quaternion given as 4 floats: roll, pitch, yaw (rad) as floats."""
+    w, x, y, z = q_wxyz
+    return (math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y)),
+            math.asin(min(1.0, max(-1.0, 2 * (w * y - z * x)))),
+            math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
+
+
 def quat_to_euler(q_wxyz: ArrayLike) -> Array:
     """Roll, pitch, yaw (rad) of a unit quaternion, intrinsic z-y'-x'', shape (..., 4) -> (..., 3)."""
     q = np.asarray(q_wxyz, dtype=float)
     if q.ndim == 1:
-        w, x, y, z = q.tolist()
-        return np.array([math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y)),
-                         math.asin(min(1.0, max(-1.0, 2 * (w * y - z * x)))),
-                         math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))])
+        return np.array(euler_of_quat(q.tolist()))
     w, x, y, z = np.moveaxis(q, -1, 0)
     roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
     pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
@@ -187,8 +211,31 @@ def flu_to_frd(vec_flu: ArrayLike) -> Array:
 
 def quat_enu_flu_to_ned_frd(q_enu_flu_wxyz: ArrayLike) -> Array:
     """Attitude FLU->ENU into attitude FRD->NED: ``q_ned_frd = q_ned_enu ⊗ q_enu_flu ⊗ q_flu_frd``; shape (..., 4)."""
-    q = quat_multiply(Q_NED_FROM_ENU, quat_multiply(q_enu_flu_wxyz, Q_FLU_FROM_FRD))
-    return quat_normalize(q)
+    q = np.asarray(q_enu_flu_wxyz, dtype=float)
+    if q.ndim == 1:  # the two products written out: (w, x, y, z) -> sqrt(1/2) (-(w + z), -(x + y), y - x, z - w)
+        w, x, y, z = q.tolist()
+        return quat_normalize([-(w + z), -(x + y), y - x, z - w])
+    return quat_normalize(quat_multiply(Q_NED_FROM_ENU, quat_multiply(q, Q_FLU_FROM_FRD)))
+
+
+def state_enu_flu_to_ned_frd(state: ArrayLike) -> tuple[tuple[float, ...], ...]:
+    """A rigid-body state ``[p, v, q, omega]`` (ENU/FLU, shape (13,)) in NED/FRD, as plain floats.
+
+    The same conversions as :func:`enu_to_ned`, :func:`quat_enu_flu_to_ned_frd` and :func:`flu_to_frd`, written
+    out for the loops that convert one state at a time.
+
+    Returns
+    -------
+    pos_ned, vel_ned : tuple of 3 float
+    q_ned_frd : tuple of 4 float
+        Unit quaternion FRD -> NED, ``w >= 0``.
+    rates_frd : tuple of 3 float
+    """
+    px, py, pz, vx, vy, vz, w, x, y, z, p, q, r = (float(c) for c in state)
+    qw, qx, qy, qz = -(w + z), -(x + y), y - x, z - w
+    n = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+    n = -n if qw < 0.0 else n
+    return (py, px, -pz), (vy, vx, -vz), (qw / n, qx / n, qy / n, qz / n), (p, -q, -r)
 
 
 def quat_ned_frd_to_enu_flu(q_ned_frd_wxyz: ArrayLike) -> Array:

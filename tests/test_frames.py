@@ -69,17 +69,17 @@ def tilted_moving_state():
 
 def test_emulator_reports_a_tilted_moving_vehicle_in_ned_frd():
     state = tilted_moving_state()
-    lpos = decoded(telemetry.local_position_ned_message(CODEC, 1.0, state))
+    lpos = decoded(telemetry.local_position_ned_message(CODEC, 1.0, telemetry.px4_view(state)))
     assert (lpos.x, lpos.y, lpos.z) == pytest.approx((2.0, 1.0, -3.0), abs=1e-6)  # north, east, down
     assert (lpos.vx, lpos.vy, lpos.vz) == pytest.approx((0.0, 1.0, -0.5), abs=1e-6)
-    att = decoded(telemetry.attitude_message(CODEC, 1.0, state))
+    att = decoded(telemetry.attitude_message(CODEC, 1.0, telemetry.px4_view(state)))
     assert np.degrees([att.roll, att.pitch, att.yaw]) == pytest.approx([5.0, -10.0, 90.0], abs=1e-4)
     assert (att.rollspeed, att.pitchspeed, att.yawspeed) == pytest.approx((0.1, -0.2, -0.3), abs=1e-6)
-    attq = decoded(telemetry.attitude_quaternion_message(CODEC, 1.0, state))
+    attq = decoded(telemetry.attitude_quaternion_message(CODEC, 1.0, telemetry.px4_view(state)))
     q_ned = np.array([attq.q1, attq.q2, attq.q3, attq.q4])
     assert frames.quat_normalize(q_ned) == pytest.approx(frames.quat_enu_flu_to_ned_frd(state[6:10]), abs=1e-6)
     # ODOMETRY velocity is in body FRD: mostly forward (nose east, moving east), the climb shows as up (-z FRD).
-    odom = decoded(telemetry.odometry_message(CODEC, 1.0, state))
+    odom = decoded(telemetry.odometry_message(CODEC, 1.0, telemetry.px4_view(state)))
     assert (odom.x, odom.y, odom.z) == pytest.approx((2.0, 1.0, -3.0), abs=1e-6)
     forward_ned = frames.quat_to_rotmat(frames.quat_enu_flu_to_ned_frd(state[6:10]))[:, 0]
     assert odom.vx == pytest.approx(float(forward_ned @ np.array([0.0, 1.0, -0.5])), abs=1e-5)
@@ -93,15 +93,16 @@ def test_imu_specific_force_frd():
     quiet = ImuNoise(0.0, 0.0, 0.0, 0.0)
     level = np.zeros(13)
     level[6] = 1.0
-    imu = decoded(telemetry.highres_imu_message(CODEC, 0.5, level, np.zeros(3), 488.0, quiet, rng))
+    imu = decoded(telemetry.highres_imu_message(CODEC, 0.5, telemetry.px4_view(level), np.zeros(3), 488.0, quiet, rng))
     assert (imu.xacc, imu.yacc, imu.zacc) == pytest.approx((0.0, 0.0, -9.81), abs=1e-5)
     # Accelerating east while nose east: the accelerometer feels it forward (+x FRD).
-    imu = decoded(telemetry.highres_imu_message(CODEC, 0.5, level, np.array([2.0, 0.0, 0.0]), 488.0, quiet, rng))
+    east = np.array([2.0, 0.0, 0.0])
+    imu = decoded(telemetry.highres_imu_message(CODEC, 0.5, telemetry.px4_view(level), east, 488.0, quiet, rng))
     assert imu.xacc == pytest.approx(2.0, abs=1e-5) and imu.yacc == pytest.approx(0.0, abs=1e-5)
     # Rolled 90 deg right (right side down): the floor-up reaction points to the body left, -y FRD.
     rolled = level.copy()
     rolled[6:10] = frames.quat_from_euler(math.radians(90.0), 0.0, 0.0)
-    imu = decoded(telemetry.highres_imu_message(CODEC, 0.5, rolled, np.zeros(3), 488.0, quiet, rng))
+    imu = decoded(telemetry.highres_imu_message(CODEC, 0.5, telemetry.px4_view(rolled), np.zeros(3), 488.0, quiet, rng))
     assert (imu.xacc, imu.yacc, imu.zacc) == pytest.approx((0.0, -9.81, 0.0), abs=1e-4)
 
 
@@ -131,3 +132,21 @@ def test_rotation_vector_round_trips_through_the_quaternion(rotvec):
     assert frames.quat_to_rotvec(-q) == pytest.approx(expected, abs=1e-9)  # q and -q: one rotation
     if angle > 1e-9:
         assert q == pytest.approx(frames.quat_from_axis_angle(v, angle), abs=1e-12)
+
+
+def test_the_one_state_conversions_agree_with_the_array_ones():
+    rng = np.random.default_rng(11)
+    for _ in range(20):
+        state = rng.standard_normal(13)
+        state[6:10] /= np.linalg.norm(state[6:10])
+        pos, vel, q, rates = frames.state_enu_flu_to_ned_frd(state)
+        np.testing.assert_allclose(pos, frames.enu_to_ned(state[0:3]), atol=1e-15)
+        np.testing.assert_allclose(vel, frames.enu_to_ned(state[3:6]), atol=1e-15)
+        np.testing.assert_allclose(q, frames.quat_enu_flu_to_ned_frd(state[6:10]), atol=1e-12)
+        np.testing.assert_allclose(q, frames.quat_normalize(frames.quat_multiply(
+            frames.Q_NED_FROM_ENU, frames.quat_multiply(state[6:10], frames.Q_FLU_FROM_FRD))), atol=1e-12)
+        np.testing.assert_allclose(rates, frames.flu_to_frd(state[10:13]), atol=1e-15)
+        vec = rng.standard_normal(3)
+        np.testing.assert_allclose(frames.quat_rotate_inverse(state[6:10], vec),
+                                   frames.quat_to_rotmat(state[6:10]).T @ vec, atol=1e-12)
+        np.testing.assert_allclose(frames.euler_of_quat(list(q)), frames.quat_to_euler(np.array(q)), atol=1e-15)

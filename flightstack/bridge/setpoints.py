@@ -35,7 +35,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from flightstack import frames
-from flightstack.comms.mavlink import MavlinkCodec, mav
+from flightstack.comms.mavlink import UNKNOWN_COVARIANCE, MavlinkCodec, mav
 from flightstack.config import ConfigError, VehicleConfig
 from flightstack.model.motors import rel_thrust_for_thrust
 
@@ -203,5 +203,5 @@ def vision_odometry_message(codec: MavlinkCodec, *, time_usec: int, pos_enu_m: A
     nan3 = (math.nan, math.nan, math.nan)
     return codec.mav.odometry_encode(int(time_usec), mav.MAV_FRAME_LOCAL_NED, mav.MAV_FRAME_BODY_FRD,
                                      float(p[0]), float(p[1]), float(p[2]), [float(c) for c in q], *nan3, *nan3,
-                                     pose_cov, [math.nan] + [0.0] * 20, int(reset_counter) & 0xFF,
+                                     pose_cov, UNKNOWN_COVARIANCE, int(reset_counter) & 0xFF,
                                      mav.MAV_ESTIMATOR_TYPE_VISION, 100)

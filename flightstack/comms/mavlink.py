@@ -68,6 +68,7 @@ __all__ = [
     "SIGNING_EPOCH_UNIX_S",
     "SIGNING_KEY_LEN",
     "SIGNING_TICKS_PER_S",
+    "UNKNOWN_COVARIANCE",
     "DecodeResult",
     "MavlinkCodec",
     "MavlinkError",
@@ -613,6 +614,10 @@ class MocapPose:
     q_enu_flu_wxyz: Array
 
 
+#: A MAVLink covariance field (21 elements) that says "unknown": NaN first.
+UNKNOWN_COVARIANCE: tuple[float, ...] = (math.nan,) + (0.0,) * 20
+
+
 def encode_mocap_pose(codec: MavlinkCodec, time_usec: int, pos_enu_m: ArrayLike, q_enu_flu_wxyz: ArrayLike) -> bytes:
     """An ``ATT_POS_MOCAP`` (#138) packet: NED position and FRD->NED quaternion, per the MAVLink definition.
 
@@ -631,11 +636,9 @@ def encode_mocap_pose(codec: MavlinkCodec, time_usec: int, pos_enu_m: ArrayLike,
     -------
     bytes
     """
-    pos_ned_m = frames.enu_to_ned(pos_enu_m)
-    q_ned_frd = frames.quat_enu_flu_to_ned_frd(q_enu_flu_wxyz)
-    msg = codec.mav.att_pos_mocap_encode(int(time_usec), [float(c) for c in q_ned_frd], float(pos_ned_m[0]),
-                                         float(pos_ned_m[1]), float(pos_ned_m[2]), [math.nan] + [0.0] * 20)
-    return codec.encode(msg)
+    x, y, z = frames.enu_to_ned(pos_enu_m).tolist()
+    q_ned_frd = frames.quat_enu_flu_to_ned_frd(q_enu_flu_wxyz).tolist()
+    return codec.encode(codec.mav.att_pos_mocap_encode(int(time_usec), q_ned_frd, x, y, z, UNKNOWN_COVARIANCE))
 
 
 def decode_mocap_pose(msg: Any) -> MocapPose | None:

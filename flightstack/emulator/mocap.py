@@ -139,10 +139,7 @@ class MocapPublisher:
         if cfg.pos_noise_m > 0 or cfg.rot_noise_rad > 0:
             noise = self.rng.standard_normal(6)  # one draw per frame: position (3), then attitude (3)
             pos = pos + cfg.pos_noise_m * noise[0:3]
-            small = cfg.rot_noise_rad * noise[3:6]
-            angle = math.sqrt(float(small @ small))
-            if angle > 0.0:
-                q = frames.quat_multiply(q, frames.quat_from_axis_angle(small, angle))
+            q = frames.quat_multiply(q, frames.quat_from_rotvec(cfg.rot_noise_rad * noise[3:6]))
         time_usec = self.epoch_us + round(t_s * 1e6)
         if self.frame_filter is not None:
             frame = self.frame_filter(t_s, pos, q, time_usec)

@@ -67,10 +67,10 @@ API_LINK_RATES_HZ: dict[str, float] = {
     "HEARTBEAT": 1.0, "SYS_STATUS": 5.0, "EXTENDED_SYS_STATE": 5.0, "ATTITUDE": 100.0, "ATTITUDE_QUATERNION": 50.0,
     "LOCAL_POSITION_NED": 30.0, "ODOMETRY": 30.0, "HIGHRES_IMU": 50.0, "HOME_POSITION": 0.5, "TIMESYNC": 10.0,
 }
-#: Streams of a PX4 SITL ground-station link, Hz.
+#: Streams of a PX4 ``normal`` link (the ground station's), Hz: PX4's defaults for that mode.
 GCS_LINK_RATES_HZ: dict[str, float] = {
-    "HEARTBEAT": 1.0, "SYS_STATUS": 1.0, "EXTENDED_SYS_STATE": 1.0, "ATTITUDE": 50.0, "ATTITUDE_QUATERNION": 10.0,
-    "LOCAL_POSITION_NED": 50.0, "ODOMETRY": 0.0, "HIGHRES_IMU": 0.0, "HOME_POSITION": 0.5, "TIMESYNC": 0.0,
+    "HEARTBEAT": 1.0, "SYS_STATUS": 1.0, "EXTENDED_SYS_STATE": 1.0, "ATTITUDE": 15.0, "ATTITUDE_QUATERNION": 10.0,
+    "LOCAL_POSITION_NED": 1.0, "ODOMETRY": 0.0, "HIGHRES_IMU": 0.0, "HOME_POSITION": 0.5, "TIMESYNC": 0.0,
 }
 #: Message names that can be streamed or requested once, by message id.
 STREAM_IDS: dict[int, str] = {getattr(mav, f"MAVLINK_MSG_ID_{name}"): name for name in API_LINK_RATES_HZ}
@@ -128,6 +128,7 @@ class Link:
     peers: dict[tuple[str, int], float] = field(default_factory=dict)
     intervals_s: dict[str, float] = field(default_factory=dict)
     next_due_s: dict[str, float] = field(default_factory=dict)
+    next_due_min_s: float = math.inf  # at most the soonest of next_due_s (nothing is due before it)
     sent: int = 0
 
     def __post_init__(self) -> None:
@@ -138,6 +139,7 @@ class Link:
         """Stream ``name`` at ``rate_hz`` (0: off)."""
         self.intervals_s[name] = 1.0 / rate_hz if rate_hz > 0.0 else math.inf
         self.next_due_s[name] = now_s
+        self.next_due_min_s = min(self.next_due_min_s, now_s)
 
     def destinations(self, now_s: float) -> list[tuple[str, int]]:
         """The configured remote and every peer heard from recently."""
@@ -330,7 +332,7 @@ class EmulatedVehicle:
         if msg_id == mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             msg = self._autopilot_version()
         elif msg_id in STREAM_IDS and STREAM_IDS[msg_id] != "TIMESYNC":
-            msg = self._build(STREAM_IDS[msg_id])
+            msg = self._build(STREAM_IDS[msg_id], telemetry.px4_view(self.state))
         else:
             return RESULT_DENIED
         if msg is None:
@@ -424,7 +426,7 @@ class EmulatedVehicle:
             self.counters["setpoints_invalid"] += 1
             return
         if frame == mav.MAV_FRAME_BODY_NED:
-            yaw_ned = float(telemetry.attitude_ned_frd(self.state)[1][2])
+            yaw_ned = telemetry.px4_view(self.state).euler_ned_rad[2]
             c, s = math.cos(yaw_ned), math.sin(yaw_ned)
             vel = np.array([c * vel[0] - s * vel[1], s * vel[0] + c * vel[1], vel[2]])
             q_ned = frames.quat_enu_flu_to_ned_frd(self.state[6:10])
@@ -633,8 +635,9 @@ class EmulatedVehicle:
         return self.codec.mav.autopilot_version_encode(
             _CAPABILITIES, _FLIGHT_SW_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, self.system_id)
 
-    def _build(self, name: str) -> Any | None:
-        """The message ``name`` as of now, or ``None`` if PX4 would not send it (e.g. no position estimate)."""
+    def _build(self, name: str, view: telemetry.Px4View) -> Any | None:
+        """The message ``name`` as of now (the state seen through ``view``), or ``None`` if PX4 would not send it
+        (e.g. no position estimate)."""
         t, state, codec = self.now_s, self.state, self.codec
         # The autopilot's clock counts from its boot and keeps running while the simulation slips.
         stamp_s = t - self.boot_world_s + self.slipped_s
@@ -645,12 +648,12 @@ class EmulatedVehicle:
         if name == "EXTENDED_SYS_STATE":
             return codec.mav.extended_sys_state_encode(mav.MAV_VTOL_STATE_UNDEFINED, self.autopilot.landed_state())
         if name == "ATTITUDE":
-            return telemetry.attitude_message(codec, stamp_s, state)
+            return telemetry.attitude_message(codec, stamp_s, view)
         if name == "ATTITUDE_QUATERNION":
-            return telemetry.attitude_quaternion_message(codec, stamp_s, state)
+            return telemetry.attitude_quaternion_message(codec, stamp_s, view)
         if name == "HIGHRES_IMU":
             alt = self.origin.alt_amsl_m + float(state[2])
-            return telemetry.highres_imu_message(codec, stamp_s, state, self.acc_enu_m_s2, alt, self.imu_noise,
+            return telemetry.highres_imu_message(codec, stamp_s, view, self.acc_enu_m_s2, alt, self.imu_noise,
                                                  self.rng)
         if name == "HOME_POSITION":
             return self._home_position()
@@ -659,9 +662,9 @@ class EmulatedVehicle:
         if not self.autopilot.position_valid(t):
             return None
         if name == "LOCAL_POSITION_NED":
-            return telemetry.local_position_ned_message(codec, stamp_s, state)
+            return telemetry.local_position_ned_message(codec, stamp_s, view)
         if name == "ODOMETRY":
-            return telemetry.odometry_message(codec, stamp_s, state)
+            return telemetry.odometry_message(codec, stamp_s, view)
         return None
 
     def tick(self, now_s: float, state: Array, acc_enu_m_s2: Array) -> None:
@@ -697,17 +700,20 @@ class EmulatedVehicle:
             for link in self.links:
                 self._send_all(link, msg)
         built: dict[str, Any] = {}  # a message due on both links is built once (the state is the same)
+        view: telemetry.Px4View | None = None  # the state as PX4 reports it, once per tick
         for link in self.links:
-            if now_s + 1e-9 < min(link.next_due_s.values(), default=math.inf):
+            if now_s + 1e-9 < link.next_due_min_s:
                 continue
             for name, due in link.next_due_s.items():
                 if now_s + 1e-9 >= due:
                     interval = link.intervals_s[name]
                     link.next_due_s[name] = max(due + interval, now_s) if math.isfinite(interval) else math.inf
                     if name not in built:
-                        built[name] = self._build(name)
+                        view = view or telemetry.px4_view(state)
+                        built[name] = self._build(name, view)
                     if built[name] is not None:
                         self._send_all(link, built[name])
+            link.next_due_min_s = min(link.next_due_s.values(), default=math.inf)
         if self.mocap is not None:
             self.mocap.tick(now_s, state)
 
