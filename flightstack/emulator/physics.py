@@ -170,8 +170,13 @@ def _step_expression(vehicle: VehicleConfig, dt_s: float, floor_z_m: float, z: A
 
 
 @functools.lru_cache(maxsize=16)
-def _compiled_batch(vehicle: VehicleConfig, dt_s: float, floor_z_m: float, steps: int) -> Callable[..., list[Array]]:
-    """``f(z (26,), command (11,), params (19,)) -> [Z (26, steps), out (5, steps)]`` in generated C."""
+def _compiled_batch(vehicle: VehicleConfig, dt_s: float, floor_z_m: float, steps: int,
+                    count: int) -> Callable[..., list[Array]]:
+    """``f(z (26, c), command (11, c), params (19, c)) -> [Z (26, steps c), out (5, steps c)]`` in generated C.
+
+    One call advances ``count`` (``c``) vehicles of the same airframe; vehicle ``j``'s steps are the columns
+    ``j steps .. (j + 1) steps - 1`` of the outputs.
+    """
     import casadi as ca
 
     def make() -> Any:
@@ -183,14 +188,23 @@ def _compiled_batch(vehicle: VehicleConfig, dt_s: float, floor_z_m: float, steps
         z0, cmd, par = ca.MX.sym("z", _Z_SIZE), ca.MX.sym("command", INNER_COMMAND_SIZE), ca.MX.sym("p",
                                                                                                  RATE_PARAM_SIZE)
         zs, outs = batch(z0, ca.repmat(cmd, 1, steps), ca.repmat(par, 1, steps))
-        return ca.Function("fs_emu_physics", [z0, cmd, par], [zs, outs])
+        one = ca.Function("one", [z0, cmd, par], [zs, outs])
+        return one.map("fs_emu_physics", "serial", count, [], [])
 
     here = Path(__file__).resolve()
-    key = "|".join([rate_loop_key(vehicle, dt_s), repr((float(floor_z_m), steps)),
+    key = "|".join([rate_loop_key(vehicle, dt_s), repr((float(floor_z_m), steps, count)),
                     source_digest([here, here.parents[1] / "model" / "quadrotor.py"])])
-    fn, _ = build_function(make, key, "fs_emu_physics", [(_Z_SIZE, 1), (INNER_COMMAND_SIZE, 1), (RATE_PARAM_SIZE, 1)],
-                           [(_Z_SIZE, steps), (_OUT_SIZE, steps)])
+    fn, _ = build_function(make, key, "fs_emu_physics",
+                           [(_Z_SIZE, count), (INNER_COMMAND_SIZE, count), (RATE_PARAM_SIZE, count)],
+                           [(_Z_SIZE, steps * count), (_OUT_SIZE, steps * count)])
     return fn
+
+
+def _selector(indices: Sequence[int]) -> slice | NDArray[np.intp]:
+    """``indices`` (increasing) as a slice when they are consecutive (cheaper to index with), else an array."""
+    if list(indices) == list(range(indices[0], indices[-1] + 1)):
+        return slice(indices[0], indices[-1] + 1)
+    return np.array(indices, dtype=np.intp)
 
 
 class VehiclePhysics:
@@ -232,8 +246,12 @@ class VehiclePhysics:
         self.steps = int(steps)
         self.names = tuple(names)
         self.floor_z_m = float(floor_z_m)
-        self._fns = [_compiled_batch(v, self.plant_dt_s, self.floor_z_m, self.steps) for v in vehicles]
-        n = len(self._fns)
+        groups: dict[VehicleConfig, list[int]] = {}  # vehicles of one airframe share one call
+        for i, v in enumerate(vehicles):
+            groups.setdefault(v, []).append(i)
+        self._groups = [(_compiled_batch(v, self.plant_dt_s, self.floor_z_m, self.steps, len(idx)), _selector(idx))
+                        for v, idx in groups.items()]
+        n = len(vehicles)
         self.states = np.array(initial_states, dtype=float).reshape(n, STATE_SIZE)
         self.thrusts_n = np.array([[v.motor_thrust_min_n] * INPUT_SIZE for v in vehicles], dtype=float)
         self.on_ground = self.states[:, 2] <= self.floor_z_m + 1e-9
@@ -264,22 +282,32 @@ class VehiclePhysics:
         ndarray, shape (steps, n, 17)
             After each step: the rigid-body state (13) and the motor thrusts (4) of every vehicle.
         """
-        n = len(self._fns)
-        out = np.empty((self.steps, n, STATE_SIZE + INPUT_SIZE))
+        n, steps = len(autopilots), self.steps
+        out = np.empty((steps, n, STATE_SIZE + INPUT_SIZE))
         z = self._z
         z[:, _X] = self.states
         z[:, _THRUST] = self.thrusts_n
         z[:, _ON_GROUND] = self.on_ground
-        for i, (fn, ap) in enumerate(zip(self._fns, autopilots, strict=True)):
-            z[i, _MEMORY] = ap.rate_memory
-            zs, extra = fn(z[i], ap.command, ap.rate_params)
-            out[:, i, :] = zs[:_MEMORY.start].T
-            ap.rate_memory = zs[_MEMORY, -1].copy()
-            self.on_ground[i] = zs[_ON_GROUND, -1] > 0.5
-            self.acc_enu_m_s2[i] = extra[2:5, -1]
-            for k in np.flatnonzero(extra[0] > HARD_LANDING_M_S):
-                self.impacts.append(GroundImpact(t0_s + (k + 1) * self.plant_dt_s, self.names[i], float(extra[0, k]),
-                                                 float(extra[1, k])))
+        z[:, _MEMORY] = [ap.rate_memory for ap in autopilots]
+        commands = np.array([ap.command for ap in autopilots]).T
+        params = np.array([ap.rate_params for ap in autopilots]).T
+        for fn, sel in self._groups:
+            zs, extra = fn(z[sel].T, commands[:, sel], params[:, sel])
+            count = zs.shape[1] // steps
+            zs = zs.reshape(_Z_SIZE, steps, count, order="F")  # [row, step, vehicle of the group]
+            extra = extra.reshape(_OUT_SIZE, steps, count, order="F")
+            out[:, sel, :] = zs[:_MEMORY.start].transpose(1, 2, 0)
+            memory = zs[_MEMORY, -1, :].T.tolist()
+            names = self.names[sel] if isinstance(sel, slice) else [self.names[i] for i in sel]
+            for ap, mem in zip(autopilots[sel] if isinstance(sel, slice) else [autopilots[i] for i in sel], memory,
+                               strict=True):
+                ap.rate_memory = np.array(mem)
+            self.on_ground[sel] = zs[_ON_GROUND, -1, :] > 0.5
+            self.acc_enu_m_s2[sel] = extra[2:5, -1, :].T
+            if extra[0].max() > HARD_LANDING_M_S:
+                for k, j in zip(*np.nonzero(extra[0] > HARD_LANDING_M_S), strict=True):
+                    self.impacts.append(GroundImpact(t0_s + (k + 1) * self.plant_dt_s, names[j], float(extra[0, k, j]),
+                                                     float(extra[1, k, j])))
         self.states = out[-1, :, _X].copy()
         self.thrusts_n = out[-1, :, _THRUST].copy()
         self.step_count += self.steps

@@ -109,6 +109,7 @@ class SafetyMonitor:
         self.samples = 0
         self.last_t_s = math.nan
         self._unsafe = np.zeros(n, dtype=bool)
+        self._any_unsafe = False  # self._unsafe.any(), kept with it
         self._touching = np.zeros(n, dtype=bool)
         self._violations_per_pair = np.zeros(n, dtype=np.int64)
         self._collisions_per_pair = np.zeros(n, dtype=np.int64)
@@ -152,6 +153,7 @@ class SafetyMonitor:
             self.events.append(SafetyEvent(t_s, EVENT_COLLISION, self.pair_names[k], float(d[k]),
                                            float(self.contact_m[k])))
         self._unsafe = unsafe
+        self._any_unsafe = bool(unsafe.any())
         self._touching = touching
         closer = finite & (d < self.min_distance_m)
         self.min_distance_m[closer] = d[closer]
@@ -176,14 +178,19 @@ class SafetyMonitor:
                              f"{dist.shape}")
         if not len(times):
             return
-        if not np.all(np.isfinite(dist)):  # a non-finite sample keeps the previous state: sample by sample
+        if not math.isfinite(float(dist.sum())):  # a non-finite sample keeps the previous state: sample by sample
             for t, row in zip(times, dist, strict=True):
                 self.update(float(t), row)
             return
-        unsafe = dist < self.required_m
-        if not unsafe.any() and not self._unsafe.any():  # the common case: every pair safe throughout
-            self._add_minima(times, dist)
+        smallest = dist.min(axis=0)
+        if not self._any_unsafe and bool(np.all(smallest >= self.required_m)):  # the common case: all safe
+            if bool(np.any(smallest < self.min_distance_m)):
+                self._add_minima(times, dist)
+            else:
+                self.samples += len(times)
+                self.last_t_s = float(times[-1])
             return
+        unsafe = dist < self.required_m
         touching = dist < self.contact_m
         was_unsafe = np.vstack([self._unsafe[None, :], unsafe[:-1]])
         was_touching = np.vstack([self._touching[None, :], touching[:-1]])
@@ -204,6 +211,7 @@ class SafetyMonitor:
                                                float(dist[k, pair]), float(self.contact_m[pair])))
         self._unsafe = unsafe[-1].copy()
         self._touching = touching[-1].copy()
+        self._any_unsafe = bool(self._unsafe.any())
         self._add_minima(times, dist)
 
     def _add_minima(self, times: Array, dist: Array) -> None:

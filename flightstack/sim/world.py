@@ -154,16 +154,24 @@ class PairSet:
         """
         vehicles = np.asarray(vehicle_pos_enu_m, dtype=float)
         obstacles = np.asarray(obstacle_pos_enu_m, dtype=float)
-        first_q, second_q, first_o, second_o = self._index
-        diff = np.concatenate([vehicles[..., first_q, :] - vehicles[..., second_q, :],
-                               vehicles[..., first_o, :] - obstacles[..., second_o, :]], axis=-2)
+        if obstacles.shape[-2]:
+            lead = np.broadcast_shapes(vehicles.shape[:-2], obstacles.shape[:-2])
+            points = np.concatenate([np.broadcast_to(vehicles, (*lead, *vehicles.shape[-2:])),
+                                     np.broadcast_to(obstacles, (*lead, *obstacles.shape[-2:]))], axis=-2)
+        else:
+            points = vehicles
+        second = self._second_rows.get(vehicles.shape[-2])
+        if second is None:
+            second = self._second_rows[vehicles.shape[-2]] = np.where(self.quad_mask, self.second,
+                                                                      self.second + vehicles.shape[-2])
+        diff = points[..., self.first, :] - points[..., second, :]
         return np.sqrt(np.einsum("...i,...i->...", diff, diff))
 
     @functools.cached_property
-    def _index(self) -> tuple[IntArray, IntArray, IntArray, IntArray]:
-        """First and second indices of the quad pairs, then of the obstacle pairs (quad pairs come first)."""
-        quad = self.quad_mask
-        return self.first[quad], self.second[quad], self.first[~quad], self.second[~quad]
+    def _second_rows(self) -> dict[int, IntArray]:
+        """Per number of vehicle rows ``n``: each pair's second row among the vehicles' positions followed by the
+        obstacles' (an obstacle ``k`` is row ``n + k``)."""
+        return {}
 
 
 class World:
