@@ -80,6 +80,7 @@ from flightstack.comms.neighbours import (
 )
 from flightstack.comms.team_start import START_MODES, StartListener
 from flightstack.config import ConfigError, MissionConfig, VehicleEntry, require_positive, vehicle_name
+from flightstack.control.landing import clear_land_point
 from flightstack.control.nmpc import ControlOutput, EcbfNmpc, Other
 from flightstack.control.reference import MinimumJerkReference
 from flightstack.errors import FlightstackError
@@ -99,6 +100,9 @@ NEIGHBOUR_MCAST = f"mcast:239.255.145.51:{PORT_NEIGHBOURS}"
 
 _LOG_FLUSH_S = 1.0
 _PHASES_FLYING = frozenset({Phase.TAKEOFF, Phase.READY, Phase.MISSION, Phase.DESCEND})
+_LAND_TOLERANCE_M = 0.15  # how close to its handover point a descent must come before PX4 lands the vehicle
+_LAND_CLEARANCE_M = 0.2  # a moved handover point keeps this much beyond every hazard's required distance
+_DESCENT_RETARGETS = 2  # moves of a blocked descent's handover point before PX4's land mode takes over
 
 
 class OnboardError(FlightstackError):
@@ -412,6 +416,7 @@ class Onboard:
         self._mission_t0: float | None = None
         self._ready_since: float | None = None
         self._land_target: Array | None = None
+        self._descent_retargets = 0
         self._at_goal_since: float | None = None
         # The estimator needs HIGHRES_IMU; the attitude and position streams PX4 sends a companion by default
         # (ATTITUDE at 100 Hz, ...) are not used in the loop, so they are slowed down to save both sides' CPU.
@@ -607,17 +612,48 @@ class Onboard:
                 self._start_descent(now, pos, "mission duration limit")
         elif self.phase is Phase.DESCEND:
             assert self._land_target is not None and self._reference is not None
-            if t >= self._reference.end_time_s and np.linalg.norm(pos - self._land_target) <= 0.15:
+            if t >= self._reference.end_time_s and np.linalg.norm(pos - self._land_target) <= _LAND_TOLERANCE_M:
                 self._set_phase(Phase.LANDING, now, "handing over to PX4's land mode")
                 off.request_land(now)
+            elif t >= self._reference.end_time_s + self.config.goal_wait_s:
+                self._descent_blocked(now, pos)
+
+    def _descent_blocked(self, now: float, pos: Array) -> None:
+        """The descent has not reached its handover point ``goal_wait_s`` after its reference ended (a barrier
+        holds it off): descend to the nearest point clear of every hazard instead, or, after
+        ``_DESCENT_RETARGETS`` such moves or with no clear point in the arena, hand over to PX4's land mode where
+        the vehicle is."""
+        assert self._land_target is not None
+        arena = self.mission.arena
+        margin = np.full(2, self.entry.vehicle.radius_m + 0.1)
+        point = None
+        if self._descent_retargets < _DESCENT_RETARGETS:
+            point = clear_land_point(self._land_target, pos, self.nmpc.hazards, margin_m=_LAND_CLEARANCE_M,
+                                     xy_min_m=np.asarray(arena.min_m[0:2]) + margin,
+                                     xy_max_m=np.asarray(arena.max_m[0:2]) - margin)
+        if point is None or np.linalg.norm(point - self._land_target) < _LAND_TOLERANCE_M:
+            log.warning("%s: descent blocked %.2f m from its handover point %s; no clear point to move it to: PX4's "
+                        "land mode takes over here", self.name, float(np.linalg.norm(pos - self._land_target)),
+                        np.round(self._land_target, 2).tolist())
+            self._set_phase(Phase.LANDING, now, "descent blocked: PX4's land mode where the vehicle is")
+            self.offboard.request_land(now)
+            return
+        self._descent_retargets += 1
+        log.warning("%s: descent blocked %.2f m from its handover point %s (a barrier holds it off): descending to "
+                    "%s instead, clear of every hazard", self.name, float(np.linalg.norm(pos - self._land_target)),
+                    np.round(self._land_target, 2).tolist(), np.round(point, 2).tolist())
+        self._descend_to(now, pos, point)
 
     def _start_descent(self, now: float, pos: Array, why: str) -> None:
         floor = float(self.mission.arena.min_m[2])
-        self._land_target = np.array([pos[0], pos[1], floor + self.config.land_handover_m])
-        self._reference = MinimumJerkReference(pos, self._land_target, peak_speed_m_s=self.config.takeoff_speed_m_s,
-                                               a_max_m_s2=self.ctrl_cfg.a_max_m_s2,
-                                               start_time_s=self._clock(now))
+        self._descent_retargets = 0
+        self._descend_to(now, pos, np.array([pos[0], pos[1], floor + self.config.land_handover_m]))
         self._set_phase(Phase.DESCEND, now, why)
+
+    def _descend_to(self, now: float, pos: Array, target: Array) -> None:
+        self._land_target = target
+        self._reference = MinimumJerkReference(pos, target, peak_speed_m_s=self.config.takeoff_speed_m_s,
+                                               a_max_m_s2=self.ctrl_cfg.a_max_m_s2, start_time_s=self._clock(now))
 
     def _team_start(self, now: float) -> float | None:
         if self.config.start_at_unix_s is not None:

@@ -364,6 +364,11 @@ class EcbfNmpc:
         self._side_step_goal: Array | None = None
         self._log_state: dict[str, tuple[float, int]] = {}
 
+    @property
+    def hazards(self) -> Hazards:
+        """The entities of the last step's barrier constraints, with their required distances."""
+        return self._hazards
+
     def lower_floor(self, floor_z_m: float | None) -> None:
         """Let the plan go below the arena's floor limit, for a takeoff from (or a descent to) the ground.
 
