@@ -126,22 +126,49 @@ def test_a_2m_outlier_is_gated(hovering: Estimator) -> None:
     assert est.counters["gated"] == 2
 
 
-def test_persistent_jump_reinitializes_from_mocap(hovering: Estimator, caplog: pytest.LogCaptureFixture) -> None:
+def test_a_jump_the_imu_did_not_feel_is_refused_and_the_estimate_ages_until_the_true_pose_is_back(
+        hovering: Estimator, caplog: pytest.LogCaptureFixture) -> None:
+    """A consistent pose 2 m away right after fused samples, while the IMU says the vehicle hovers (a mislabelled
+    rigid body): never fused, no re-initialization, 'lost' after 0.5 s; the true pose is fused again after it."""
     est = hovering
     moved = POS + np.array([2.0, 0.0, 0.0])
-    with caplog.at_level(logging.WARNING, logger="flightstack.estimation.ekf"):
+    with caplog.at_level(logging.ERROR, logger="flightstack.estimation.ekf"):
         verdicts = feed(est, hover_events(T0 + 1.0, T0 + 1.6, moved, seed=4))
+    assert set(verdicts) == {MocapVerdict.GATED}
+    assert est.counters["reinit_refused"] == 1 and est.counters["reinitialized"] == 0
+    assert any("NOT re-initializing" in r.getMessage() for r in caplog.records)
+    e = est.estimate(T0 + 1.6)
+    assert e.health == "lost"
+    np.testing.assert_allclose(e.state[0:3], POS, atol=0.05)  # on the IMU, where the vehicle really is
+    back = feed(est, hover_events(T0 + 1.6, T0 + 1.8, POS, seed=5))
+    assert back.count(MocapVerdict.ACCEPTED) >= 15
+    assert est.estimate(T0 + 1.8).health == "ok"
+
+
+@pytest.mark.parametrize("imu", [True, False])
+def test_a_jump_after_a_dropout_or_without_imu_reinitializes_from_mocap(imu: bool,
+                                                                         caplog: pytest.LogCaptureFixture) -> None:
+    """The vehicle really is elsewhere (mocap was gone first, or no IMU vouches for the estimate): after
+    ``reinit_after_s`` of gated samples the filter re-initializes on mocap and is 'ok' again."""
+    est = Estimator()
+    feed(est, hover_events(T0, T0 + 1.0, POS, imu=imu))
+    moved = POS + np.array([2.0, 0.0, 0.0])
+    start = T0 + 1.0
+    if imu:  # 0.3 s without mocap first: the streak does not follow fused samples
+        feed(est, hover_events(T0 + 1.0, T0 + 1.3, POS, imu=True, mocap=False, seed=3))
+        start = T0 + 1.3
+    with caplog.at_level(logging.WARNING, logger="flightstack.estimation.ekf"):
+        verdicts = feed(est, hover_events(start, start + 0.6, moved, imu=imu, seed=4))
     first_reinit = verdicts.index(MocapVerdict.REINITIALIZED)
     assert set(verdicts[:first_reinit]) == {MocapVerdict.GATED}
-    # Gated for reinit_after_s (0.3 s at 100 Hz) before re-initializing, then accepted.
-    assert 29 <= first_reinit <= 32
+    assert 29 <= first_reinit <= 32  # gated for reinit_after_s (0.3 s at 100 Hz) before re-initializing
     assert set(verdicts[first_reinit + 1:]) == {MocapVerdict.ACCEPTED}
     assert any("RE-INITIALIZING" in r.getMessage() for r in caplog.records)
-    e = est.estimate(T0 + 1.6)
+    e = est.estimate(start + 0.6)
     assert e.health == "ok"
     np.testing.assert_allclose(e.state[0:3], moved, atol=0.003)
     np.testing.assert_allclose(e.state[3:6], 0.0, atol=0.05)
-    assert est.counters["reinitialized"] == 1
+    assert est.counters["reinitialized"] == 1 and est.counters["reinit_refused"] == 0
 
 
 # --------------------------------------------------------------------------------------------------------------------

@@ -15,7 +15,7 @@ def _hazards(*entries):
 
 def test_a_clear_target_is_kept():
     target = np.array([1.0, 2.0, 0.3])
-    point = clear_land_point(target, target + [0, 0, 1.0], _hazards(([4.0, 2.0, 0.3], 1.0)), margin_m=0.2)
+    point = clear_land_point(target, target + np.array([0.0, 0.0, 1.0]), _hazards(([4.0, 2.0, 0.3], 1.0)), margin_m=0.2)
     np.testing.assert_allclose(point, target)
 
 

@@ -28,8 +28,13 @@ Two process models, switched automatically (and logged):
 Measurements: mocap position (``H`` = identity on ``dp``) and attitude, whose residual is the rotation vector
 ``log(q^* ⊗ q_mocap)`` (identity on ``dtheta``). Each of the two innovations must pass a chi-square gate
 (``gate_probability``, 3 degrees of freedom each, on ``H P H^T + R``); a rejected sample is counted ``gated``. If
-every sample is gated for ``reinit_after_s`` the vehicle really is elsewhere (or the filter diverged): the filter
-re-initializes from mocap (velocity from the last two gated samples) and logs a warning.
+every sample is gated for ``reinit_after_s``, two cases differ. When mocap was being fused up to the first gated
+sample (within ``dropout_after_s``) and the IMU drives the filter, the jump is one the IMU did not feel: mocap is
+wrong (a mislabelled or swapped rigid body), the re-initialization is refused (counted ``reinit_refused``, logged as
+an error) and the estimate ages into ``"dropout"`` and ``"lost"`` while the samples stay gated; the true pose, when
+it comes back, passes the gate again. Otherwise (after a dropout, or without IMU) the vehicle really is elsewhere
+or the filter diverged: the filter re-initializes from mocap (velocity from the last two gated samples) and logs a
+warning.
 
 Latency: the filter keeps ``history_s`` of events (IMU samples and fused mocap samples), each with the filter state
 after it. A mocap sample is fused at its capture time: the state of the last event before the capture is restored,
@@ -109,7 +114,8 @@ class EstimatorConfig:
     gate_probability : float
         Chi-square gate probability of each 3-DOF innovation, in (0, 1).
     reinit_after_s : float
-        Re-initialize from mocap when every sample is gated for this long, s.
+        Re-initialize from mocap when every sample is gated for this long, s (refused when the jump follows fused
+        samples and the IMU did not feel it: see the module notes).
     init_samples : int
         Fused samples after a (re-)initialization before the health is ``"ok"``.
     max_prediction_s : float
@@ -280,9 +286,9 @@ class Estimator:
     ----------
     counters : collections.Counter
         Mocap verdicts (``accepted``, ``gated``, ``stale``, ``out_of_order``, ``duplicate``, ``non_finite``,
-        ``non_unit``, ``invalid``, ``initialized``, ``reinitialized``), IMU samples (``imu``, ``imu_non_finite``,
-        ``imu_invalid``, ``imu_out_of_order``, ``imu_stale``) and process-model switches (``switch_to_imu``,
-        ``switch_to_mocap_only``).
+        ``non_unit``, ``invalid``, ``initialized``, ``reinitialized``, ``reinit_refused``), IMU samples (``imu``,
+        ``imu_non_finite``, ``imu_invalid``, ``imu_out_of_order``, ``imu_stale``) and process-model switches
+        (``switch_to_imu``, ``switch_to_mocap_only``).
     """
 
     def __init__(self, config: EstimatorConfig | None = None) -> None:
@@ -305,6 +311,7 @@ class Estimator:
         self._last_arrival_s = -math.inf  # when the newest fused sample arrived
         self._fused_since_init = 0
         self._gated: list[tuple[float, Array]] = []  # the current streak of gated samples (capture time, position)
+        self._refused_streak = False  # the streak was refused a re-initialization (mocap is wrong)
         self._reported_mode = "none"
 
     # ------------------------------------------------------------------------------------------------------------
@@ -410,6 +417,7 @@ class Estimator:
         if not gate_passes:
             return self._on_gated(t, pos, q, residual)
         self._gated.clear()
+        self._refused_streak = False
         if t < self._last_capture_s:
             self.counters["out_of_order"] += 1
         self._insert(i, _Event(t, "mocap", corrected, pos=pos, q=q))
@@ -542,6 +550,7 @@ class Estimator:
         self._last_capture_s = t_s
         self._fused_since_init = 1
         self._gated.clear()
+        self._refused_streak = False
         self._reported_mode = node.mode
 
     def _on_gated(self, t_s: float, pos: Array, q: Array, residual: Array) -> MocapVerdict:
@@ -549,7 +558,18 @@ class Estimator:
         first = min(t for t, _ in self._gated)
         log.debug("mocap sample at %.3f gated (innovation %.3f m, %.3f rad)", t_s,
                   float(np.linalg.norm(residual[0:3])), float(np.linalg.norm(residual[3:6])))
-        if t_s - first < self.config.reinit_after_s or len(self._gated) < 2:
+        if t_s - first < self.config.reinit_after_s or len(self._gated) < 2 or self._refused_streak:
+            return MocapVerdict.GATED
+        cfg = self.config
+        imu_driven = self._events[-1].node.mode == MODE_IMU and self._imu_u is not None \
+            and abs(t_s - self._imu_t_s) <= cfg.imu_timeout_s
+        if imu_driven and first - self._last_capture_s <= cfg.dropout_after_s:
+            self._refused_streak = True
+            self.counters["reinit_refused"] += 1
+            log.error("every mocap sample gated for %.2f s right after fused ones (last innovation %.3f m, %.3f rad), "
+                      "and the IMU felt no such jump: mocap is wrong (a mislabelled or swapped rigid body?); NOT "
+                      "re-initializing, the estimate ages until the true pose is back", t_s - first,
+                      float(np.linalg.norm(residual[0:3])), float(np.linalg.norm(residual[3:6])))
             return MocapVerdict.GATED
         (t0, p0), (t1, p1) = sorted(self._gated[-2:], key=lambda s: s[0])
         vel = (p1 - p0) / (t1 - t0) if 0.0 < t1 - t0 <= self.config.dropout_after_s else np.zeros(3)

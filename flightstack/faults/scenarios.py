@@ -202,14 +202,9 @@ SCENARIOS: tuple[Scenario, ...] = (
         "is 'lost' after 0.5 s and the stack fails safe (PX4 lands v0); v1 flies on. No collision, no violation.",
         j.Expectation(exits={"v0": 1}, reasons={"v0": _LANDED_AFTER_FAILSAFE}, legs={"v0": 0},
                       checks=(j.check_counter(0, ("estimator_counters", "gated"), ">", 0, "foreign poses gated"),
-                              j.check_phase(0, "failsafe"))),
-        note="The EKF (flightstack/estimation/ekf.py) re-initializes from mocap once every sample has been gated for "
-             "reinit_after_s = 0.3 s, whatever the IMU says. A consistent foreign pose passes that test: 0.31 s into "
-             "the fault v0's estimate jumps to v1's pose with health 'ok', the NMPC flies on it and v0 broadcasts it "
-             "as its own state, so v1 sees a phantom v0 on top of itself and swerves (1.1 m sideways when this was "
-             "analysed); when the true pose is back it is gated for 0.3 s and the filter re-initializes again. "
-             "No collision, but the estimate must not follow a jump the IMU does not show: with a healthy IMU the "
-             "re-initialization should be refused (health 'lost', failsafe) instead."),
+                              j.check_counter(0, ("estimator_counters", "reinit_refused"), ">", 0,
+                                              "re-initializations on the foreign pose refused"),
+                              j.check_phase(0, "failsafe")))),
     Scenario(
         "mocap-link-lossy", "mocap", "v0's mocap stream over a poor network: 20 % loss, 5 ms +- 5 ms delay, 5 % "
         "duplicates, the whole run.", ("mocap-link:vehicle=0,loss=0.2,delay_s=0.005,jitter_s=0.005,duplicate=0.05,"
