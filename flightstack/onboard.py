@@ -418,12 +418,12 @@ class Onboard:
         self._land_target: Array | None = None
         self._descent_retargets = 0
         self._at_goal_since: float | None = None
-        # The estimator needs HIGHRES_IMU; the attitude and position streams PX4 sends a companion by default
-        # (ATTITUDE at 100 Hz, ...) are not used in the loop, so they are slowed down to save both sides' CPU.
+        # The estimator needs HIGHRES_IMU; the attitude, position and time-sync streams PX4 sends a companion by
+        # default (ATTITUDE at 100 Hz, ...) are not used here, so they are switched off to save both sides' CPU.
         self._rate_requests: list[tuple[int, float]] = [
-            (mav.MAVLINK_MSG_ID_HIGHRES_IMU, self.config.imu_rate_hz), (mav.MAVLINK_MSG_ID_ATTITUDE, 5.0),
-            (mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, 5.0), (mav.MAVLINK_MSG_ID_ODOMETRY, 5.0),
-            (mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 5.0)]
+            (mav.MAVLINK_MSG_ID_HIGHRES_IMU, self.config.imu_rate_hz), (mav.MAVLINK_MSG_ID_ATTITUDE, 0.0),
+            (mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, 0.0), (mav.MAVLINK_MSG_ID_ODOMETRY, 0.0),
+            (mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 0.0), (mav.MAVLINK_MSG_ID_TIMESYNC, 0.0)]
         self.loop_dt_ms, self.latency_ms, self.solve_ms = _Percentiles(), _Percentiles(), _Percentiles()
         self.exit_reason = ""
         log.info("%s: onboard process started (PX4 %s, mocap %s, neighbours %s, %s setpoints, NMPC built in "

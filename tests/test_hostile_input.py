@@ -142,7 +142,7 @@ def test_a_correctly_signed_timestamp_ahead_locks_its_stream_at_most_for_the_tol
         assert _deliver(chan, attacker, [encode_state(codec, _state(1, now), now + 3.0)], now) == []
         assert chan.counters["future"] == 2 and chan.verifier.stream_count == 0
         ahead = SigningCodec(2, COMPONENT_ID, KEY)
-        assert len(_deliver(chan, attacker, [encode_state(ahead, _state(1, now), now + 1.9)], now)) == 1
+        assert len(_deliver(chan, attacker, [encode_state(ahead, _state(1, now + 1.9), now + 1.9)], now)) == 1
         behind = SigningCodec(2, COMPONENT_ID, KEY)
         assert _deliver(chan, attacker, [encode_state(behind, _state(1, now + 0.5), now + 0.5)], now + 0.5) == []
         assert chan.counters["replayed"] == 2
@@ -226,7 +226,7 @@ def test_signed_absurd_values_never_reach_the_controller_as_non_finite_numbers(r
     for state in _deliver(receiver, attacker, datagrams, now):
         table.update(state, now + 0.1)
     c = receiver.counters
-    assert c["accepted"] == 2 + 2 * len(fields) + 1 and c["bad_state"] == 4 and c["future_state"] == 1
+    assert c["accepted"] == 2 + 2 * len(fields) + 1 and c["bad_state"] == 4 and c["state_time_mismatch"] == 1
     assert table.counters["accepted"] == 4 and table.counters["failed"] == 3
     (other,) = table.others(now + 0.1)  # held from its good state
     assert np.all(np.isfinite(other.pos_enu_m)) and np.all(np.isfinite(other.vel_enu_m_s))

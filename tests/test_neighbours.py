@@ -294,12 +294,29 @@ def test_forged_far_future_datagram_does_not_lock_out_the_real_sender(receiver, 
 
 
 def test_future_signing_timestamp_and_future_state_time_rejected(receiver, attacker):
+    """Signed beyond the clock-offset bound (0.1 s), a state stamped ahead of its own packet, and a state within the
+    skew of its packet but beyond the bound: all dropped, each under its own counter."""
     now = time.time()
-    signed_ahead = encode_state(SigningCodec(2, COMPONENT_ID, KEY), _state(t_s=now), now + 10.0)
-    state_ahead = encode_state(SigningCodec(3, COMPONENT_ID, KEY), _state(vehicle_id=2, t_s=now + 10.0), now)
-    _send(attacker, receiver, signed_ahead, state_ahead)
-    assert _receive(receiver, 2, now_s=now) == []
-    assert receiver.counters["future"] == 2 and receiver.counters["future_state"] == 1
+    signed_ahead = encode_state(SigningCodec(2, COMPONENT_ID, KEY), _state(t_s=now), now + 0.2)
+    state_ahead = encode_state(SigningCodec(3, COMPONENT_ID, KEY), _state(vehicle_id=2, t_s=now + 4.9), now)
+    edge = encode_state(SigningCodec(4, COMPONENT_ID, KEY), _state(vehicle_id=3, t_s=now + 0.18), now + 0.09)
+    _send(attacker, receiver, signed_ahead, state_ahead, edge)
+    assert _receive(receiver, 3, now_s=now) == []
+    assert receiver.counters["future"] == 2 and receiver.counters["state_time_mismatch"] == 1
+    assert receiver.counters["future_state"] == 1
+
+
+def test_a_state_stamped_ahead_of_its_packet_cannot_shadow_the_senders_genuine_updates(receiver, attacker):
+    """A key holder signs a state of vehicle 1 at the right time but stamps the state 4.9 s ahead: dropped, and the
+    real sender's next updates are taken."""
+    now = time.time()
+    forged = encode_state(SigningCodec(2, COMPONENT_ID, KEY), _state(vehicle_id=1, t_s=now + 4.9), now)
+    real = SigningCodec(2, COMPONENT_ID, KEY, link_id=1)
+    genuine = [encode_state(real, _state(vehicle_id=1, t_s=now + 0.01 * k), now + 0.01 * k) for k in (1, 2)]
+    _send(attacker, receiver, forged, *genuine)
+    states = _receive(receiver, 3, now_s=now + 0.03)
+    assert [s.t_s for s in states] == pytest.approx([now + 0.01, now + 0.02], abs=1e-6)
+    assert receiver.counters["state_time_mismatch"] == 1
 
 
 def test_odometry_without_companion_uses_the_default_radius(attacker):

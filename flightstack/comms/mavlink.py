@@ -83,6 +83,7 @@ __all__ = [
     "encode_mocap_pose",
     "mav",
     "nan_params",
+    "packet_signing_time_s",
     "param_from_wire",
     "param_id_text",
     "param_to_wire",
@@ -688,6 +689,12 @@ _MAGIC_V2 = _dialect.PROTOCOL_MARKER_V2
 def signing_timestamp(unix_s: float) -> int:
     """The MAVLink signing timestamp of a Unix time: 10 us units since 2015-01-01 00:00 UTC (never negative)."""
     return max(0, int((unix_s - SIGNING_EPOCH_UNIX_S) * SIGNING_TICKS_PER_S))
+
+
+def packet_signing_time_s(packet: bytes) -> float:
+    """The signing timestamp of one signed MAVLink 2 packet (already verified), as Unix seconds."""
+    block = len(packet) - SIGNATURE_BLOCK_LEN
+    return int.from_bytes(packet[block + 1:block + 7], "little") / SIGNING_TICKS_PER_S + SIGNING_EPOCH_UNIX_S
 
 
 def _check_key(key: bytes) -> bytes:

@@ -53,9 +53,11 @@ Security
 --------
 The channel runs over Wi-Fi, so a packet counts only when :class:`~flightstack.comms.mavlink.SignatureVerifier`
 accepts it: signed, signature correct (checked before any state changes), timestamp newer than the last one of its
-stream (no replay, no reordering), not more than 60 s behind (new stream) nor ``future_tolerance_s`` ahead of the
-local clock. Everything else is dropped and counted in :attr:`NeighbourChannel.counters`; nothing a datagram contains
-makes :meth:`NeighbourChannel.poll` raise. The stream table and the neighbour table are bounded. Make a key with
+stream (no replay, no reordering), not more than ``max_stream_age_s`` behind (new stream) nor ``future_tolerance_s``
+ahead of the local clock; a state must carry the time it was signed at (within ``state_sign_skew_s``), so that a key
+holder cannot stamp one ahead of its packet and shadow the sender's genuine updates. Everything else is dropped and
+counted in :attr:`NeighbourChannel.counters`; nothing a datagram contains makes :meth:`NeighbourChannel.poll` raise. The
+stream table and the neighbour table are bounded. Make a key with
 ``python -c "import secrets; print(secrets.token_hex(32))" > team.key`` and keep the file private (mode 600).
 """
 
@@ -87,6 +89,7 @@ from flightstack.comms.mavlink import (
     UdpEndpoint,
     Verdict,
     mav,
+    packet_signing_time_s,
     split_packets,
 )
 from flightstack.config import ConfigError, vehicle_name
@@ -128,6 +131,7 @@ _LINEAR_DIAGONAL = (0, 6, 11)  # x, y, z variances in a row-major 6x6 upper tria
 _ANGULAR_DIAGONAL = (15, 18, 20)
 #: Verified messages the channel keeps for :meth:`NeighbourChannel.take_commands` (at most ``_MAX_COMMANDS``).
 _COMMAND_TYPES = frozenset({"COMMAND_LONG", "COMMAND_ACK"})
+_STATE_TYPES = frozenset({"ODOMETRY", "DEBUG_VECT"})  # the two messages of a state, both stamped with its time
 _MAX_COMMANDS = 64
 
 
@@ -488,7 +492,13 @@ class NeighbourChannelConfig:
     default_radius_m : float
         Radius of a neighbour whose datagram has no companion ``DEBUG_VECT``, m.
     future_tolerance_s : float
-        How far ahead of the local clock a signing timestamp or a state's time may be, s.
+        How far ahead of the local clock a signing timestamp or a state's time may be, s: the bound on the
+        companions' clock offsets (``flightstack preflight`` reports signed packets outside it).
+    max_stream_age_s : float
+        How far behind the local clock the first packet of a stream may be signed, s (older ones are ``too_old``).
+    state_sign_skew_s : float
+        How far a state's own time may be from the signing time of its packet, s (else ``state_time_mismatch``):
+        a sender stamps a state when it signs it, so a state cannot claim another time than its packet's.
     max_streams : int
         Size of the signing stream table.
     max_datagram_bytes : int
@@ -510,7 +520,9 @@ class NeighbourChannelConfig:
     peers: tuple[tuple[str, int], ...] = ()
     link_id: int = 0
     default_radius_m: float = 0.2
-    future_tolerance_s: float = 5.0
+    future_tolerance_s: float = 0.1
+    max_stream_age_s: float = 1.0
+    state_sign_skew_s: float = 0.1
     max_streams: int = 256
     max_datagram_bytes: int = 1500
     max_datagrams_per_poll: int = 256
@@ -536,6 +548,8 @@ class NeighbourChannelConfig:
             ("link_id", self.link_id, lambda v: 0 <= v <= 255, "0..255"),
             ("default_radius_m", self.default_radius_m, lambda v: v >= 0.0, ">= 0 m"),
             ("future_tolerance_s", self.future_tolerance_s, lambda v: v >= 0.0, ">= 0 s"),
+            ("max_stream_age_s", self.max_stream_age_s, lambda v: v >= 0.0, ">= 0 s"),
+            ("state_sign_skew_s", self.state_sign_skew_s, lambda v: v >= 0.0, ">= 0 s"),
             ("max_streams", self.max_streams, lambda v: v >= 1, ">= 1"),
             ("max_datagram_bytes", self.max_datagram_bytes, lambda v: v >= _MIN_DATAGRAM_BYTES,
              f">= {_MIN_DATAGRAM_BYTES}"),
@@ -677,8 +691,9 @@ class NeighbourChannel:
         ``replayed``, ``too_old``, ``future``, ``malformed`` (also a datagram with bytes that are not a complete
         packet, e.g. truncated), ``undecodable`` (accepted but not a message of the dialect). States: ``states``,
         ``no_companion``, ``bad_state``, ``unknown_phase``, ``future_state`` (state time beyond
-        ``future_tolerance_s``), ``ignored`` (other accepted messages). ``commands``: accepted ``COMMAND_LONG``
-        and ``COMMAND_ACK`` messages (kept for :meth:`take_commands`).
+        ``future_tolerance_s``), ``state_time_mismatch`` (state time not its packet's signing time), ``ignored``
+                (other accepted messages). ``commands``: accepted ``COMMAND_LONG`` and ``COMMAND_ACK`` messages (kept
+        for :meth:`take_commands`).
     verifier : SignatureVerifier
         The incoming signature check (``verifier.stream_count`` is the stream table's size).
     """
@@ -691,7 +706,8 @@ class NeighbourChannel:
         self.own_id = int(own_id)
         self.system_id = self.own_id + 1
         self.codec = SigningCodec(self.system_id, component_id, key, link_id=config.link_id)
-        self.verifier = SignatureVerifier(key, max_streams=config.max_streams, max_ahead_s=config.future_tolerance_s)
+        self.verifier = SignatureVerifier(key, max_streams=config.max_streams, max_behind_s=config.max_stream_age_s,
+                                          max_ahead_s=config.future_tolerance_s)
         self.tlog = tlog
         self.counters: Counter[str] = Counter()
         self.commands: deque[tuple[Any, tuple[str, int]]] = deque(maxlen=_MAX_COMMANDS)
@@ -810,7 +826,14 @@ class NeighbourChannel:
             if not decoded:
                 self._reject("undecodable", sender)
                 continue
-            messages.extend(decoded)
+            signed_s = packet_signing_time_s(packet)
+            for msg in decoded:
+                if msg.get_type() in _STATE_TYPES \
+                        and abs(msg.time_usec * 1e-6 - signed_s) > self.config.state_sign_skew_s:
+                    if msg.get_type() == "ODOMETRY":
+                        self._reject("state_time_mismatch", sender)
+                    continue
+                messages.append(msg)
             if self.tlog is not None:
                 self.tlog.write(packet, round(now_s * 1e6))
         commands = [msg for msg in messages if msg.get_type() in _COMMAND_TYPES]
