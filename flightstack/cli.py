@@ -106,7 +106,7 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
         api_local_base_port=args.api_local_port, gcs_local_base_port=args.gcs_local_port,
         mocap_base_port=args.mocap_port, speedup=args.speedup, require_vision=args.require_vision,
         legacy_actuator=args.legacy_actuator, seed=args.seed, param_overrides=overrides,
-        faults=parse_faults(args.fault),
+        faults=parse_faults(args.fault), lockstep=args.lockstep,
         mocap=MocapConfig(rate_hz=args.mocap_rate, latency_s=args.mocap_latency, pos_noise_m=args.mocap_noise,
                           dropout=args.mocap_dropout))
     run_dir = args.out or default_run_dir(mission)
@@ -146,7 +146,8 @@ def _cmd_onboard(args: argparse.Namespace) -> int:
                            neighbours=args.neighbours, key_file=args.key_file, out_dir=out,
                            setpoint_mode=args.setpoints, start_at_unix_s=args.start_at, start=args.start,
                            start_wait_s=args.start_wait,
-                           mocap_lost_action=args.mocap_lost, time_limit_s=args.time_limit)
+                           mocap_lost_action=args.mocap_lost, time_limit_s=args.time_limit,
+                           lockstep=args.lockstep)
     faults = parse_faults(args.fault)
     injector = OnboardFaults(faults, args.vehicle) if faults else None
     out.mkdir(parents=True, exist_ok=True)
@@ -177,7 +178,7 @@ def _cmd_fly(args: argparse.Namespace) -> int:
     summary = fly(FlyConfig(mission_path=args.mission, out_dir=args.out, setpoint_mode=args.setpoints,
                             time_limit_s=args.time_limit, seed=args.seed, kill=tuple(kills),
                             faults=parse_faults(args.fault), emulator_args=tuple(args.emulator_arg),
-                            onboard_args=tuple(args.onboard_arg)))
+                            onboard_args=tuple(args.onboard_arg), lockstep=args.lockstep))
     keys = ("mission", "setpoint_mode", "violations", "collisions", "min_margin_m", "goals_reached", "legs_total",
             "legs_completed", "all_legs_completed", "infeasible_steps", "solve_ms", "processes", "run_dir")
     print(json.dumps({k: summary.get(k) for k in keys}, indent=2))
@@ -530,6 +531,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--count", type=int, default=None, help="N vehicles on the floor on a line, 1.5 m apart")
     p.add_argument("--vehicle", type=Path, default=None, help="vehicle file for --count (default voxl2_quad)")
     p.add_argument("--speedup", type=float, default=1.0, help="world seconds per wall-clock second")
+    p.add_argument("--lockstep", action="store_true",
+                   help="the world advances one control period at a time, once every companion has answered the "
+                        "period's tick (TIMESYNC) request: as fast as the processes allow, the same on any machine")
     p.add_argument("--require-vision", action="store_true",
                    help="mocap-lab setup: a position estimate only while fused vision input arrives")
     p.add_argument("--legacy-actuator", action="store_true",
@@ -578,7 +582,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --start operator: seconds a ready vehicle waits for the team start before it lands")
     p.add_argument("--mocap-lost", choices=("land", "hold"), default="land",
                    help="what PX4 is asked to do when the state estimate is lost in flight")
-    p.add_argument("--time-limit", type=float, default=None, help="wall-clock limit of the process (s)")
+    p.add_argument("--time-limit", type=float, default=None,
+                   help="time limit of the process (s, on its clock: the emulator's in lockstep)")
+    p.add_argument("--lockstep", action="store_true",
+                   help="take the clock from the emulator's tick requests and answer each (flightstack emulate "
+                        "--lockstep)")
     p.add_argument("--fault", action="append", default=[], metavar="SPEC",
                    help="debug: inject a fault on the mission clock, e.g. qp-fail:vehicle=0,at_s=5 (repeatable; see "
                         "flightstack.faults.spec)")
@@ -591,6 +599,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--setpoints", choices=("rate", "actuator"), default="rate", help="setpoint kind")
     p.add_argument("--time-limit", type=float, default=None, help="wall-clock limit (s; default duration + 90)")
     p.add_argument("--seed", type=int, default=0, help="seed of the emulator's sensor noise")
+    p.add_argument("--lockstep", action="store_true",
+                   help="the emulator owns time: every process steps with it, as fast as they allow; two runs of "
+                        "the same mission and seed give the same ground truth on any machine")
     p.add_argument("--kill", action="append", default=[], metavar="ID@SECONDS",
                    help="fault injection: SIGKILL vehicle ID's onboard process this long into its mission (the same "
                         "as --fault kill:vehicle=ID,at_s=SECONDS)")

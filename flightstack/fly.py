@@ -84,6 +84,7 @@ _GRACE_S = 30.0
 _LOAD_TIMEOUT_S = 60.0
 _STOP_EMULATOR_S = 20.0
 _POLL_S = 0.2
+_LOCKSTEP_LIMIT_FACTOR = 4.0  # lockstep may run slower than real time on a loaded machine
 _PR_SET_PDEATHSIG = 1
 
 
@@ -113,6 +114,9 @@ class FlyConfig:
         Extra command-line arguments for the children.
     host : str
         Loopback address everything binds to.
+    lockstep : bool
+        The emulator owns time (``emulate --lockstep``, ``onboard --lockstep``); the wall-clock limit is then
+        ``_LOCKSTEP_LIMIT_FACTOR`` times the default one. Faults are not injected in lockstep.
     """
 
     mission_path: Path
@@ -126,6 +130,7 @@ class FlyConfig:
     onboard_args: tuple[str, ...] = ()
     host: str = "127.0.0.1"
     extra_env: dict[str, str] = field(default_factory=dict)
+    lockstep: bool = False
 
 
 @dataclass
@@ -227,6 +232,9 @@ def fly(config: FlyConfig) -> dict[str, Any]:
     offset = _port_offset(config.host, n)
     faults = tuple(config.faults) + tuple(FaultSpec("kill", (("vehicle", vid), ("at_s", t))) for vid, t in config.kill)
     check_faults(faults, vehicle_ids=[e.id for e in mission.vehicles])
+    if config.lockstep and faults:
+        raise ConfigError("fault injection runs on the wall clock: not with --lockstep yet", key_path="fault",
+                          value=", ".join(str(f) for f in faults), allowed="no faults with --lockstep")
     injector = FlyFaults([f for f in faults if f.layer == "fly"], mission,
                          PortPlan(config.host, _API_BASE + offset, _MOCAP_BASE + offset, _NEIGHBOUR_BASE + offset))
     key_path = run_dir / "team.key"
@@ -239,6 +247,8 @@ def fly(config: FlyConfig) -> dict[str, Any]:
     log.info("controller built/loaded in %.1f s", time.perf_counter() - build_start)
 
     limit_s = config.time_limit_s if config.time_limit_s is not None else mission.duration_s + 90.0
+    wall_limit_s = limit_s * _LOCKSTEP_LIMIT_FACTOR if config.lockstep and config.time_limit_s is None else limit_s
+    lockstep = ["--lockstep"] if config.lockstep else []
     env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", **config.extra_env}
     python = [sys.executable, "-m", "flightstack"]
     children: list[_Child] = []
@@ -262,7 +272,7 @@ def fly(config: FlyConfig) -> dict[str, Any]:
                          "--gcs-port", str(_GCS_REMOTE + offset), "--api-local-port", str(_API_LOCAL_BASE + offset),
                          "--gcs-local-port", str(_GCS_LOCAL_BASE + offset),
                          "--mocap-port", str(_MOCAP_BASE + offset), "--seed", str(config.seed),
-                         *emulator_faults_args(faults), *config.emulator_args]
+                         *emulator_faults_args(faults), *lockstep, *config.emulator_args]
         if config.setpoint_mode == "actuator":
             emulator_argv.append("--legacy-actuator")
         injector.start()
@@ -271,7 +281,8 @@ def fly(config: FlyConfig) -> dict[str, Any]:
             argv = [*python, "onboard", "--mission", str(config.mission_path), "--vehicle", str(entry.id),
                     "--px4", injector.px4_connection(k), "--mocap", injector.mocap_source(k),
                     "--out", str(folder), "--setpoints", config.setpoint_mode,
-                    "--time-limit", f"{limit_s:.1f}", *onboard_faults_args(faults, entry.id), *config.onboard_args]
+                    "--time-limit", f"{limit_s:.1f}", *onboard_faults_args(faults, entry.id), *lockstep,
+                    *config.onboard_args]
             if n > 1:
                 argv += ["--neighbours", injector.neighbour_channel(k), "--key-file", str(key_path)]
             start(vehicle_name(entry.id), argv, folder, entry.id)
@@ -279,7 +290,7 @@ def fly(config: FlyConfig) -> dict[str, Any]:
         # CPU, which would otherwise starve the real-time emulator while the vehicles take off.
         _wait_until_loaded(children, run_dir, _LOAD_TIMEOUT_S)
         start("emulator", emulator_argv, emulator_dir)
-        interrupted = _supervise(children, ground, injector, launch, limit_s, run_dir)
+        interrupted = _supervise(children, ground, injector, launch, wall_limit_s, run_dir)
     finally:
         _stop_all(children, ground)
         fault_report = injector.close()

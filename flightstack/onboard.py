@@ -196,6 +196,8 @@ class OnboardConfig:
     imu_rate_hz: float = 50.0
     neighbour_rate_hz: float = 50.0
     time_limit_s: float | None = None
+    lockstep: bool = False
+    lockstep_timeout_s: float = 10.0
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     offboard: OffboardConfig = field(default_factory=OffboardConfig)
 
@@ -226,7 +228,11 @@ class OnboardConfig:
             raise ConfigError("a team mission needs the neighbour channel", key_path="neighbours",
                               allowed=f"e.g. {NEIGHBOUR_MCAST}")
         require_positive(self, ("ready_timeout_s", "start_wait_s", "land_handover_m", "takeoff_speed_m_s",
-                                "goal_wait_s", "vision_rate_hz", "imu_rate_hz", "neighbour_rate_hz"))
+                                "goal_wait_s", "vision_rate_hz", "imu_rate_hz", "neighbour_rate_hz",
+                                "lockstep_timeout_s"))
+        if self.lockstep and (self.start == "operator" or self.start_at_unix_s is not None):
+            raise ConfigError("in lockstep the emulator's clock is not the wall clock: no wall-clock start",
+                              key_path="start", value=self.start, allowed="--start auto without --start-at")
         if not 0.0 <= self.rate_lookahead_s <= self.mission.controller.dt_s:
             raise ConfigError("out of range", key_path="rate_lookahead_s", value=self.rate_lookahead_s,
                               allowed=f"0 .. the NMPC step {self.mission.controller.dt_s:g} s")
@@ -381,7 +387,11 @@ class Onboard:
                 self._last_capture_s = max(self._last_capture_s, sample.t_capture_s)
                 self._forward_vision(now, sample)
         if self.channel is not None and self.table is not None:
-            for state in self.channel.poll(now_s=now):
+            states = self.channel.poll(now_s=now)
+            if self.config.lockstep:  # a neighbour that already computed this tick: its state counts from the next
+                states, self._deferred = self._deferred + [s for s in states if s.t_s < now - 1e-6], \
+                    [s for s in states if s.t_s >= now - 1e-6]
+            for state in states:
                 self.table.update(state, now)
             for msg, sender in self.channel.take_commands():
                 answer = self.starts.handle(msg, now, self.phase, self._mission_t0)
@@ -403,15 +413,13 @@ class Onboard:
     def run(self) -> int:
         """Fly the mission; returns 0 after a normal landing, 1 otherwise (see ``onboard.json``)."""
         self._install_signals()
-        self._epoch = time.time()
+        self._wall0_s = time.time()
         self._cpu0_s = time.process_time()
-        limit = self.config.time_limit_s if self.config.time_limit_s is not None else self.mission.duration_s + 60.0 \
-            + (self.config.start_wait_s if self.config.start == "operator" else 0.0)
-        self._deadline = self._epoch + limit
+        self._start_clock(self._wall0_s)
         self._last_capture_s = -math.inf
         self._last_vision_s = -math.inf
         self._last_broadcast_s = -math.inf
-        self._next_flush_s = self._epoch + _LOG_FLUSH_S
+        self._deferred: list[Any] = []  # lockstep: neighbour states of the current tick, for the next one
         self._reference: MinimumJerkReference | None = None
         self._mission_t0: float | None = None
         self._ready_since: float | None = None
@@ -429,29 +437,72 @@ class Onboard:
         log.info("%s: onboard process started (PX4 %s, mocap %s, neighbours %s, %s setpoints, NMPC built in "
                  "%.2f s)", self.name, self.config.px4, self.config.mocap, self.config.neighbours,
                  self.config.setpoint_mode, self.build_s)
-        next_tick = time.time()
-        last_tick = None
         try:
-            while True:
-                now = time.time()
-                if now < next_tick:
-                    self._wait(next_tick - now)
-                    continue
-                if last_tick is not None:
-                    self.loop_dt_ms.add((now - last_tick) * 1e3)
-                    if now - last_tick > 1.5 * self.period_s:
-                        self.counters["late_ticks"] += 1
-                self._tick(now, (now - last_tick) * 1e3 if last_tick is not None else math.nan)
-                last_tick = now
-                next_tick += self.period_s
-                if next_tick < now - self.period_s:  # fell far behind (a stall): re-anchor, do not burst
-                    self.counters["tick_reanchors"] += 1
-                    next_tick = now + self.period_s
-                if self._finished(now):
-                    break
+            if self.config.lockstep:
+                self._run_lockstep()
+            else:
+                self._run_real_time()
         finally:
             self.close()
         return 0 if self.exit_reason == OffboardState.LANDED.value else 1
+
+    def _start_clock(self, now: float) -> None:
+        """The process's clock starts at ``now``: the NMPC's time zero, the time limit, the log flushes."""
+        self._epoch = now
+        limit = self.config.time_limit_s if self.config.time_limit_s is not None else self.mission.duration_s + 60.0 \
+            + (self.config.start_wait_s if self.config.start == "operator" else 0.0)
+        self._deadline = now + limit
+        self._next_flush_s = now + _LOG_FLUSH_S
+
+    def _run_lockstep(self) -> None:
+        """Tick on the emulator's tick requests, with their times as the clock; answer each once it is done."""
+        last_tick = None
+        waiting_since = time.time()
+        timeout = max(self.config.lockstep_timeout_s, 120.0)  # the first tick waits for the emulator to start
+        while True:
+            now = self.px4.poll_tick()
+            if now is None:
+                if time.time() - waiting_since > timeout:
+                    self.exit_reason = "lockstep clock lost"
+                    log.error("%s: no tick request from the emulator for %.0f s: stopping", self.name, timeout)
+                    return
+                try:
+                    self.selector.select(0.05)
+                except (OSError, ValueError):
+                    time.sleep(0.001)
+                continue
+            waiting_since, timeout = time.time(), self.config.lockstep_timeout_s
+            if last_tick is None:
+                self._start_clock(now)
+            else:
+                self.loop_dt_ms.add((now - last_tick) * 1e3)
+            self._tick(now, (now - last_tick) * 1e3 if last_tick is not None else math.nan)
+            self.px4.answer_tick()
+            last_tick = now
+            if self._finished(now):
+                return
+
+    def _run_real_time(self) -> None:
+        """Tick every control period on the wall clock (re-anchored after a stall, never in bursts)."""
+        next_tick = time.time()
+        last_tick = None
+        while True:
+            now = time.time()
+            if now < next_tick:
+                self._wait(next_tick - now)
+                continue
+            if last_tick is not None:
+                self.loop_dt_ms.add((now - last_tick) * 1e3)
+                if now - last_tick > 1.5 * self.period_s:
+                    self.counters["late_ticks"] += 1
+            self._tick(now, (now - last_tick) * 1e3 if last_tick is not None else math.nan)
+            last_tick = now
+            next_tick += self.period_s
+            if next_tick < now - self.period_s:  # fell far behind (a stall): re-anchor, do not burst
+                self.counters["tick_reanchors"] += 1
+                next_tick = now + self.period_s
+            if self._finished(now):
+                return
 
     def _wait(self, timeout_s: float) -> None:
         try:
@@ -482,6 +533,7 @@ class Onboard:
         return False
 
     def _tick(self, now: float, loop_dt_ms: float) -> None:
+        self._now_s = now
         self._read_inputs(now)
         self.px4.tick(now)
         est = self.estimator.estimate(now)
@@ -510,7 +562,8 @@ class Onboard:
                 thrusts = np.zeros(4)
                 rates = np.zeros(3)
             collective, motors = self._send_setpoint(now, thrusts, rates, attitude)
-        latency_ms = (time.time() - self._last_capture_s) * 1e3 if out is not None else math.nan
+        done = now if self.config.lockstep else time.time()  # when the setpoint went out, on the loop's clock
+        latency_ms = (done - self._last_capture_s) * 1e3 if out is not None else math.nan
         self.latency_ms.add(latency_ms)
         if out is not None:
             self.solve_ms.add(out.solve_ms)
@@ -733,7 +786,7 @@ class Onboard:
         quality = {"ok": 100, "late": 75, "dropout": 50}.get(est.health, -1)
         self.channel.send(NeighbourState(vehicle_id=self.entry.id, t_s=now, pos_enu_m=est.state[0:3].copy(),
                                          vel_enu_m_s=est.state[3:6].copy(), radius_m=self.entry.vehicle.radius_m,
-                                         quality=quality, phase=self.phase))
+                                         quality=quality, phase=self.phase), now)
 
     def _log_row(self, now: float, est: Estimate, ref_pos: Array, ref_vel: Array, out: ControlOutput | None,
                  rates: Array, collective: float, motors: Array, loop_dt_ms: float, latency_ms: float) -> None:
@@ -771,7 +824,7 @@ class Onboard:
 
     def summary(self) -> dict[str, Any]:
         """What ``onboard.json`` holds."""
-        wall = time.time() - getattr(self, "_epoch", time.time())
+        wall = time.time() - getattr(self, "_wall0_s", time.time())
         ticks = self.loop_dt_ms.summary()["count"] or 0
         return {
             "vehicle": self.name,
@@ -799,7 +852,9 @@ class Onboard:
             "neighbour_counters": dict(self.channel.counters) if self.channel is not None else {},
             "start": self.config.start,
             "start_counters": dict(self.starts.counters) if hasattr(self, "starts") else {},
-            "neighbours": [r.as_row() for r in self.table.report(time.time())] if self.table is not None else [],
+            "neighbours": [r.as_row() for r in self.table.report(getattr(self, "_now_s", time.time()))]
+            if self.table is not None else [],
+            "lockstep": self.config.lockstep,
         }
 
     def close(self) -> None:

@@ -168,3 +168,20 @@ def test_a_drop_onto_the_floor_is_a_hard_landing_and_the_vehicle_rests_level():
     assert impact.t_s == pytest.approx(math.sqrt(2 * 2.0 / 9.81), abs=0.02)
     assert rig.state[2] == 0.0 and np.all(rig.state[3:6] == 0.0) and np.all(rig.state[10:13] == 0.0)
     assert frames.quat_to_euler(rig.state[6:10]) == pytest.approx([0.0, 0.0, 0.3], abs=1e-9)  # level, heading kept
+
+
+def test_the_accelerometer_integral_holds_the_touchdown_however_seldom_it_is_sampled():
+    """``dv_enu_m_s`` integrates every plant step, the floor's stop included: between any two batches its change is
+    the true velocity change, so an IMU sample's mean acceleration over its interval sees the touchdown (an
+    instantaneous sample every 20 ms would miss it and the estimator would fall through the floor)."""
+    rig = Rig()
+    dropped = hover_state([0.0, 0.0, 0.3], 0.3)
+    rig.physics.set_state(0, dropped)
+    v0, dv0 = rig.state[3:6].copy(), rig.physics.dv_enu_m_s[0].copy()
+    rig.run(0.5)  # falls 0.3 m (0.25 s), then rests
+    assert len(rig.physics.impacts) == 1 and np.all(rig.state[3:6] == 0.0)
+    dv = rig.physics.dv_enu_m_s[0] - dv0
+    np.testing.assert_allclose(dv, rig.state[3:6] - v0, atol=1e-9)  # = 0: fell, stopped
+    t0, dv_rest = rig.t, rig.physics.dv_enu_m_s[0].copy()
+    rig.run(0.2)  # resting: no acceleration at all, the accelerometer feels only the floor holding it up
+    np.testing.assert_allclose((rig.physics.dv_enu_m_s[0] - dv_rest) / (rig.t - t0), 0.0, atol=1e-9)

@@ -54,9 +54,10 @@ def _truth(run_dir: Path) -> tuple[list[str], np.ndarray]:
 
 
 def test_two_vehicles_pass_each_other_in_rate_mode(tmp_path):
+    """In lockstep (the logic, whatever the machine's load); the real-time path is the other tests'."""
     mission = _mission(tmp_path / "pass.yaml", vehicles=LANES[:2], legs=2,
                        obstacles="  - {name: o1, position_m: [0.0, -0.9, 1.3], radius_m: 0.15, motion: {kind: static}}")
-    summary = fly(FlyConfig(mission_path=mission, out_dir=tmp_path / "run"))
+    summary = fly(FlyConfig(mission_path=mission, out_dir=tmp_path / "run", lockstep=True))
     run = tmp_path / "run"
     assert summary["collisions"] == 0 and summary["violations"] == 0, summary["events"]
     assert summary["all_legs_completed"], summary["legs_completed"]
@@ -67,7 +68,8 @@ def test_two_vehicles_pass_each_other_in_rate_mode(tmp_path):
         assert onboard["exit_reason"] == "landed"
         phases = [p["phase"] for p in onboard["phases"]]
         assert phases == ["takeoff", "ready", "mission", "descend", "landing", "landed"]
-        assert onboard["achieved_rate_hz"] > 0 and onboard["latency_ms"]["p99"] is not None
+        assert onboard["achieved_rate_hz"] > 0 and onboard["latency_ms"]["p99"] is not None and onboard["lockstep"]
+        assert onboard["loop_dt_ms"]["max"] == pytest.approx(10.0, abs=1e-3)  # each tick one period of world time
         assert onboard["neighbour_counters"]["accepted"] > 0
         with (folder / f"vehicle_{k}.csv").open() as stream:
             rows = list(csv.DictReader(stream))
@@ -85,6 +87,19 @@ def test_two_vehicles_pass_each_other_in_rate_mode(tmp_path):
         assert truth[-1, header.index(f"v{k}_pos_z_m")] < 0.1
     for name in ("summary.json", "distances.png", "paths.png", "emulator/summary.json", "emulator/vehicle0_api.tlog"):
         assert (run / name).exists(), name
+
+
+def test_lockstep_runs_of_one_seed_are_identical_and_another_seed_differs(tmp_path):
+    """Two lockstep runs of the same mission and seed write byte-identical ground truth (the emulator owns time:
+    neither the machine's load nor the processes' speed enters the world); another seed changes the noise."""
+    mission = _mission(tmp_path / "hop.yaml", vehicles=[([0.0, 0.0, 1.0], [1.5, 0.5, 1.3])], legs=1)
+    truths = []
+    for name, seed in (("a", 3), ("b", 3), ("c", 4)):
+        summary = fly(FlyConfig(mission_path=mission, out_dir=tmp_path / name, seed=seed, lockstep=True))
+        assert summary["all_legs_completed"] and summary["processes"] == {"emulator": 0, "v0": 0}, summary
+        truths.append((tmp_path / name / "emulator" / "ground_truth.csv").read_bytes())
+    assert truths[0] == truths[1]
+    assert truths[0] != truths[2]
 
 
 def test_actuator_mode_through_the_legacy_autopilot(tmp_path):

@@ -8,7 +8,10 @@
 - sends ``COMMAND_LONG`` s one at a time per command id, retransmitting like MAVSDK (0.5 s timeout, 3 retries)
   until acknowledged, and reports the result to the caller;
 - reads parameters (``PARAM_REQUEST_READ`` with retries, PX4's byte-wise encoding);
-- asks for the message rates the estimator needs (``SET_MESSAGE_INTERVAL``).
+- asks for the message rates the estimator needs (``SET_MESSAGE_INTERVAL``);
+- in lockstep with the emulator (:meth:`poll_tick`, :meth:`answer_tick`), takes its clock from the emulator's tick
+  requests: a ``TIMESYNC`` with ``tc1 = 0`` whose ``ts1`` is the tick's time (Unix ns), answered with ``ts1``
+  echoed once the tick's setpoint is out.
 
 It never sends a forced disarm (``param2 = 21196``) and has no method that could.
 
@@ -37,6 +40,8 @@ from flightstack.comms.mavlink import (
 )
 
 __all__ = ["AutopilotStatus", "CommandResult", "Px4Link"]
+
+_MAX_HELD = 10_000  # lockstep: messages held for the next tick at most
 
 log = logging.getLogger(__name__)
 
@@ -169,14 +174,43 @@ class Px4Link:
         self._boot_s: float | None = None
         self._imu_offset_s: float | None = None
         self._imu_offset_at_s = 0.0
+        self._held: list[Any] = []  # lockstep: messages read before the next tick request
+        self._tick_ns = 0  # lockstep: the last tick's time, Unix ns
 
     # ------------------------------------------------------------------ receiving
     def poll(self, now_s: float) -> None:
         """Read everything waiting on the link and update the status (never blocks, never raises)."""
+        self._handle_all(self._receive(), now_s)
+
+    def poll_tick(self) -> float | None:
+        """Lockstep: read the link; once a tick request has arrived, handle every message read since the previous
+        tick at the tick's time and return that time (Unix s); until then hold them and return ``None``."""
+        self._held.extend(self._receive())
+        if len(self._held) > _MAX_HELD:  # no tick for a long time: keep the newest
+            self.counters["held_dropped"] += len(self._held) - _MAX_HELD
+            del self._held[:-_MAX_HELD]
+        ticks = [int(m.ts1) for m in self._held if m.get_type() == "TIMESYNC" and int(m.tc1) == 0
+                 and m.get_srcComponent() == mav.MAV_COMP_ID_AUTOPILOT1 and int(m.ts1) > self._tick_ns]
+        if not ticks:
+            return None
+        self._tick_ns = max(ticks)
+        held, self._held = self._held, []
+        now_s = self._tick_ns * 1e-9
+        self._handle_all(held, now_s)
+        return now_s
+
+    def answer_tick(self) -> None:
+        """Lockstep: tell the emulator that the last tick (:meth:`poll_tick`) is done."""
+        self.link.send(self.codec.mav.timesync_encode(self._tick_ns, self._tick_ns))
+
+    def _receive(self) -> list[Any]:
         result = self.link.receive()
         self.counters["bad_packets"] += result.bad
         self.counters["unknown_packets"] += result.unknown
-        for msg in result.messages:
+        return result.messages
+
+    def _handle_all(self, messages: list[Any], now_s: float) -> None:
+        for msg in messages:
             try:
                 self._handle(msg, now_s)
             except Exception as exc:  # a message with absurd field values must not stop the loop

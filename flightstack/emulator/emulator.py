@@ -14,6 +14,15 @@ at or after its stamp (late by the lag, at most ``max_catch_up_s`` plus one batc
 never falls further behind the stamps' clock than that: what a stalled world gives up is said in the log, counted
 in the summary (``loop.slips``, ``loop.slipped_s``) and in the ground truth's ``clock_unix_us`` column.
 
+Lockstep (``lockstep=True``, ``flightstack emulate --lockstep``): the world owns time. It advances one control
+period at a time (``1 / controller.rate_hz``), and only once every live companion has answered the period's tick
+request (:meth:`~flightstack.emulator.vehicle.EmulatedVehicle.request_tick`, sent on each API link after the
+telemetry and mocap frames of that instant), so it runs as fast as the processes allow and slows down rather than
+breaks on a loaded machine. Until every vehicle's companion has answered once (or ``lockstep_start_timeout_s`` of
+wall time) the world waits; a companion silent for ``lockstep_timeout_s`` of wall time is taken for dead (logged)
+and not waited for. The stamp clock starts at :data:`LOCKSTEP_EPOCH_US` whatever the wall clock says, so that two
+runs of the same mission and seed are identical.
+
 The run folder gets ``vehicle<k>_api.tlog``, ``vehicle<k>_gcs.tlog`` and ``vehicle<k>_mocap.tlog`` (both
 directions of the MAVLink links, the mocap frames sent), ``ground_truth.csv`` (true states, motor thrusts, armed
 flag, mode and landed state at ``truth_rate_hz``), ``distances.csv`` (every pair's distance at the same rate) and
@@ -71,7 +80,7 @@ from flightstack.sim import run as sim_run
 from flightstack.sim.metrics import SafetyMonitor
 from flightstack.sim.world import PairSet
 
-__all__ = ["COUNT_SPACING_M", "Emulator", "EmulatorConfig", "EmulatorError", "line_mission"]
+__all__ = ["COUNT_SPACING_M", "LOCKSTEP_EPOCH_US", "Emulator", "EmulatorConfig", "EmulatorError", "line_mission"]
 
 log = logging.getLogger(__name__)
 
@@ -79,7 +88,10 @@ Array = NDArray[np.float64]
 
 #: Spacing of the vehicles of ``flightstack emulate --count N``, m.
 COUNT_SPACING_M = 1.5
+#: Lockstep: the stamp clock at world time 0 (2026-01-01 00:00 UTC), Unix us.
+LOCKSTEP_EPOCH_US = 1_767_225_600_000_000
 _REPORT_EVERY_S = 10.0
+_TICK_RESEND_S = 0.2  # lockstep: a tick request not answered yet is sent again after this much wall time
 _TRUTH_FLUSH_S = 1.0
 
 
@@ -130,6 +142,12 @@ class EmulatorConfig:
     faults : tuple of FaultSpec
         Fault injection (``--fault``; emulator kinds of :mod:`flightstack.faults.spec`, injected by
         :mod:`flightstack.emulator.faults`); empty in normal runs.
+    lockstep : bool
+        The world waits for the companions every control period instead of following the wall clock.
+    lockstep_timeout_s : float
+        Lockstep: wall time after which a companion that does not answer a tick is taken for dead, s.
+    lockstep_start_timeout_s : float
+        Lockstep: wall time the world waits, before its first step, for every vehicle's companion to answer, s.
     """
 
     host: str = "127.0.0.1"
@@ -151,6 +169,9 @@ class EmulatorConfig:
     tlogs: bool = True
     origin: GlobalOrigin = field(default_factory=GlobalOrigin)
     faults: tuple[FaultSpec, ...] = ()
+    lockstep: bool = False
+    lockstep_timeout_s: float = 2.0
+    lockstep_start_timeout_s: float = 120.0
 
     def __post_init__(self) -> None:
         for key in ("api_remote_base_port", "gcs_remote_port", "api_local_base_port", "gcs_local_base_port",
@@ -158,7 +179,8 @@ class EmulatorConfig:
             port = getattr(self, key)
             if not isinstance(port, int) or not 0 <= port <= 65535:
                 raise ConfigError("not a UDP port", key_path=key, value=port, allowed="an integer 0..65535")
-        for key, low in (("speedup", 0.0), ("truth_rate_hz", 0.0), ("max_catch_up_s", 0.0)):
+        for key, low in (("speedup", 0.0), ("truth_rate_hz", 0.0), ("max_catch_up_s", 0.0),
+                         ("lockstep_timeout_s", 0.0), ("lockstep_start_timeout_s", 0.0)):
             value = getattr(self, key)
             if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= low:
                 raise ConfigError("out of range", key_path=key, value=value, allowed=f"a finite number > {low:g}")
@@ -239,6 +261,12 @@ class Emulator:
         starts = np.array([e.start_m for e in mission.vehicles], dtype=float)
         yaws = np.array([e.yaw_rad for e in mission.vehicles], dtype=float)
         self.plant_dt_s = float(mission.plant_dt_s)
+        #: Lockstep: batches per control period.
+        self._period_batches = max(1, round(1.0 / (mission.controller.rate_hz * self.plant_dt_s * BATCH_STEPS)))
+        if cfg.lockstep and abs(self._period_batches * BATCH_STEPS * self.plant_dt_s * mission.controller.rate_hz
+                                - 1.0) > 1e-9:
+            raise EmulatorError(f"lockstep needs a control period ({1.0 / mission.controller.rate_hz:g} s) made of "
+                                f"whole {BATCH_STEPS * self.plant_dt_s:g} s batches")
         self.vehicle_names: tuple[str, ...] = tuple(vehicle_name(e.id) for e in mission.vehicles)
         self.obstacle_names: tuple[str, ...] = tuple(o.name for o in mission.obstacles)
         self.pairs = PairSet.for_mission(mission)
@@ -302,8 +330,11 @@ class Emulator:
         def local(base: int) -> int:
             return base + k if base else 0
 
+        api_rates = dict(API_LINK_RATES_HZ)
+        if cfg.lockstep:
+            api_rates["TIMESYNC"] = 0.0  # the tick requests are the link's time-sync requests
         api = Link("api", UdpEndpoint(cfg.host, local(cfg.api_local_base_port)),
-                   (cfg.host, cfg.api_remote_base_port + k), dict(API_LINK_RATES_HZ), tlog("api"))
+                   (cfg.host, cfg.api_remote_base_port + k), api_rates, tlog("api"))
         gcs = Link("gcs", UdpEndpoint(cfg.host, local(cfg.gcs_local_base_port)), (cfg.host, cfg.gcs_remote_port),
                    dict(GCS_LINK_RATES_HZ), tlog("gcs"))
         rng = np.random.default_rng([cfg.seed, k])
@@ -389,16 +420,73 @@ class Emulator:
     def _loop(self, duration_s: float | None) -> None:
         self._cpu0_s = time.process_time()
         wall0 = time.perf_counter()
-        self._unix0_us = unix_time_us()
+        self._unix0_us = LOCKSTEP_EPOCH_US if self.config.lockstep else unix_time_us()
         t0 = self.time_s
         self._anchor_sensor_clocks(self._unix0_us, t0, 0.0)
         self._record_truth_now()
         self._tick_vehicles()
         self.ready.set()
         try:
-            self._run_batches(duration_s, wall0, t0)
+            if self.config.lockstep:
+                self._run_lockstep(duration_s, t0)
+            else:
+                self._run_batches(duration_s, wall0, t0)
         finally:
             self._finish_stats(wall0, t0)
+
+    def _run_lockstep(self, duration_s: float | None, t0: float) -> None:
+        """One control period at a time, each once the live companions have answered its tick request."""
+        waited_for: set[int] = set(range(len(self.vehicles)))  # until each has answered once (or the start limit)
+        self._answers_when_left: dict[int, int] = {}  # companions left behind: their answer count then
+        started = time.perf_counter()
+        last_heard = [started] * len(self.vehicles)
+        while not self._stop.is_set():
+            if duration_s is not None and self.time_s - t0 >= duration_s - 1e-9:
+                break
+            stamp_ns = (self.epoch_us + round(self.time_s * 1e6)) * 1000
+            self._await_ticks(stamp_ns, waited_for, last_heard)
+            for _ in range(self._period_batches):
+                self._batch()
+                self._poll(0.0)
+
+    def _await_ticks(self, stamp_ns: int, waited_for: set[int], last_heard: list[float]) -> None:
+        """Send the tick request stamped ``stamp_ns`` and wait for the answers of the companions in ``waited_for``
+        (updated: a dead one leaves it, one that answers again comes back)."""
+        for v in self.vehicles:
+            v.request_tick(stamp_ns)
+        sent = time.perf_counter()
+        while not self._stop.is_set():
+            now = time.perf_counter()
+            for k, v in enumerate(self.vehicles):
+                if v.tick_replied_ns == stamp_ns:
+                    last_heard[k] = now
+                if k not in waited_for and v.tick_answers > self._answers_when_left.get(k, v.tick_answers):
+                    waited_for.add(k)  # it answers again (some tick since it was left behind): waited for again
+                    del self._answers_when_left[k]
+                    last_heard[k] = now
+                    log.warning("lockstep: %s answers ticks again: the world waits for it", v.name)
+                elif k in waited_for and v.tick_replied_ns != stamp_ns \
+                        and now - last_heard[k] > self._tick_timeout_s(k):
+                    waited_for.discard(k)
+                    self._answers_when_left[k] = v.tick_answers
+                    self.stats["lockstep_dead"] = self.stats.get("lockstep_dead", 0) + 1
+                    log.warning("lockstep: %s has not answered for %.1f s: the world goes on without it", v.name,
+                                now - last_heard[k])
+            if all(self.vehicles[k].tick_replied_ns == stamp_ns for k in waited_for):
+                return
+            if now - sent > _TICK_RESEND_S:
+                sent = now
+                for k in waited_for:
+                    if self.vehicles[k].tick_replied_ns != stamp_ns:
+                        self.vehicles[k].request_tick(stamp_ns)
+            self._poll(0.01)
+
+    def _tick_timeout_s(self, k: int) -> float:
+        """How long vehicle ``k``'s companion may stay silent: the start limit until it first answered."""
+        cfg = self.config
+        if self.vehicles[k].tick_replied_ns is None:
+            return cfg.lockstep_start_timeout_s
+        return cfg.lockstep_timeout_s
 
     def _run_batches(self, duration_s: float | None, wall0: float, t0: float) -> None:
         cfg = self.config
@@ -424,8 +512,10 @@ class Emulator:
                             "with it)", (due * batch_s), skipped * batch_s)
                 due = max_batches
             self.stats["max_lag_s"] = max(self.stats["max_lag_s"], max(0, due - 1) * batch_s)
-            for _ in range(max(0, due)):
+            if due > 0:
                 self._batch()
+                if due > 1:  # behind: the next batch at once, the lag measured anew (a batch may have stalled)
+                    continue
             self._poll(0.0)
             now = time.perf_counter()
             wait = (self.time_s + batch_s - t0) / cfg.speedup + wall0 + offset - now
@@ -491,7 +581,7 @@ class Emulator:
         t = self.time_s
         physics = self.physics
         for i, v in enumerate(self.vehicles):
-            v.tick(t, physics.states[i], physics.acc_enu_m_s2[i])
+            v.tick(t, physics.states[i], physics.dv_enu_m_s[i])
 
     def _poll(self, timeout_s: float) -> None:
         try:

@@ -232,8 +232,9 @@ class VehiclePhysics:
     thrusts_n : ndarray, shape (n, 4)
         Motor thrusts now (after the lag), N.
     on_ground : ndarray of bool, shape (n,)
-    acc_enu_m_s2 : ndarray, shape (n, 3)
-        Linear accelerations over the last step, ENU (for the accelerometer).
+    dv_enu_m_s : ndarray, shape (n, 3)
+        Velocity change integrated over every step so far, floor contacts included, ENU (for the accelerometer:
+        its mean acceleration over an interval is the change of this over the interval's length).
     impacts : list of GroundImpact
         Hard landings so far.
     step_count : int
@@ -255,7 +256,7 @@ class VehiclePhysics:
         self.states = np.array(initial_states, dtype=float).reshape(n, STATE_SIZE)
         self.thrusts_n = np.array([[v.motor_thrust_min_n] * INPUT_SIZE for v in vehicles], dtype=float)
         self.on_ground = self.states[:, 2] <= self.floor_z_m + 1e-9
-        self.acc_enu_m_s2 = np.zeros((n, 3))
+        self.dv_enu_m_s = np.zeros((n, 3))
         self.impacts: list[GroundImpact] = []
         self.step_count = 0
         self._z = np.zeros((n, _Z_SIZE))
@@ -303,7 +304,7 @@ class VehiclePhysics:
                                strict=True):
                 ap.rate_memory = np.array(mem)
             self.on_ground[sel] = zs[_ON_GROUND, -1, :] > 0.5
-            self.acc_enu_m_s2[sel] = extra[2:5, -1, :].T
+            self.dv_enu_m_s[sel] += extra[2:5].sum(axis=1).T * self.plant_dt_s
             if extra[0].max() > HARD_LANDING_M_S:
                 for k, j in zip(*np.nonzero(extra[0] > HARD_LANDING_M_S), strict=True):
                     self.impacts.append(GroundImpact(t0_s + (k + 1) * self.plant_dt_s, names[j], float(extra[0, k, j]),

@@ -138,8 +138,8 @@ class Link:
     def set_rate(self, name: str, rate_hz: float, now_s: float) -> None:
         """Stream ``name`` at ``rate_hz`` (0: off)."""
         self.intervals_s[name] = 1.0 / rate_hz if rate_hz > 0.0 else math.inf
-        self.next_due_s[name] = now_s
-        self.next_due_min_s = min(self.next_due_min_s, now_s)
+        self.next_due_s[name] = now_s if rate_hz > 0.0 else math.inf  # a stream switched off sends nothing more
+        self.next_due_min_s = min(self.next_due_min_s, self.next_due_s[name])
 
     def destinations(self, now_s: float) -> list[tuple[str, int]]:
         """The configured remote and every peer heard from recently."""
@@ -191,7 +191,9 @@ class EmulatedVehicle:
         self.counters: Counter[str] = Counter()
         self.state = np.zeros(13)
         self.state[6] = 1.0
-        self.acc_enu_m_s2 = np.zeros(3)
+        self.dv_enu_m_s = np.zeros(3)
+        self._imu_dv_enu_m_s: Array | None = None  # dv_enu_m_s and the time at the last HIGHRES_IMU
+        self._imu_t_s = 0.0
         self.now_s = 0.0
         #: Wall-clock seconds the simulation has given up (slipped) so far: added to the time stamps of the
         #: telemetry so that the autopilot's clock, like a real one, never falls behind the wall clock.
@@ -202,6 +204,10 @@ class EmulatedVehicle:
         #: and its clock counts from this world time.
         self.booting_until_s = -math.inf
         self.boot_world_s = 0.0
+        #: Lockstep: the tick last requested from the companion and the last one it answered (stamp clock, ns).
+        self.tick_request_ns: int | None = None
+        self.tick_replied_ns: int | None = None
+        self.tick_answers = 0
         self._handlers = {
             "HEARTBEAT": self._on_heartbeat,
             "COMMAND_LONG": self._on_command,
@@ -558,6 +564,18 @@ class EmulatedVehicle:
     def _on_timesync(self, link: Link, addr: tuple[str, int], msg: Any) -> None:
         if msg.tc1 == 0:
             self._send_to(link, addr, self.codec.mav.timesync_encode(int(self.now_s * 1e9), int(msg.ts1)))
+        elif self.tick_request_ns is not None and 0 < int(msg.ts1) <= self.tick_request_ns:
+            self.tick_replied_ns = int(msg.ts1)  # lockstep: the companion is done with that tick
+            self.tick_answers += 1
+
+    def request_tick(self, stamp_ns: int) -> None:
+        """Lockstep: ask the companion on the API link to compute the tick stamped ``stamp_ns``.
+
+        The request is a ``TIMESYNC`` with ``tc1 = 0`` and ``ts1`` the tick's time on the stamp clock (Unix ns); the
+        companion answers, once its setpoint for the tick is sent, with ``ts1`` echoed and ``tc1`` non-zero.
+        """
+        self.tick_request_ns = int(stamp_ns)
+        self._send_all(self.links[0], self.codec.mav.timesync_encode(0, self.tick_request_ns))
 
     def _on_ping(self, link: Link, addr: tuple[str, int], msg: Any) -> None:
         if msg.target_system == 0 and msg.target_component == 0:
@@ -653,7 +671,7 @@ class EmulatedVehicle:
             return telemetry.attitude_quaternion_message(codec, stamp_s, view)
         if name == "HIGHRES_IMU":
             alt = self.origin.alt_amsl_m + float(state[2])
-            return telemetry.highres_imu_message(codec, stamp_s, view, self.acc_enu_m_s2, alt, self.imu_noise,
+            return telemetry.highres_imu_message(codec, stamp_s, view, self._imu_acceleration(), alt, self.imu_noise,
                                                  self.rng)
         if name == "HOME_POSITION":
             return self._home_position()
@@ -667,7 +685,17 @@ class EmulatedVehicle:
             return telemetry.odometry_message(codec, stamp_s, view)
         return None
 
-    def tick(self, now_s: float, state: Array, acc_enu_m_s2: Array) -> None:
+    def _imu_acceleration(self) -> Array:
+        """The mean acceleration (ENU) since the last HIGHRES_IMU, as an IMU integrates it: floor contacts, which
+        last a plant step, are in it however seldom the samples are."""
+        dv, t = self.dv_enu_m_s, self.now_s
+        last, self._imu_dv_enu_m_s = self._imu_dv_enu_m_s, dv.copy()
+        last_t, self._imu_t_s = self._imu_t_s, t
+        if last is None or t - last_t <= 0.0:
+            return np.zeros(3)
+        return (dv - last) / (t - last_t)
+
+    def tick(self, now_s: float, state: Array, dv_enu_m_s: Array) -> None:
         """Send what is due at world time ``now_s``: an immediate heartbeat after a state change, the streams,
         queued STATUSTEXTs and the mocap frames.
 
@@ -677,12 +705,13 @@ class EmulatedVehicle:
             World time, s.
         state : ndarray, shape (13,)
             True state (ENU/FLU).
-        acc_enu_m_s2 : ndarray, shape (3,)
-            True acceleration (ENU), for the accelerometer.
+        dv_enu_m_s : ndarray, shape (3,)
+            The vehicle's integrated velocity change so far (ENU; ``VehiclePhysics.dv_enu_m_s``), for the
+            accelerometer.
         """
         self.now_s = now_s
         self.state = state
-        self.acc_enu_m_s2 = acc_enu_m_s2
+        self.dv_enu_m_s = dv_enu_m_s
         if now_s < self.booting_until_s:  # a booting autopilot says nothing; the lab's mocap goes on
             if self.mocap is not None:
                 self.mocap.tick(now_s, state)
