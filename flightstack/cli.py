@@ -448,15 +448,22 @@ def _cmd_faults(args: argparse.Namespace) -> int:
     chosen = scenarios.select(args.only)
     if args.list:
         for scenario in chosen:
-            print(f"{scenario.name:28s} {scenario.group:18s} {'; '.join(scenario.faults) or '-'}")
+            clock = "lockstep" if scenario.lockstep_capable else "real time"
+            print(f"{scenario.name:28s} {scenario.group:18s} {clock:9s} {'; '.join(scenario.faults) or '-'}")
         return 0
 
     def report(result: dict) -> None:
-        print(f"{result['name']}: {'pass' if result['passed'] else 'FAIL'} ({result['wall_s']:.0f} s): "
+        runs = result.get("runs") or [{}]
+        tally = f", {result['passed_runs']} of {len(runs)} runs" if len(runs) > 1 else ""
+        clock = ", lockstep" if result.get("lockstep") else ""
+        print(f"{result['name']}: {'pass' if result['passed'] else 'FAIL'} ({result['wall_s']:.0f} s{tally}{clock}): "
               f"{result['happened']}" + ("" if result["passed"] else f"\n    failures: {result['failures']}"),
               flush=True)
 
-    results = scenarios.run_scenarios(chosen, args.out, on_result=report)
+    if args.seeds < 1:
+        print("flightstack faults: --seeds must be at least 1", file=sys.stderr)
+        return 2
+    results = scenarios.run_scenarios(chosen, args.out, lockstep=args.lockstep, seeds=args.seeds, on_result=report)
     if args.doc is not None:
         scenarios.write_report(args.doc, args.out)
         print(f"wrote {args.doc}")
@@ -750,6 +757,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--only", nargs="+", default=None, metavar="NAME", help="run only these scenarios")
     p.add_argument("--doc", type=Path, default=None,
                    help="write the markdown table of every verdict in --out here, e.g. docs/reliability.md")
+    p.add_argument("--lockstep", action="store_true",
+                   help="fly the rows whose faults act on simulated time in lockstep (the others in real time)")
+    p.add_argument("--seeds", type=int, default=1, metavar="K", help="fly every row K times, seeds 0..K-1")
     p.add_argument("--list", action="store_true", help="list the scenarios and exit")
     p.set_defaults(func=_cmd_faults)
     return parser

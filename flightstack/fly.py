@@ -65,7 +65,7 @@ from flightstack.comms.mavlink import (
 from flightstack.config import ConfigError, MissionConfig, load_mission, vehicle_name
 from flightstack.control.reference import MinimumJerkReference
 from flightstack.faults.network import FlyFaults, PortPlan, emulator_faults_args, onboard_faults_args
-from flightstack.faults.spec import FaultSpec, check_faults
+from flightstack.faults.spec import LOCKSTEP_KINDS, FaultSpec, check_faults
 from flightstack.mission import make_controller, mission_reference
 from flightstack.sim.run import controller_summary, default_run_dir
 from flightstack.sim.world import PairSet
@@ -116,7 +116,8 @@ class FlyConfig:
         Loopback address everything binds to.
     lockstep : bool
         The emulator owns time (``emulate --lockstep``, ``onboard --lockstep``); the wall-clock limit is then
-        ``_LOCKSTEP_LIMIT_FACTOR`` times the default one. Faults are not injected in lockstep.
+        ``_LOCKSTEP_LIMIT_FACTOR`` times the default one. Only faults on simulated time
+        (:data:`~flightstack.faults.spec.LOCKSTEP_KINDS`) can be injected in lockstep.
     """
 
     mission_path: Path
@@ -232,9 +233,10 @@ def fly(config: FlyConfig) -> dict[str, Any]:
     offset = _port_offset(config.host, n)
     faults = tuple(config.faults) + tuple(FaultSpec("kill", (("vehicle", vid), ("at_s", t))) for vid, t in config.kill)
     check_faults(faults, vehicle_ids=[e.id for e in mission.vehicles])
-    if config.lockstep and faults:
-        raise ConfigError("fault injection runs on the wall clock: not with --lockstep yet", key_path="fault",
-                          value=", ".join(str(f) for f in faults), allowed="no faults with --lockstep")
+    wall_clock = [str(f) for f in faults if f.kind not in LOCKSTEP_KINDS]
+    if config.lockstep and wall_clock:
+        raise ConfigError("these faults act on the wall clock: not with --lockstep", key_path="fault",
+                          value=", ".join(wall_clock), allowed=", ".join(sorted(LOCKSTEP_KINDS)))
     injector = FlyFaults([f for f in faults if f.layer == "fly"], mission,
                          PortPlan(config.host, _API_BASE + offset, _MOCAP_BASE + offset, _NEIGHBOUR_BASE + offset))
     key_path = run_dir / "team.key"

@@ -459,6 +459,11 @@ class Onboard:
         last_tick = None
         waiting_since = time.time()
         timeout = max(self.config.lockstep_timeout_s, 120.0)  # the first tick waits for the emulator to start
+        ticks = selectors.DefaultSelector()  # only the PX4 link brings the tick: wake on it alone
+        try:
+            ticks.register(self.px4.link.fileno(), selectors.EVENT_READ)
+        except (OSError, ValueError, TypeError, AttributeError):
+            ticks = self.selector
         while True:
             now = self.px4.poll_tick()
             if now is None:
@@ -467,7 +472,7 @@ class Onboard:
                     log.error("%s: no tick request from the emulator for %.0f s: stopping", self.name, timeout)
                     return
                 try:
-                    self.selector.select(0.05)
+                    ticks.select(0.05)
                 except (OSError, ValueError):
                     time.sleep(0.001)
                 continue

@@ -595,3 +595,17 @@ def test_killed_emulator_end_to_end(tmp_path):
     with (tmp_path / "kill-emulator" / "emulator" / "ground_truth.csv").open() as stream:
         assert sum(1 for _ in stream) > 500  # the ground truth up to the kill was on disk
 
+
+
+def test_lockstep_takes_the_faults_on_simulated_time_and_refuses_the_wall_clock_ones(tmp_path):
+    from flightstack.faults.spec import LOCKSTEP_KINDS
+    from flightstack.fly import FlyConfig, fly
+
+    assert {"mocap-dropout", "mocap-wrong-body", "qp-fail", "pilot-mode"} <= LOCKSTEP_KINDS
+    assert not {"stall", "reboot", "kill", "neighbours", "px4-link", "hostile"} & LOCKSTEP_KINDS
+    by_name = {s.name: s for s in SCENARIOS}
+    assert by_name["mocap-wrong-body"].lockstep_capable and by_name["baseline"].lockstep_capable
+    assert not by_name["lab-demo-loss-delay"].lockstep_capable
+    with pytest.raises(ConfigError, match="wall clock"):
+        fly(FlyConfig(mission_path=PASS_MISSION, out_dir=tmp_path / "run", lockstep=True,
+                      faults=(FaultSpec.parse("neighbours:loss=0.3"),)))

@@ -189,3 +189,17 @@ def test_sample_shapes_and_vectorization():
 def test_invalid_arguments(kwargs: dict):
     with pytest.raises(ValueError):
         _ref(**kwargs)
+
+
+def test_one_time_and_a_vector_of_times_give_the_same_samples():
+    ref = MinimumJerkReference(np.array([0.0, 0.0, 1.0]), np.array([2.0, 1.0, 1.5]), peak_speed_m_s=0.6,
+                               a_max_m_s2=2.0, legs=4, hover_s=2.0, start_time_s=3.0)
+    times = np.linspace(-1.0, 60.0, 611)
+    pos, vel, acc = ref.sample(times)
+    for k, t in enumerate(times):
+        one = ref.sample(float(t))
+        for got, want in zip(one, (pos, vel, acc), strict=True):
+            assert got.shape == (1, 3)
+            np.testing.assert_allclose(got[0], want[k], atol=1e-12)
+    with pytest.raises(ValueError):
+        ref.sample(math.nan)

@@ -164,6 +164,8 @@ class MinimumJerkReference:
         ValueError
             If ``times_s`` has more than one dimension or a non-finite entry.
         """
+        if isinstance(times_s, (float, int)):
+            return self._sample_one(float(times_s))
         t = np.asarray(times_s, dtype=float)
         if t.ndim > 1:
             raise ValueError(f"times_s must be a scalar or 1-D, got shape {t.shape}")
@@ -186,6 +188,21 @@ class MinimumJerkReference:
         vel = (ds * self._inv_t)[:, None] * delta
         acc = (dds * self._inv_t2)[:, None] * delta
         return pos, vel, acc
+
+    def _sample_one(self, t_s: float) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """:meth:`sample` at one time, in plain floats (the loops' common case)."""
+        if not math.isfinite(t_s):
+            raise ValueError("times_s must be finite")
+        rel = max(t_s - self.start_time_s, 0.0)
+        k = min(math.floor(rel / self._period_s), self.legs - 1) if self._period_s > 0.0 else self.legs - 1
+        tau = min(max((rel - k * self._period_s) * self._inv_t, 0.0), 1.0) if self.leg_duration_s > 0.0 else 1.0
+        tau2 = tau * tau
+        s = tau2 * tau * (10.0 + tau * (-15.0 + 6.0 * tau))
+        ds = 30.0 * tau2 * (1.0 + tau * (-2.0 + tau))
+        dds = 60.0 * tau * (1.0 + tau * (-3.0 + 2.0 * tau))
+        base, delta = self._base_m[k & 1], self._delta_m[k & 1]
+        return ((base + s * delta)[None, :], (ds * self._inv_t * delta)[None, :],
+                (dds * self._inv_t2 * delta)[None, :])
 
     def leg_at(self, t_s: float) -> int:
         """Index of the current leg.

@@ -297,7 +297,8 @@ class Emulator:
         except (MavlinkError, ParameterError) as exc:
             self._close_sockets()
             raise EmulatorError(str(exc)) from None
-        self._faults = [VehicleFaults(self.vehicles[k], specs, lambda vid: self.physics.states[ids.index(vid)])
+        self._faults = [VehicleFaults(self.vehicles[k], specs, lambda vid: self.physics.states[ids.index(vid)],
+                                      self._stamp_unix_s)
                         for k, specs in sorted(faults_by_vehicle(cfg.faults, ids).items())]
         #: ``stall`` faults not fired yet (world time, wall seconds), soonest first.
         self._stalls = sorted((float(f.at_s), float(f.for_s), str(f)) for f in cfg.faults if f.kind == "stall")
@@ -411,6 +412,10 @@ class Emulator:
             v.slipped_s = (self.epoch_us - self._epoch0_us) * 1e-6
             if v.mocap is not None:
                 v.mocap.epoch_us = self.epoch_us
+
+    def _stamp_unix_s(self, t_world_s: float) -> float:
+        """World time ``t_world_s`` on the stamp clock (what the telemetry of that instant says), Unix s."""
+        return self.epoch_us * 1e-6 + t_world_s
 
     @property
     def time_s(self) -> float:
@@ -548,8 +553,8 @@ class Emulator:
         if self._stalls and t >= self._stalls[0][0]:
             _, wall_s, spec = self._stalls.pop(0)
             log.warning("fault injection: the emulator loop stalls for %.3f s at world time %.3f s", wall_s, t)
-            self._stall_events.append({"fault": spec, "event": "fired", "t_world_s": t, "t_unix_s": time.time(),
-                                       "stall_s": wall_s})
+            self._stall_events.append({"fault": spec, "event": "fired", "t_world_s": t,
+                                       "t_unix_s": self._stamp_unix_s(t), "stall_s": wall_s})
             time.sleep(wall_s)
         for faults in self._faults:
             faults.update(t)

@@ -18,7 +18,6 @@ Times: ``at_s`` counts from the vehicle's takeoff (the first time it leaves the 
 from __future__ import annotations
 
 import logging
-import time
 from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any
 
@@ -51,18 +50,22 @@ class VehicleFaults:
         This vehicle's faults (emulator layer).
     body_state : callable
         ``body_state(vehicle_id) -> ndarray (13,)``: another vehicle's true state (for ``mocap-wrong-body``).
+    stamp_clock : callable
+        ``stamp_clock(t_world_s) -> Unix s``: the emulator's stamp clock (the time its telemetry says), for the
+        events' ``t_unix_s``.
 
     Attributes
     ----------
     events : list of dict
-        ``{"fault", "event", "t_world_s", "t_fault_s", "t_unix_s"}`` (world time, fault clock, wall clock) for every
+        ``{"fault", "event", "t_world_s", "t_fault_s", "t_unix_s"}`` (world time, fault clock, stamp clock) for every
         start (``"start"``), end (``"end"``) and one-shot action (``"fired"``), and ``"takeoff"`` when the fault
         clock starts.
     """
 
     def __init__(self, vehicle: EmulatedVehicle, specs: Sequence[FaultSpec],
-                 body_state: Callable[[int], Array]) -> None:
+                 body_state: Callable[[int], Array], stamp_clock: Callable[[float], float]) -> None:
         self.vehicle = vehicle
+        self.stamp_clock = stamp_clock
         self.specs = tuple(specs)
         self.body_state = body_state
         self.takeoff_s: float | None = None
@@ -80,7 +83,7 @@ class VehicleFaults:
         t_fault = None if spec is None else self._clock(spec, t_s)
         self.events.append({"fault": str(spec) if spec is not None else None, "event": what,
                             "t_world_s": round(t_s, 4), "t_fault_s": None if t_fault is None else round(t_fault, 4),
-                            "t_unix_s": round(time.time(), 3)})
+                            "t_unix_s": round(self.stamp_clock(t_s), 3)})
         log.warning("%s: fault injection: %s %s at world time %.3f s", self.vehicle.name, what,
                     spec if spec is not None else "(fault clock starts)", t_s)
 

@@ -33,7 +33,7 @@ from typing import Any
 from flightstack.comms.mavlink import PX4_AUTO_LAND, PX4_AUTO_LOITER, PX4_MAIN_AUTO
 from flightstack.config import ConfigError, load_mission
 from flightstack.faults import judge as j
-from flightstack.faults.spec import parse_faults
+from flightstack.faults.spec import LOCKSTEP_KINDS, FaultSpec, parse_faults
 
 __all__ = ["MISSIONS_DIR", "SCENARIOS", "Scenario", "run_scenario", "run_scenarios", "select", "write_report"]
 
@@ -82,6 +82,11 @@ class Scenario:
     expect: j.Expectation = field(default_factory=j.Expectation)
     mission: str = _PASS
     note: str = ""
+
+    @property
+    def lockstep_capable(self) -> bool:
+        """Whether every fault of the row acts on simulated time (:data:`~flightstack.faults.spec.LOCKSTEP_KINDS`)."""
+        return all(FaultSpec.parse(text).kind in LOCKSTEP_KINDS for text in self.faults)
 
 
 _LANDED_AFTER_FAILSAFE = ("landed after failsafe",)
@@ -333,42 +338,59 @@ def select(names: Sequence[str] | None) -> list[Scenario]:
     return [s for s in SCENARIOS if not names or s.name in names]
 
 
-def run_scenario(scenario: Scenario, out_dir: str | os.PathLike[str]) -> dict[str, Any]:
-    """Fly one scenario into ``OUT/<name>/`` (replacing an older run there) and judge it.
+def run_scenario(scenario: Scenario, out_dir: str | os.PathLike[str], *, lockstep: bool = False,
+                 seeds: int = 1) -> dict[str, Any]:
+    """Fly one scenario ``seeds`` times into ``OUT/<name>/`` (replacing an older run there) and judge each run.
+
+    With ``lockstep`` a row whose faults all act on simulated time (:attr:`Scenario.lockstep_capable`) flies in
+    lockstep; the others fly in real time (the verdict says which). Run ``k`` (seed ``k``) goes to
+    ``OUT/<name>/seed<k>/`` when ``seeds > 1``, else to ``OUT/<name>/``.
 
     Returns
     -------
     dict
-        The verdict (also written to ``OUT/<name>/verdict.json``): ``name``, ``passed``, ``happened``,
-        ``failures``, ``details``, ``load_avg`` (1-minute load average before and after), ``wall_s``.
+        The verdict (also written to ``OUT/<name>/verdict.json``): ``name``, ``passed`` (every run passed),
+        ``happened``, ``failures``, ``details`` (of the first failed run, else of the first), ``runs`` (each run's
+        seed, passed, failures), ``passed_runs``, ``lockstep``, ``load_avg`` (1-minute load average before and
+        after), ``wall_s``.
     """
     from flightstack.fly import FlyConfig, fly
 
     mission_path = MISSIONS_DIR / scenario.mission
     mission = load_mission(mission_path)
     faults = parse_faults(scenario.faults)
+    in_lockstep = lockstep and scenario.lockstep_capable
     run_dir = Path(out_dir) / scenario.name
     if run_dir.exists():
         shutil.rmtree(run_dir)
     load_before = os.getloadavg()[0]
     start = time.time()
-    log.warning("fault scenario %s: %s", scenario.name, "; ".join(scenario.faults) or "no fault")
-    fly(FlyConfig(mission_path=mission_path, out_dir=run_dir, faults=faults))
-    verdict = j.judge(j.Run(run_dir, mission), scenario.expect, faults)
-    result = {"name": scenario.name, "passed": verdict.passed, "happened": verdict.happened,
-              "failures": verdict.failures, "details": verdict.details,
+    runs, verdicts = [], []
+    for seed in range(seeds):
+        folder = run_dir / f"seed{seed}" if seeds > 1 else run_dir
+        log.warning("fault scenario %s (seed %d%s): %s", scenario.name, seed, ", lockstep" if in_lockstep else "",
+                    "; ".join(scenario.faults) or "no fault")
+        fly(FlyConfig(mission_path=mission_path, out_dir=folder, faults=faults, seed=seed, lockstep=in_lockstep))
+        verdict = j.judge(j.Run(folder, mission), scenario.expect, faults)
+        verdicts.append(verdict)
+        runs.append({"seed": seed, "passed": verdict.passed, "failures": verdict.failures})
+    shown = next((v for v in verdicts if not v.passed), verdicts[0])
+    result = {"name": scenario.name, "passed": all(v.passed for v in verdicts), "happened": shown.happened,
+              "failures": shown.failures, "details": shown.details, "runs": runs,
+              "passed_runs": sum(1 for v in verdicts if v.passed), "lockstep": in_lockstep,
               "load_avg": [round(load_before, 2), round(os.getloadavg()[0], 2)],
               "wall_s": round(time.time() - start, 1)}
+    run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "verdict.json").write_text(json.dumps(result, indent=2, default=str) + "\n")
     return result
 
 
-def run_scenarios(scenarios: Sequence[Scenario], out_dir: str | os.PathLike[str], *,
-                  on_result: Callable[[dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
+def run_scenarios(scenarios: Sequence[Scenario], out_dir: str | os.PathLike[str], *, lockstep: bool = False,
+                  seeds: int = 1, on_result: Callable[[dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
     """Run scenarios one after the other (see :func:`run_scenario`); ``on_result`` is called after each."""
     results = []
     for scenario in scenarios:
-        result = run_scenario(scenario, out_dir)
+        result = run_scenario(scenario, out_dir, lockstep=lockstep, seeds=seeds)
         results.append(result)
         if on_result is not None:
             on_result(result)
@@ -455,6 +477,11 @@ def write_report(path: str | os.PathLike[str], out_dir: str | os.PathLike[str]) 
         else:
             happened = verdict["happened"]
             result = "pass" if verdict["passed"] else "**FAIL**: " + "; ".join(verdict["failures"])
+            runs = verdict.get("runs") or [{}]
+            if len(runs) > 1 or verdict.get("lockstep"):
+                clock = "lockstep" if verdict.get("lockstep") else "real time"
+                result = f"{verdict['passed_runs']} of {len(runs)} pass ({clock})" \
+                    + ("" if verdict["passed"] else "; first failure: " + "; ".join(verdict["failures"]))
         lines.append(f"| {n} | `{scenario.name}` | {_cell(fault)} | {_cell(scenario.expected)} | {_cell(happened)} "
                      f"| {_cell(result)} |")
     combined, reference = verdicts.get("lab-demo-loss-delay"), verdicts.get("baseline-lab")

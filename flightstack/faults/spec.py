@@ -60,7 +60,8 @@ from typing import Any
 
 from flightstack.config import ConfigError
 
-__all__ = ["IMPAIRMENT_KEYS", "KINDS", "LAYERS", "FaultKind", "FaultSpec", "check_faults", "parse_faults"]
+__all__ = ["IMPAIRMENT_KEYS", "KINDS", "LAYERS", "LOCKSTEP_KINDS", "FaultKind", "FaultSpec", "check_faults",
+           "parse_faults"]
 
 #: The layers that inject faults, and what error messages call them.
 LAYERS = {"emulator": "the emulator", "onboard": "the onboard process", "fly": "flightstack fly"}
@@ -298,6 +299,13 @@ class FaultSpec:
 def parse_faults(texts: Iterable[str]) -> tuple[FaultSpec, ...]:
     """Parse several ``--fault`` values (raises ConfigError on the first bad one)."""
     return tuple(FaultSpec.parse(text) for text in texts)
+
+
+#: Kinds that act on simulated time alone, so that they keep their meaning in lockstep (``fly --lockstep``): the
+#: emulator's and the onboard process's, but for ``stall`` (wall time) and ``reboot`` (a silent autopilot cannot
+#: pass on the companion's tick answers). ``fly``'s own (proxies, attackers, kills) run on the wall clock.
+LOCKSTEP_KINDS = frozenset(name for name, kind in KINDS.items()
+                           if kind.layer in ("emulator", "onboard") and name not in ("stall", "reboot"))
 
 
 def check_faults(faults: Sequence[FaultSpec], *, vehicle_ids: Sequence[int] | None = None,
