@@ -554,13 +554,22 @@ def test_the_report_is_generated_from_the_verdicts(tmp_path):
     (out / "kill-emulator" / "verdict.json").write_text(json.dumps({
         "name": "kill-emulator", "passed": False, "happened": "x", "failures": ["v0 exited 0 (expected 1)"],
         "details": {}, "load_avg": [1.0, 1.0], "wall_s": 40.0}))
+    (out / "mocap-wrong-body").mkdir()
+    runs = [{"seed": k, "passed": k != 3, "failures": ["v0 exited 0 (expected 1)"] if k == 3 else []} for k in range(5)]
+    (out / "mocap-wrong-body" / "verdict.json").write_text(json.dumps({
+        "name": "mocap-wrong-body", "passed": False, "happened": "y", "failures": ["v0 exited 0 (expected 1)"],
+        "details": {}, "runs": runs, "passed_runs": 4, "lockstep": True, "commit": "abc1234",
+        "load_avg": [1.0, 1.0], "wall_s": 140.0}))
     text = write_report(tmp_path / "reliability.md", out)
     rows = [line for line in text.splitlines() if line.startswith("| ") and line[2].isdigit()]
     assert len(rows) == len(SCENARIOS) >= 20
+    wrong_body = next(r for r in rows if "`mocap-wrong-body`" in r)
+    assert wrong_body.endswith("| 4 of 5 pass (lockstep); first failure: v0 exited 0 (expected 1) |")
+    assert "Code: commit abc1234." in text and "5 runs each with seeds 0 to 4" in text
     assert "| 1 | `baseline` |" in rows[0] and "violations 0 \\| all fine" in rows[0] and rows[0].endswith("| pass |")
     kill = next(r for r in rows if "`kill-emulator`" in r)
     assert "**FAIL**: v0 exited 0 (expected 1)" in kill
-    assert f"**1 of {len(SCENARIOS)} scenarios pass**; {len(SCENARIOS) - 2} not run" in text
+    assert f"**1 of {len(SCENARIOS)} scenarios pass**; {len(SCENARIOS) - 3} not run" in text
     assert (tmp_path / "reliability.md").read_text() == text
     with pytest.raises(ConfigError, match="unknown scenario"):
         select(["no-such-scenario"])
