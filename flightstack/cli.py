@@ -270,7 +270,8 @@ def _cmd_experiment_lab(args: argparse.Namespace) -> int:
     from flightstack.sim.experiments import LAB_MISSION, run_lab_experiment
 
     out = args.out or Path("runs") / "lab-experiment"
-    result = run_lab_experiment(out, mission_path=args.mission or LAB_MISSION, setpoint_modes=args.setpoints)
+    result = run_lab_experiment(out, mission_path=args.mission or LAB_MISSION, setpoint_modes=args.setpoints,
+                                lockstep=args.lockstep, seed=args.seed)
     for f in result["flights"]:
         print(f"{f['setpoint_mode']} (controller profile {f['controller'].get('profile')}): "
               f"{'ok' if f['ok'] else 'FAILED'}: violations {f['violations']}, collisions "
@@ -663,6 +664,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--mission", type=Path, default=None, help="mission (default missions/paper_real_world.yaml)")
     e.add_argument("--setpoints", nargs="+", choices=("rate", "actuator"), default=["rate", "actuator"],
                    help="setpoint modes to fly, one flight each")
+    e.add_argument("--lockstep", action="store_true", help="fly in lockstep (the emulator owns time)")
+    e.add_argument("--seed", type=int, default=0, help="the emulator's noise seed")
     e.add_argument("--out", type=Path, default=None, help="output folder (default runs/lab-experiment)")
     e.set_defaults(func=_cmd_experiment_lab)
     # ------------------------------------------------------------ lab tools (site, relay, preflight, service, replay)

@@ -156,6 +156,7 @@ def test_lab_experiment_flies_each_setpoint_mode_and_tabulates_the_pairs(monkeyp
     flown = []
 
     def fake_fly(config):
+        assert config.lockstep and config.seed == 2
         flown.append((config.setpoint_mode, config.out_dir, config.mission_path))
         bad = config.setpoint_mode == "actuator"
         return {"violations": 1 if bad else 0, "collisions": 0, "all_legs_completed": True,
@@ -168,7 +169,7 @@ def test_lab_experiment_flies_each_setpoint_mode_and_tabulates_the_pairs(monkeyp
                                    "latency_ms": {"median": 12.0, "p99": 30.5}, "exit_reason": "landed"}}}
 
     monkeypatch.setattr(flightstack.fly, "fly", fake_fly)
-    result = ex.run_lab_experiment(tmp_path, setpoint_modes=("rate", "actuator"))
+    result = ex.run_lab_experiment(tmp_path, setpoint_modes=("rate", "actuator"), lockstep=True, seed=2)
     assert [m for m, _, _ in flown] == ["rate", "actuator"]
     assert [d.name for _, d, _ in flown] == ["fly-rate", "fly-actuator"]
     assert all(p == ex.LAB_MISSION for _, _, p in flown)
@@ -183,6 +184,6 @@ def test_lab_experiment_flies_each_setpoint_mode_and_tabulates_the_pairs(monkeyp
     # Ctrl-C during a flight (fly lands everything and returns) ends the experiment: no further flight.
     flown.clear()
     monkeypatch.setattr(flightstack.fly, "fly", lambda config: {**fake_fly(config), "stop_reason": "interrupted"})
-    result = ex.run_lab_experiment(tmp_path / "stopped", setpoint_modes=("rate", "actuator"))
+    result = ex.run_lab_experiment(tmp_path / "stopped", setpoint_modes=("rate", "actuator"), lockstep=True, seed=2)
     assert [m for m, _, _ in flown] == ["rate"] and len(result["flights"]) == 1
     assert (tmp_path / "stopped" / "lab_experiment.md").exists()

@@ -437,7 +437,8 @@ def format_detection_table(rows: Sequence[dict[str, Any]]) -> str:
 
 
 def run_lab_experiment(out_dir: str | os.PathLike[str], *, mission_path: str | os.PathLike[str] = LAB_MISSION,
-                       setpoint_modes: Sequence[str] = ("rate", "actuator")) -> dict[str, Any]:
+                       setpoint_modes: Sequence[str] = ("rate", "actuator"), lockstep: bool = False,
+                       seed: int = 0) -> dict[str, Any]:
     """Fly the lab mission through ``flightstack fly`` once per setpoint mode and tabulate the closest approaches.
 
     Parameters
@@ -449,6 +450,10 @@ def run_lab_experiment(out_dir: str | os.PathLike[str], *, mission_path: str | o
         The mission (default the paper's lab experiment).
     setpoint_modes : sequence of str
         ``rate`` (attitude-rate setpoints) and/or ``actuator`` (motor setpoints).
+    lockstep : bool
+        Fly in lockstep (``fly --lockstep``: the same figures for the same ``seed`` on any machine).
+    seed : int
+        The emulator's noise seed.
 
     Returns
     -------
@@ -465,7 +470,8 @@ def run_lab_experiment(out_dir: str | os.PathLike[str], *, mission_path: str | o
     flights = []
     for mode in setpoint_modes:
         run_dir = out / f"fly-{mode}"
-        summary = fly(FlyConfig(mission_path=Path(mission_path), out_dir=run_dir, setpoint_mode=mode))
+        summary = fly(FlyConfig(mission_path=Path(mission_path), out_dir=run_dir, setpoint_mode=mode,
+                                lockstep=lockstep, seed=seed))
         flights.append({
             "setpoint_mode": mode, "run_dir": str(run_dir),
             "ok": bool(summary["violations"] == 0 and summary["collisions"] == 0 and summary["all_legs_completed"]),
