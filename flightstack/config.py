@@ -61,6 +61,7 @@ from flightstack.errors import FlightstackError
 __all__ = [
     "CONTROLLER_PROFILES",
     "DEADLOCK_MODES",
+    "DETECTION_RANGE_KEYS",
     "MAX_FILE_BYTES",
     "MOTION_KINDS",
     "REFERENCE_KINDS",
@@ -105,7 +106,8 @@ CONTROLLER_PROFILES: Mapping[str, Mapping[str, Any]] = MappingProxyType({
 _GRAVITY_M_S2 = 9.81  # the same value as flightstack.model.quadrotor (which imports this module)
 _RATIO_TOLERANCE = 1e-9  # how close horizon/dt and control period/plant step must be to an integer
 _NO_VALUE: Any = object()  # "no value to report" marker of ConfigError
-_DETECTION_KEYS = ("detection_range_quad_m", "detection_range_obstacle_m")
+#: The controller's two detection-range keys (each a number or ``auto``).
+DETECTION_RANGE_KEYS = ("detection_range_quad_m", "detection_range_obstacle_m")
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -724,7 +726,7 @@ class ControllerConfig(_Validated):
                 f"{4.0 * self.alpha1:g})", key_path="alpha2", value=self.alpha2,
                 allowed=f"alpha2 >= 2 sqrt(alpha1) = {2.0 * math.sqrt(self.alpha1):.6g}, so that both roots are real "
                         "and negative (Theorem 1 needs real p_k > 0)")
-        for key in _DETECTION_KEYS:
+        for key in DETECTION_RANGE_KEYS:
             spec_key = key.removesuffix("_m") + "_spec"
             spec = getattr(self, spec_key)
             if spec != "auto" and spec != _range_text(getattr(self, key)):
@@ -1206,7 +1208,7 @@ def _detection_value(value: Any, path: str) -> tuple[str, float]:
 
 def _resolve_auto(mission: MissionConfig) -> MissionConfig:
     controller = mission.controller
-    specs = {key: getattr(controller, key.removesuffix("_m") + "_spec") for key in _DETECTION_KEYS}
+    specs = {key: getattr(controller, key.removesuffix("_m") + "_spec") for key in DETECTION_RANGE_KEYS}
     if "auto" not in specs.values():
         return mission
     ranges = auto_detection_ranges(controller, max_vehicle_radius_m=mission.max_vehicle_radius_m,
@@ -1365,8 +1367,8 @@ def _vehicle_file_loader(base_dir: Path, mission_file: Path | None) -> Callable[
 
 
 def _controller(data: Any) -> ControllerConfig:
-    kwargs, _ = _read_section({} if data is None else data, "controller", ControllerConfig, raw=_DETECTION_KEYS)
-    for key in _DETECTION_KEYS:
+    kwargs, _ = _read_section({} if data is None else data, "controller", ControllerConfig, raw=DETECTION_RANGE_KEYS)
+    for key in DETECTION_RANGE_KEYS:
         spec, range_m = _detection_value(kwargs.get(key, "auto"), f"controller.{key}")
         kwargs[key] = range_m
         kwargs[key.removesuffix("_m") + "_spec"] = spec

@@ -71,6 +71,7 @@ import yaml
 from numpy.typing import NDArray
 
 from flightstack.config import (
+    DETECTION_RANGE_KEYS,
     ArenaConfig,
     ConfigError,
     ControllerConfig,
@@ -149,7 +150,6 @@ MANIFEST_FILE = "campaign.json"
 #: ``status`` of a row whose run finished.
 STATUS_OK = "ok"
 _STATUS_ERROR = "error"
-_DETECTION_KEYS = ("detection_range_quad_m", "detection_range_obstacle_m")
 _TRACEBACK_LINES = 12
 
 
@@ -516,7 +516,7 @@ def build_run_mission(spec: RunSpec) -> MissionConfig:
     from flightstack.sim.run import apply_controller_overrides, build_references
 
     overrides = dict(spec.overrides)
-    for key in _DETECTION_KEYS:
+    for key in DETECTION_RANGE_KEYS:
         if key in overrides:
             raise ConfigError("the detection setting owns this field", key_path=f"controller.{key}",
                               value=overrides[key], allowed="choose the ranges with the grid's detection settings")
@@ -535,7 +535,7 @@ def build_run_mission(spec: RunSpec) -> MissionConfig:
     quad_m, obstacle_m = detection_ranges(spec.detection, mission.controller,
                                           max_vehicle_radius_m=spec.vehicle.radius_m,
                                           max_obstacle_radius_m=grid.scene.obstacle_radius_range_m[1])
-    mission = apply_controller_overrides(mission, dict(zip(_DETECTION_KEYS, (quad_m, obstacle_m), strict=True)))
+    mission = apply_controller_overrides(mission, dict(zip(DETECTION_RANGE_KEYS, (quad_m, obstacle_m), strict=True)))
     limit_s = max(ref.end_time_s for ref in build_references(mission)) + grid.extra_time_s
     if grid.max_time_s is not None:
         limit_s = min(limit_s, grid.max_time_s)

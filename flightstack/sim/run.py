@@ -31,6 +31,7 @@ from numpy.typing import NDArray
 
 from flightstack.config import (
     CONTROLLER_PROFILES,
+    DETECTION_RANGE_KEYS,
     ConfigError,
     ControllerConfig,
     MissionConfig,
@@ -60,7 +61,6 @@ Array = NDArray[np.float64]
 #: At most this many safety events are written into ``summary.json`` (``events_total`` counts them all).
 MAX_SUMMARY_EVENTS = 100
 
-_DETECTION_KEYS = ("detection_range_quad_m", "detection_range_obstacle_m")
 _AXES = ("x", "y", "z")
 _STATE_COLUMNS = (
     [f"pos_{a}_m" for a in _AXES] + [f"vel_{a}_m_s" for a in _AXES] + ["q_w", "q_x", "q_y", "q_z"]
@@ -115,7 +115,7 @@ def apply_controller_overrides(mission: MissionConfig, overrides: Mapping[str, A
         changes = {**{key: None for key in profile_keys}, **changes}
     if isinstance(changes.get("weights"), Mapping):
         changes["weights"] = dataclasses.replace(ctrl.weights, **changes["weights"])
-    for key in _DETECTION_KEYS:
+    for key in DETECTION_RANGE_KEYS:
         if key in changes:
             changes[key.removesuffix("_m") + "_spec"] = ""  # the number's text, set by the config's own check
     try:
@@ -124,9 +124,9 @@ def apply_controller_overrides(mission: MissionConfig, overrides: Mapping[str, A
         fields = {"value": exc.value} if exc.has_value else {}
         raise ConfigError(exc.problem, key_path=f"controller.{exc.key_path}", allowed=exc.allowed,
                           note="controller_overrides", **fields) from None
-    auto = [key for key in _DETECTION_KEYS if getattr(new, key.removesuffix("_m") + "_spec") == "auto"]
+    auto = [key for key in DETECTION_RANGE_KEYS if getattr(new, key.removesuffix("_m") + "_spec") == "auto"]
     if auto:
-        ranges = dict(zip(_DETECTION_KEYS, auto_detection_ranges(
+        ranges = dict(zip(DETECTION_RANGE_KEYS, auto_detection_ranges(
             new, max_vehicle_radius_m=mission.max_vehicle_radius_m,
             max_obstacle_radius_m=mission.max_obstacle_radius_m,
             max_obstacle_speed_m_s=mission.max_obstacle_speed_m_s), strict=True))
