@@ -12,6 +12,7 @@ the last axis (shape ``(..., 3)`` / ``(..., 4)``).
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -22,6 +23,26 @@ Array = NDArray[np.float64]
 Q_NED_FROM_ENU: Array = np.array([0.0, np.sqrt(0.5), np.sqrt(0.5), 0.0])
 #: Quaternion of the FLU <-> FRD sign flip read as a rotation (FLU <- FRD, which equals FRD <- FLU), w, x, y, z.
 Q_FLU_FROM_FRD: Array = np.array([0.0, 1.0, 0.0, 0.0])
+
+
+def hamilton_parts(a: Any, b: Any) -> tuple[Any, Any, Any, Any]:
+    """The components ``w, x, y, z`` of the Hamilton product ``a ⊗ b`` of two quaternions given as 4 components
+    each (floats, NumPy arrays or CasADi symbols: the one formula for every backend)."""
+    w1, x1, y1, z1 = a[0], a[1], a[2], a[3]
+    w2, x2, y2, z2 = b[0], b[1], b[2], b[3]
+    return (w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2)
+
+
+def rotmat_rows(q_wxyz: Any) -> tuple[tuple[Any, Any, Any], ...]:
+    """The rows of the rotation matrix (body -> world) of a unit quaternion given as 4 components (floats, NumPy
+    arrays or CasADi symbols)."""
+    w, x, y, z = q_wxyz[0], q_wxyz[1], q_wxyz[2], q_wxyz[3]
+    return ((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
+            (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
+            (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)))
 
 
 def quat_multiply(q1_wxyz: ArrayLike, q2_wxyz: ArrayLike) -> Array:
@@ -38,16 +59,9 @@ def quat_multiply(q1_wxyz: ArrayLike, q2_wxyz: ArrayLike) -> Array:
     """
     a = np.asarray(q1_wxyz, dtype=float)
     b = np.asarray(q2_wxyz, dtype=float)
-    single = a.ndim == 1 and b.ndim == 1  # the common case in the loops: plain floats avoid NumPy's overhead
-    w1, x1, y1, z1 = a.tolist() if single else np.moveaxis(a, -1, 0)
-    w2, x2, y2, z2 = b.tolist() if single else np.moveaxis(b, -1, 0)
-    parts = [
-        w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-        w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-        w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-        w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-    ]
-    return np.array(parts) if single else np.stack(parts, axis=-1)
+    if a.ndim == 1 and b.ndim == 1:  # the common case in the loops: plain floats avoid NumPy's overhead
+        return np.array(hamilton_parts(a.tolist(), b.tolist()))
+    return np.stack(hamilton_parts(np.moveaxis(a, -1, 0), np.moveaxis(b, -1, 0)), axis=-1)
 
 
 def quat_conjugate(q_wxyz: ArrayLike) -> Array:
@@ -72,15 +86,9 @@ def quat_normalize(q_wxyz: ArrayLike) -> Array:
 def quat_to_rotmat(q_wxyz: ArrayLike) -> Array:
     """Rotation matrix of a unit quaternion (body -> world), shape (..., 3, 3)."""
     q = np.asarray(q_wxyz, dtype=float)
-    single = q.ndim == 1
-    w, x, y, z = q.tolist() if single else np.moveaxis(q, -1, 0)
-    rows = [
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ]
-    if single:
-        return np.array(rows)
+    if q.ndim == 1:
+        return np.array(rotmat_rows(q.tolist()))
+    rows = rotmat_rows(np.moveaxis(q, -1, 0))
     return np.stack([np.stack(row, axis=-1) for row in rows], axis=-2)
 
 

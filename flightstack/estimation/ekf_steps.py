@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from flightstack import frames
 from flightstack.control.codegen import build_function, source_digest
 from flightstack.model.quadrotor import GRAVITY_M_S2
 
@@ -51,19 +52,11 @@ def _skew(v: Any) -> Any:
 
 def _rotmat(q: Any) -> Any:
     ca = _ca()
-    w, x, y, z = q[0], q[1], q[2], q[3]
-    return ca.vertcat(
-        ca.horzcat(1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
-        ca.horzcat(2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
-        ca.horzcat(2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)))
+    return ca.vertcat(*[ca.horzcat(*row) for row in frames.rotmat_rows(q)])
 
 
 def _quat_multiply(a: Any, b: Any) -> Any:
-    ca = _ca()
-    return ca.vertcat(a[0] * b[0] - a[1] * b[1] - a[2] * b[2] - a[3] * b[3],
-                      a[0] * b[1] + a[1] * b[0] + a[2] * b[3] - a[3] * b[2],
-                      a[0] * b[2] - a[1] * b[3] + a[2] * b[0] + a[3] * b[1],
-                      a[0] * b[3] + a[1] * b[2] - a[2] * b[1] + a[3] * b[0])
+    return _ca().vertcat(*frames.hamilton_parts(a, b))
 
 
 def _quat_exp(rotvec: Any) -> Any:
@@ -139,7 +132,7 @@ def _mocap_update_function() -> Any:
 
 @functools.lru_cache(maxsize=1)
 def _compiled() -> tuple[Callable[..., list[Array]], Callable[..., list[Array]]]:
-    key = source_digest([Path(__file__).resolve()])
+    key = source_digest([Path(__file__).resolve(), Path(frames.__file__).resolve()])  # its formulas are in both
     imu, _ = build_function(_imu_step_function, key, "fs_ekf_imu_step",
                             [(16, 1), (_N, _N), (6, 1), (6, 1), (1, 1), (_N, 1)], [(16, 1), (_N, _N)])
     update, _ = build_function(_mocap_update_function, key, "fs_ekf_mocap_update",
