@@ -283,16 +283,24 @@ def fault_evidence(run: Run, spec: FaultSpec) -> str | None:
 # ---------------------------------------------------------------------------------------------------------- checks
 
 
-def _value(data: Mapping[str, Any] | None, path: Sequence[str]) -> float:
-    for key in path:
-        data = (data or {}).get(key)  # type: ignore[assignment]
-    return float(data) if isinstance(data, (int, float)) else 0.0
+def _value(data: Mapping[str, Any] | None, path: Sequence[str]) -> float | None:
+    """The number at ``path``: a key missing from a counter table that is there reads as 0 (the counters hold only
+    what happened), a table that is not there (no summary, no such section) as ``None``."""
+    for key in path[:-1]:
+        data = data.get(key) if isinstance(data, Mapping) else None
+    if not isinstance(data, Mapping):
+        return None
+    leaf = data.get(path[-1], 0)
+    return float(leaf) if isinstance(leaf, (int, float)) else None
 
 
 def check_counter(vehicle_id: int, path: Sequence[str], op: str, value: float, label: str) -> Check:
-    """A number in the vehicle's ``onboard.json`` (``path`` of keys, absent = 0) compared with ``value``."""
+    """A number in the vehicle's ``onboard.json`` (``path`` of keys; absent from its table = 0) compared with
+    ``value``; fails when the table itself is missing (a comparison with nothing reported cannot pass)."""
     def check(run: Run) -> CheckResult:
         seen = _value(run.onboard.get(vehicle_id), path)
+        if seen is None:
+            return CheckResult(False, f"{vehicle_name(vehicle_id)} {label}: not reported")
         return CheckResult(_OPS[op](seen, value), f"{vehicle_name(vehicle_id)} {label} {seen:g}")
     return check
 
@@ -301,14 +309,19 @@ def check_emulator_counter(vehicle_id: int, key: str, op: str, value: float, lab
     """A counter of the vehicle in the emulator's summary compared with ``value``."""
     def check(run: Run) -> CheckResult:
         seen = _value(run.emulator, ("vehicle_counters", vehicle_name(vehicle_id), key))
+        if seen is None:
+            return CheckResult(False, f"{vehicle_name(vehicle_id)} {label}: not reported")
         return CheckResult(_OPS[op](seen, value), f"{vehicle_name(vehicle_id)} {label} {seen:g}")
     return check
 
 
 def check_emulator_loop(key: str, op: str, value: float, label: str) -> Check:
-    """A figure of the emulator's loop (its summary's ``loop``, absent = 0) compared with ``value``."""
+    """A figure of the emulator's loop (its summary's ``loop``; absent from it = 0) compared with ``value``; fails
+    without a summary."""
     def check(run: Run) -> CheckResult:
         seen = _value(run.emulator, ("loop", key))
+        if seen is None:
+            return CheckResult(False, f"emulator {label}: not reported")
         return CheckResult(_OPS[op](seen, value), f"emulator {label} {seen:g}")
     return check
 
