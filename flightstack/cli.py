@@ -464,7 +464,13 @@ def _cmd_faults(args: argparse.Namespace) -> int:
     if args.seeds < 1:
         print("flightstack faults: --seeds must be at least 1", file=sys.stderr)
         return 2
-    results = scenarios.run_scenarios(chosen, args.out, lockstep=args.lockstep, seeds=args.seeds, on_result=report)
+    if args.rejudge:
+        results = [r for r in (scenarios.rejudge_scenario(s, args.out) for s in chosen) if r is not None]
+        for result in results:
+            report(result)
+    else:
+        results = scenarios.run_scenarios(chosen, args.out, lockstep=args.lockstep, seeds=args.seeds,
+                                          on_result=report)
     if args.doc is not None:
         scenarios.write_report(args.doc, args.out)
         print(f"wrote {args.doc}")
@@ -763,6 +769,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lockstep", action="store_true",
                    help="fly the rows whose faults act on simulated time in lockstep (the others in real time)")
     p.add_argument("--seeds", type=int, default=1, metavar="K", help="fly every row K times, seeds 0..K-1")
+    p.add_argument("--rejudge", action="store_true",
+                   help="fly nothing: judge the runs already in --out again with the current checks")
     p.add_argument("--list", action="store_true", help="list the scenarios and exit")
     p.set_defaults(func=_cmd_faults)
     return parser

@@ -623,3 +623,22 @@ def test_lockstep_takes_the_faults_on_simulated_time_and_refuses_the_wall_clock_
     with pytest.raises(ConfigError, match="wall clock"):
         fly(FlyConfig(mission_path=PASS_MISSION, out_dir=tmp_path / "run", lockstep=True,
                       faults=(FaultSpec.parse("neighbours:loss=0.3"),)))
+
+
+def test_rejudging_reads_the_run_folders_again_and_keeps_the_runs_commit(mission, tmp_path):
+    from flightstack.faults.scenarios import rejudge_scenario
+
+    baseline = _scenario("baseline")
+    row = tmp_path / "baseline"
+    for seed in (0, 1):
+        _synthetic_run(row / f"seed{seed}", mission)
+    _update_json(row / "seed1" / "summary.json", processes={"v0": 1, "v1": 0, "emulator": 0})
+    (row / "verdict.json").write_text(json.dumps({
+        "name": "baseline", "passed": True, "happened": "old", "failures": [], "details": {}, "lockstep": True,
+        "runs": [{"seed": 0, "passed": True, "failures": []}, {"seed": 1, "passed": True, "failures": []}],
+        "passed_runs": 2, "commit": "abc1234", "load_avg": [0.1, 0.1], "wall_s": 10.0}))
+    result = rejudge_scenario(baseline, tmp_path)
+    assert result is not None and not result["passed"] and result["passed_runs"] == 1
+    assert result["runs"][1]["failures"] == ["v0 exited 1 (expected 0)"] and result["commit"] == "abc1234"
+    assert json.loads((row / "verdict.json").read_text())["judged_by"] == result["judged_by"]
+    assert rejudge_scenario(_scenario("qp-failure"), tmp_path) is None  # never flown

@@ -315,6 +315,20 @@ def check_emulator_counter(vehicle_id: int, key: str, op: str, value: float, lab
     return check
 
 
+def check_counter_covers_emulator(vehicle_id: int, path: Sequence[str], emulator_key: str, label: str) -> Check:
+    """The vehicle's ``onboard.json`` counter at ``path`` is at least the emulator's counter ``emulator_key`` of
+    the vehicle, which must be positive: e.g. every frame the emulator displaced was gated (how many frames a fault
+    window holds depends on where the frames fall in it)."""
+    def check(run: Run) -> CheckResult:
+        name = vehicle_name(vehicle_id)
+        seen = _value(run.onboard.get(vehicle_id), path)
+        made = _value(run.emulator, ("vehicle_counters", name, emulator_key))
+        if seen is None or made is None:
+            return CheckResult(False, f"{name} {label}: not reported")
+        return CheckResult(made > 0 and seen >= made, f"{name} {label} {seen:g} of {made:g}")
+    return check
+
+
 def check_emulator_loop(key: str, op: str, value: float, label: str) -> Check:
     """A figure of the emulator's loop (its summary's ``loop``; absent from it = 0) compared with ``value``; fails
     without a summary."""

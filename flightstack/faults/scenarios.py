@@ -187,11 +187,12 @@ SCENARIOS: tuple[Scenario, ...] = (
                       checks=(j.check_phase(0, "failsafe"),
                               j.check_mode(0, PX4_MAIN_AUTO, PX4_AUTO_LAND, "AUTO.LAND")))),
     Scenario(
-        "mocap-outlier-2m", "mocap", "v0's mocap position jumps 2 m along x for 0.1 s (10 frames), as the vehicles "
-        "pass.", ("mocap-outlier:vehicle=0,at_s=8,for_s=0.1,offset_m=2",),
-        "The EKF's chi-square gate rejects the 10 outliers (none is forwarded to PX4 as vision); the estimate and "
+        "mocap-outlier-2m", "mocap", "v0's mocap position jumps 2 m along x for 0.1 s (about 10 frames), as the "
+        "vehicles pass.", ("mocap-outlier:vehicle=0,at_s=8,for_s=0.1,offset_m=2",),
+        "The EKF's chi-square gate rejects every outlier (none is forwarded to PX4 as vision); the estimate and "
         "the flight are unaffected. " + _NORMAL,
-        _nominal(j.check_counter(0, ("estimator_counters", "gated"), ">=", 10, "mocap samples gated"),
+        _nominal(j.check_counter_covers_emulator(0, ("estimator_counters", "gated"), "fault_mocap-outlier_frames",
+                                                 "mocap samples gated, of the frames displaced"),
                  j.check_phase(0, "failsafe", present=False))),
     Scenario(
         "mocap-frozen", "mocap", "v0's mocap frames keep coming for 1 s with the time stamp of the first one (a stuck "
@@ -386,6 +387,30 @@ def run_scenario(scenario: Scenario, out_dir: str | os.PathLike[str], *, lockste
     return result
 
 
+def rejudge_scenario(scenario: Scenario, out_dir: str | os.PathLike[str]) -> dict[str, Any] | None:
+    """Judge the runs already in ``OUT/<name>/`` again with the current checks (a run is judged from its folder
+    alone); the verdict keeps the runs' ``commit`` and adds ``judged_by``. ``None`` when the row has no verdict.
+    """
+    run_dir = Path(out_dir) / scenario.name
+    path = run_dir / "verdict.json"
+    if not path.exists():
+        return None
+    old = json.loads(path.read_text())
+    mission = load_mission(MISSIONS_DIR / scenario.mission)
+    faults = parse_faults(scenario.faults)
+    seeds = [int(r["seed"]) for r in old.get("runs") or [{"seed": 0}]]
+    folders = [run_dir / f"seed{seed}" for seed in seeds] if len(seeds) > 1 else [run_dir]
+    verdicts = [j.judge(j.Run(folder, mission), scenario.expect, faults) for folder in folders]
+    shown = next((v for v in verdicts if not v.passed), verdicts[0])
+    result = {**old, "passed": all(v.passed for v in verdicts), "happened": shown.happened,
+              "failures": shown.failures, "details": shown.details,
+              "runs": [{"seed": seed, "passed": v.passed, "failures": v.failures}
+                       for seed, v in zip(seeds, verdicts, strict=True)],
+              "passed_runs": sum(1 for v in verdicts if v.passed), "judged_by": _commit()}
+    path.write_text(json.dumps(result, indent=2, default=str) + "\n")
+    return result
+
+
 def run_scenarios(scenarios: Sequence[Scenario], out_dir: str | os.PathLike[str], *, lockstep: bool = False,
                   seeds: int = 1, on_result: Callable[[dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
     """Run scenarios one after the other (see :func:`run_scenario`); ``on_result`` is called after each."""
@@ -438,6 +463,7 @@ def write_report(path: str | os.PathLike[str], out_dir: str | os.PathLike[str]) 
     any_lockstep = any(v.get("lockstep") for v in verdicts.values())
     seeds = max((len(v.get("runs") or [{}]) for v in verdicts.values() if v.get("lockstep")), default=1)
     commits = sorted({str(v["commit"]) for v in verdicts.values() if v.get("commit")})
+    judges = sorted({str(v["judged_by"]) for v in verdicts.values() if v.get("judged_by")})
     loads = [x for v in verdicts.values() for x in v.get("load_avg", [])]
     wall = sum(float(v.get("wall_s") or 0.0) for v in verdicts.values())
     lines = [
@@ -462,7 +488,8 @@ def write_report(path: str | os.PathLike[str], out_dir: str | os.PathLike[str]) 
            "time, as many runs as their result says." if any_lockstep else
            "Every row flew in real time, as many runs as its result says (one unless it says otherwise)."),
         "",
-        "Code: " + (", ".join(f"commit {c}" for c in commits) if commits else "commit not recorded") + ".",
+        "Code: " + (", ".join(f"commit {c}" for c in commits) if commits else "commit not recorded")
+        + (f"; judged by commit {', '.join(judges)}" if judges else "") + ".",
         "",
         "Missions: two vehicles pass each other, there and back, on lanes 1.8 m apart (`missions/faults_pass.yaml`, "
         "the default) or 1.2 m apart (`missions/faults_close.yaml`, where each one's barrier to the other is active "
