@@ -642,3 +642,16 @@ def test_rejudging_reads_the_run_folders_again_and_keeps_the_runs_commit(mission
     assert result["runs"][1]["failures"] == ["v0 exited 1 (expected 0)"] and result["commit"] == "abc1234"
     assert json.loads((row / "verdict.json").read_text())["judged_by"] == result["judged_by"]
     assert rejudge_scenario(_scenario("qp-failure"), tmp_path) is None  # never flown
+
+
+def test_a_hard_landing_or_a_slow_real_time_loop_fails_a_run_unless_the_row_expects_it(mission, tmp_path):
+    root = _synthetic_run(tmp_path, mission)
+    _update_json(root / "emulator" / "summary.json",
+                 hard_landings=[{"t_s": 9.0, "vehicle": "v0", "speed_m_s": 5.0, "tilt_rad": 0.1}])
+    _update_json(root / "vehicle1" / "onboard.json", achieved_rate_hz=61.0)
+    failures = j.judge(j.Run(root, mission), j.Expectation(), ()).failures
+    assert failures == ["v0 hit the floor at 5.0 m/s (no hard landing expected)",
+                        "v1 loop 61 Hz (expected at least 80)"]
+    assert j.judge(j.Run(root, mission), j.Expectation(hard_landings=("v0",), min_loop_hz=None), ()).passed
+    _update_json(root / "vehicle1" / "onboard.json", lockstep=True)  # ticks on the world's clock: not judged
+    assert j.judge(j.Run(root, mission), j.Expectation(hard_landings=("v0",)), ()).passed

@@ -705,7 +705,8 @@ class Emulator:
                                           "vision_fused": v.autopilot.vision.fused,
                                           "vision_rejected": dict(v.autopilot.vision.rejected)}
                                  for v in self.vehicles},
-            "config": {"speedup": self.config.speedup, "require_vision": self.config.require_vision,
+            "config": {"speedup": self.config.speedup, "lockstep": self.config.lockstep,
+                       "require_vision": self.config.require_vision,
                        "legacy_actuator": self.config.legacy_actuator, "seed": self.config.seed,
                        "mocap": asdict(self.config.mocap)},
         }

@@ -283,6 +283,11 @@ def fault_evidence(run: Run, spec: FaultSpec) -> str | None:
 # ---------------------------------------------------------------------------------------------------------- checks
 
 
+#: Lowest achieved rate of a real-time onboard loop a run passes with, Hz (the loops run at 100 Hz; one busy core
+#: beside a flight costs them a few hertz).
+MIN_LOOP_HZ = 80.0
+
+
 def _value(data: Mapping[str, Any] | None, path: Sequence[str]) -> float | None:
     """The number at ``path``: a key missing from a counter table that is there reads as 0 (the counters hold only
     what happened), a table that is not there (no summary, no such section) as ``None``."""
@@ -463,6 +468,12 @@ class Expectation:
     max_violations : int or None
         Most barrier violations allowed (``None``: reported, not judged).
     max_collisions : int
+    hard_landings : tuple of str
+        Vehicles that may hit the floor faster than a landing should (``HARD_LANDING_M_S``); any other's hard
+        landing fails the run.
+    min_loop_hz : float or None
+        Lowest achieved rate of every onboard loop in a real-time run that was not killed, Hz (``None``: not
+        judged); lockstep runs tick on the world's clock and are not judged on it.
     checks : tuple of callables
         The scenario's own checks.
     """
@@ -473,6 +484,8 @@ class Expectation:
     killed: tuple[str, ...] = ()
     max_violations: int | None = 0
     max_collisions: int = 0
+    hard_landings: tuple[str, ...] = ()
+    min_loop_hz: float | None = MIN_LOOP_HZ
     checks: tuple[Check, ...] = ()
 
 
@@ -547,6 +560,17 @@ def judge(run: Run, expect: Expectation, faults: Sequence[FaultSpec]) -> Verdict
             if reason not in allowed:
                 failures.append(f"{name} ended '{reason}' (expected {' or '.join(allowed)})")
     parts.append(", ".join(ended))
+    for impact in (run.emulator or {}).get("hard_landings", []):
+        if impact.get("vehicle") not in expect.hard_landings:
+            failures.append(f"{impact.get('vehicle')} hit the floor at {abs(float(impact.get('speed_m_s', 0.0))):.1f} "
+                            "m/s (no hard landing expected)")
+    if expect.min_loop_hz is not None:
+        for entry in run.mission.vehicles:
+            name, onboard = vehicle_name(entry.id), run.onboard.get(entry.id) or {}
+            rate = onboard.get("achieved_rate_hz")
+            if name not in expect.killed and not onboard.get("lockstep") and rate is not None \
+                    and rate < expect.min_loop_hz:
+                failures.append(f"{name} loop {rate:.0f} Hz (expected at least {expect.min_loop_hz:g})")
     problems = log_problems(run, expect.killed)
     parts.append("logs complete" if not problems else "logs: " + "; ".join(problems))
     failures += problems
@@ -569,7 +593,8 @@ def judge(run: Run, expect: Expectation, faults: Sequence[FaultSpec]) -> Verdict
             failures.append(result.text)
     loop = (run.emulator or {}).get("loop") or {}
     rtf = loop.get("real_time_factor")
-    if rtf is not None and rtf < 0.98:
+    lockstep = bool(((run.emulator or {}).get("config") or {}).get("lockstep"))
+    if rtf is not None and rtf < 0.98 and not lockstep:
         parts.append(f"emulator real-time factor {rtf:.2f} ({loop.get('slips', 0)} slips: the machine was loaded)")
     details = {"violations": violations, "collisions": collisions, "min_margin_m": margin, "legs": legs,
                "processes": processes, "log_problems": problems, "real_time_factor": rtf}

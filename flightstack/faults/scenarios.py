@@ -250,7 +250,7 @@ SCENARIOS: tuple[Scenario, ...] = (
         "motors off, back disarmed with its clock restarted).", ("reboot:vehicle=0,at_s=8,for_s=2",),
         "v0 falls (nothing onboard can prevent it; a hard landing). When the autopilot is back, disarmed, the stack "
         "stops commanding and never re-arms; it exits 1. v1 flies on. No collision between vehicles.",
-        j.Expectation(exits={"v0": 1}, reasons={"v0": _LANDED_AFTER_RELEASE}, legs={"v0": 0},
+        j.Expectation(exits={"v0": 1}, reasons={"v0": _LANDED_AFTER_RELEASE}, legs={"v0": 0}, hard_landings=("v0",),
                       checks=(j.check_hard_landing(0, True), j.check_stopped_commanding(0, ("released", "landed"))))),
     Scenario(
         "autopilot-reboot-preflight", "PX4 link", "v0's autopilot reboots on the ground 0.5 s after it first spoke "
