@@ -337,7 +337,10 @@ class Onboard:
     def _open(self, config: OnboardConfig) -> None:
         system_id = self.entry.id + 1
         codec = MavlinkCodec(system_id, mav.MAV_COMP_ID_ONBOARD_COMPUTER)
-        link = MavlinkLink(config.px4, codec, tlog=TlogWriter(self.out_dir / "px4.tlog"))
+        # In lockstep the records carry the loop's clock, like its table; in real time the wall clock.
+        self._now_s = time.time()  # the loop's clock at its last tick
+        clock_us = (lambda: round(self._now_s * 1e6)) if config.lockstep else None
+        link = MavlinkLink(config.px4, codec, tlog=TlogWriter(self.out_dir / "px4.tlog", clock_us=clock_us))
         self.px4 = Px4Link(link, target_system=system_id, on_imu=self._on_imu)
         self._opened.append(self.px4)
         self.offboard = OffboardStateMachine(self.px4, config.offboard)

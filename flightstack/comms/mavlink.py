@@ -29,6 +29,7 @@ import socket
 import struct
 import time
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -393,10 +394,14 @@ class TlogWriter:
     ----------
     path : str or Path
         The file (created, truncated).
+    clock_us : callable, optional
+        The clock of the records written without a stamp, Unix us (default the wall clock; a lockstep process
+        gives its own).
     """
 
-    def __init__(self, path: str | os.PathLike[str]) -> None:
+    def __init__(self, path: str | os.PathLike[str], clock_us: Callable[[], int] | None = None) -> None:
         self.path = Path(path)
+        self.clock_us = clock_us or unix_time_us
         try:
             self._file = self.path.open("wb", buffering=1 << 16)
         except OSError as exc:
@@ -404,10 +409,10 @@ class TlogWriter:
         self.packets = 0
 
     def write(self, packet: bytes, t_unix_us: int | None = None) -> None:
-        """Append one packet (or a datagram of packets) stamped ``t_unix_us`` (default now)."""
+        """Append one packet (or a datagram of packets) stamped ``t_unix_us`` (default now on :attr:`clock_us`)."""
         if self._file.closed:
             return
-        stamp = unix_time_us() if t_unix_us is None else int(t_unix_us)
+        stamp = self.clock_us() if t_unix_us is None else int(t_unix_us)
         self._file.write(struct.pack(">Q", stamp) + bytes(packet))
         self.packets += 1
 
