@@ -145,6 +145,15 @@ def test_a_jump_the_imu_did_not_feel_is_refused_and_the_estimate_ages_until_the_
     assert est.estimate(T0 + 1.8).health == "ok"
 
 
+def test_a_small_persistent_disagreement_is_the_filters_drift_and_reinitializes(hovering: Estimator) -> None:
+    """20 cm is no other vehicle (those are a safety distance away): the filter drifted, it re-initializes."""
+    est = hovering
+    verdicts = feed(est, hover_events(T0 + 1.0, T0 + 1.6, POS + np.array([0.2, 0.0, 0.0]), seed=4))
+    assert verdicts[0] == MocapVerdict.GATED and MocapVerdict.REINITIALIZED in verdicts
+    assert est.counters["reinit_refused"] == 0
+    assert est.estimate(T0 + 1.6).health == "ok"
+
+
 @pytest.mark.parametrize("imu", [True, False])
 def test_a_jump_after_a_dropout_or_without_imu_reinitializes_from_mocap(imu: bool,
                                                                          caplog: pytest.LogCaptureFixture) -> None:

@@ -29,11 +29,12 @@ Measurements: mocap position (``H`` = identity on ``dp``) and attitude, whose re
 ``log(q^* ⊗ q_mocap)`` (identity on ``dtheta``). Each of the two innovations must pass a chi-square gate
 (``gate_probability``, 3 degrees of freedom each, on ``H P H^T + R``); a rejected sample is counted ``gated``. If
 every sample is gated for ``reinit_after_s``, two cases differ. When mocap was being fused up to the first gated
-sample (within ``dropout_after_s``) and the IMU drives the filter, the jump is one the IMU did not feel: mocap is
-wrong (a mislabelled or swapped rigid body), the re-initialization is refused (counted ``reinit_refused``, logged as
-an error) and the estimate ages into ``"dropout"`` and ``"lost"`` while the samples stay gated; the true pose, when
-it comes back, passes the gate again. Otherwise (after a dropout, or without IMU) the vehicle really is elsewhere
-or the filter diverged: the filter re-initializes from mocap (velocity from the last two gated samples) and logs a
+sample (within ``dropout_after_s``), the IMU drives the filter and the position jumped by ``wrong_pose_jump_m`` or
+more, the jump is one the IMU did not feel: mocap is wrong (a mislabelled or swapped rigid body), the
+re-initialization is refused (counted ``reinit_refused``, logged as an error) and the estimate ages into
+``"dropout"`` and ``"lost"`` while the samples stay gated; the true pose, when it comes back, passes the gate again.
+Otherwise (after a dropout, without IMU, or a small persistent disagreement: the filter's own drift at a touchdown
+or in a hard manoeuvre) the filter re-initializes from mocap (velocity from the last two gated samples) and logs a
 warning.
 
 Latency: the filter keeps ``history_s`` of events (IMU samples and fused mocap samples), each with the filter state
@@ -116,6 +117,10 @@ class EstimatorConfig:
     reinit_after_s : float
         Re-initialize from mocap when every sample is gated for this long, s (refused when the jump follows fused
         samples and the IMU did not feel it: see the module notes).
+    wrong_pose_jump_m : float
+        Smallest position innovation that counts as a jump the IMU did not feel, m: a mislabelled body is another
+        vehicle, at least a safety distance away; a smaller persistent disagreement is the filter's own drift (a
+        touchdown, a hard manoeuvre) and re-initializes.
     init_samples : int
         Fused samples after a (re-)initialization before the health is ``"ok"``.
     max_prediction_s : float
@@ -147,6 +152,7 @@ class EstimatorConfig:
     mocap_att_std_rad: float = 0.006
     gate_probability: float = 0.999999
     reinit_after_s: float = 0.3
+    wrong_pose_jump_m: float = 0.3
     init_samples: int = 5
     max_prediction_s: float = 1.0
     quat_norm_tolerance: float = 0.01
@@ -563,7 +569,8 @@ class Estimator:
         cfg = self.config
         imu_driven = self._events[-1].node.mode == MODE_IMU and self._imu_u is not None \
             and abs(t_s - self._imu_t_s) <= cfg.imu_timeout_s
-        if imu_driven and first - self._last_capture_s <= cfg.dropout_after_s:
+        if imu_driven and first - self._last_capture_s <= cfg.dropout_after_s \
+                and float(np.linalg.norm(residual[0:3])) >= cfg.wrong_pose_jump_m:
             self._refused_streak = True
             self.counters["reinit_refused"] += 1
             log.error("every mocap sample gated for %.2f s right after fused ones (last innovation %.3f m, %.3f rad), "
