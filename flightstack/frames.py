@@ -71,14 +71,24 @@ def quat_conjugate(q_wxyz: ArrayLike) -> Array:
     return q
 
 
+def _unit_w_positive(w: float, x: float, y: float, z: float) -> tuple[float, float, float, float]:
+    """:func:`quat_normalize` of one quaternion in plain floats."""
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    n = -n if w < 0.0 else n
+    return w / n, x / n, y / n, z / n
+
+
+def _ned_frd_of_enu_flu(w: float, x: float, y: float, z: float) -> tuple[float, float, float, float]:
+    """:func:`quat_enu_flu_to_ned_frd` of one quaternion in plain floats: the two products written out,
+    ``(w, x, y, z) -> sqrt(1/2) (-(w + z), -(x + y), y - x, z - w)``, normalized."""
+    return _unit_w_positive(-(w + z), -(x + y), y - x, z - w)
+
+
 def quat_normalize(q_wxyz: ArrayLike) -> Array:
     """Unit quaternion with non-negative ``w`` (one representative of ``±q``), shape (..., 4)."""
     q = np.asarray(q_wxyz, dtype=float)
     if q.ndim == 1:  # the common case in the loops: plain floats avoid NumPy's overhead
-        w, x, y, z = q.tolist()
-        n = math.sqrt(w * w + x * x + y * y + z * z)
-        n = -n if w < 0.0 else n
-        return np.array([w / n, x / n, y / n, z / n])
+        return np.array(_unit_w_positive(*q.tolist()))
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     return np.where(q[..., :1] < 0.0, -q, q)
 
@@ -220,9 +230,8 @@ def flu_to_frd(vec_flu: ArrayLike) -> Array:
 def quat_enu_flu_to_ned_frd(q_enu_flu_wxyz: ArrayLike) -> Array:
     """Attitude FLU->ENU into attitude FRD->NED: ``q_ned_frd = q_ned_enu ⊗ q_enu_flu ⊗ q_flu_frd``; shape (..., 4)."""
     q = np.asarray(q_enu_flu_wxyz, dtype=float)
-    if q.ndim == 1:  # the two products written out: (w, x, y, z) -> sqrt(1/2) (-(w + z), -(x + y), y - x, z - w)
-        w, x, y, z = q.tolist()
-        return quat_normalize([-(w + z), -(x + y), y - x, z - w])
+    if q.ndim == 1:
+        return np.array(_ned_frd_of_enu_flu(*q.tolist()))
     return quat_normalize(quat_multiply(Q_NED_FROM_ENU, quat_multiply(q, Q_FLU_FROM_FRD)))
 
 
@@ -240,10 +249,7 @@ def state_enu_flu_to_ned_frd(state: ArrayLike) -> tuple[tuple[float, ...], ...]:
     rates_frd : tuple of 3 float
     """
     px, py, pz, vx, vy, vz, w, x, y, z, p, q, r = (float(c) for c in state)
-    qw, qx, qy, qz = -(w + z), -(x + y), y - x, z - w
-    n = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
-    n = -n if qw < 0.0 else n
-    return (py, px, -pz), (vy, vx, -vz), (qw / n, qx / n, qy / n, qz / n), (p, -q, -r)
+    return (py, px, -pz), (vy, vx, -vz), _ned_frd_of_enu_flu(w, x, y, z), (p, -q, -r)
 
 
 def quat_ned_frd_to_enu_flu(q_ned_frd_wxyz: ArrayLike) -> Array:

@@ -15,6 +15,7 @@ for ``T`` seconds, start -> goal for even ``k`` and goal -> start for odd ``k``;
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -31,6 +32,15 @@ def _point(name: str, value: ArrayLike) -> NDArray[np.float64]:
         raise ValueError(f"{name} must be 3 finite coordinates (ENU, m), got {value!r}")
     arr.setflags(write=False)
     return arr
+
+
+def _minimum_jerk(tau: Any) -> tuple[Any, Any, Any]:
+    """The minimum-jerk profile ``s(tau) = 10 tau^3 - 15 tau^4 + 6 tau^5`` and its first two derivatives in ``tau``
+    (floats or arrays alike)."""
+    tau2 = tau * tau
+    return (tau2 * tau * (10.0 + tau * (-15.0 + 6.0 * tau)),
+            30.0 * tau2 * (1.0 + tau * (-2.0 + tau)),  # 30 tau^2 (1 - tau)^2
+            60.0 * tau * (1.0 + tau * (-3.0 + 2.0 * tau)))  # 60 tau (1 - tau)(1 - 2 tau)
 
 
 class MinimumJerkReference:
@@ -177,10 +187,7 @@ class MinimumJerkReference:
             tau = np.clip(local * self._inv_t, 0.0, 1.0)
         else:
             tau = np.ones_like(local)
-        tau2 = tau * tau
-        s = tau2 * tau * (10.0 + tau * (-15.0 + 6.0 * tau))
-        ds = 30.0 * tau2 * (1.0 + tau * (-2.0 + tau))  # 30 tau^2 (1 - tau)^2
-        dds = 60.0 * tau * (1.0 + tau * (-3.0 + 2.0 * tau))  # 60 tau (1 - tau)(1 - 2 tau)
+        s, ds, dds = _minimum_jerk(tau)
         parity = k & 1
         base = self._base_m[parity]
         delta = self._delta_m[parity]
@@ -196,10 +203,7 @@ class MinimumJerkReference:
         rel = max(t_s - self.start_time_s, 0.0)
         k = min(math.floor(rel / self._period_s), self.legs - 1) if self._period_s > 0.0 else self.legs - 1
         tau = min(max((rel - k * self._period_s) * self._inv_t, 0.0), 1.0) if self.leg_duration_s > 0.0 else 1.0
-        tau2 = tau * tau
-        s = tau2 * tau * (10.0 + tau * (-15.0 + 6.0 * tau))
-        ds = 30.0 * tau2 * (1.0 + tau * (-2.0 + tau))
-        dds = 60.0 * tau * (1.0 + tau * (-3.0 + 2.0 * tau))
+        s, ds, dds = _minimum_jerk(tau)
         base, delta = self._base_m[k & 1], self._delta_m[k & 1]
         return ((base + s * delta)[None, :], (ds * self._inv_t * delta)[None, :],
                 (dds * self._inv_t2 * delta)[None, :])

@@ -26,7 +26,7 @@ import os
 import shutil
 import subprocess
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -367,7 +367,7 @@ def run_scenario(scenario: Scenario, out_dir: str | os.PathLike[str], *, lockste
         shutil.rmtree(run_dir)
     load_before = os.getloadavg()[0]
     start = time.time()
-    runs, verdicts = [], []
+    verdicts = []
     for seed in range(seeds):
         folder = run_dir / f"seed{seed}" if seeds > 1 else run_dir
         log.warning("fault scenario %s (seed %d%s): %s", scenario.name, seed, ", lockstep" if in_lockstep else "",
@@ -375,16 +375,23 @@ def run_scenario(scenario: Scenario, out_dir: str | os.PathLike[str], *, lockste
         fly(FlyConfig(mission_path=mission_path, out_dir=folder, faults=faults, seed=seed, lockstep=in_lockstep))
         verdict = j.judge(j.Run(folder, mission), scenario.expect, faults)
         verdicts.append(verdict)
-        runs.append({"seed": seed, "passed": verdict.passed, "failures": verdict.failures})
-    shown = next((v for v in verdicts if not v.passed), verdicts[0])
-    result = {"name": scenario.name, "passed": all(v.passed for v in verdicts), "happened": shown.happened,
-              "failures": shown.failures, "details": shown.details, "runs": runs,
-              "passed_runs": sum(1 for v in verdicts if v.passed), "lockstep": in_lockstep, "commit": _commit(),
+    result = {"name": scenario.name, **_tally(range(seeds), verdicts), "lockstep": in_lockstep, "commit": _commit(),
               "load_avg": [round(load_before, 2), round(os.getloadavg()[0], 2)],
               "wall_s": round(time.time() - start, 1)}
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "verdict.json").write_text(json.dumps(result, indent=2, default=str) + "\n")
     return result
+
+
+def _tally(seeds: Iterable[int], verdicts: Sequence[j.Verdict]) -> dict[str, Any]:
+    """The verdict fields of a row's runs: passed (every run), what the first failed run (else the first) showed,
+    each run's outcome, the passes."""
+    shown = next((v for v in verdicts if not v.passed), verdicts[0])
+    return {"passed": all(v.passed for v in verdicts), "happened": shown.happened, "failures": shown.failures,
+            "details": shown.details,
+            "runs": [{"seed": seed, "passed": v.passed, "failures": v.failures}
+                     for seed, v in zip(seeds, verdicts, strict=True)],
+            "passed_runs": sum(1 for v in verdicts if v.passed)}
 
 
 def rejudge_scenario(scenario: Scenario, out_dir: str | os.PathLike[str]) -> dict[str, Any] | None:
@@ -401,12 +408,7 @@ def rejudge_scenario(scenario: Scenario, out_dir: str | os.PathLike[str]) -> dic
     seeds = [int(r["seed"]) for r in old.get("runs") or [{"seed": 0}]]
     folders = [run_dir / f"seed{seed}" for seed in seeds] if len(seeds) > 1 else [run_dir]
     verdicts = [j.judge(j.Run(folder, mission), scenario.expect, faults) for folder in folders]
-    shown = next((v for v in verdicts if not v.passed), verdicts[0])
-    result = {**old, "passed": all(v.passed for v in verdicts), "happened": shown.happened,
-              "failures": shown.failures, "details": shown.details,
-              "runs": [{"seed": seed, "passed": v.passed, "failures": v.failures}
-                       for seed, v in zip(seeds, verdicts, strict=True)],
-              "passed_runs": sum(1 for v in verdicts if v.passed), "judged_by": _commit()}
+    result = {**old, **_tally(seeds, verdicts), "judged_by": _commit()}
     path.write_text(json.dumps(result, indent=2, default=str) + "\n")
     return result
 
