@@ -1,26 +1,16 @@
 """The paper's decentralized ECBF-NMPC, solved by safeguarded SQP on a condensed problem.
 
-Optimal control problem (one vehicle, horizon ``N`` intervals of ``dt``; paper section IV-B):
-
-- decision variables: the motor thrusts ``U = [u_0 ... u_{N-1}]`` (4 N), piecewise constant; the states follow by
-  integrating the full rigid-body model (:mod:`flightstack.model.quadrotor`) with RK4 from the measured state
-  (single shooting, so the QP has only 4 N primal variables plus slacks);
-- cost: ``sum_k |x_k - x*_k|_Q^2 + |u_k - u*_k|_R^2`` with a terminal weight, ``x*`` from the minimum-jerk reference
-  (position, velocity, the flat attitude of the reference acceleration) and ``u*`` its flat thrust;
-- constraints: motor thrusts, tilt, body rates and the arena (floor, walls, ceiling) are hard (the flight envelope
-  in which the model holds); the speed limit ``|v_k| <= v_max`` has one slack (and is linearized along a direction,
-  see :meth:`EcbfNmpc._speed_rows`); one ECBF ``G_jk >= 0`` per detected neighbour ``j`` at the nodes
-  ``k = 1 .. N-1``, and with ``controller.ecbf_first_node`` (the paper's form) also at node 0, the measured state
-  under the applied input, where ``G`` is linear in the input; with the true or the paper's conservative relative
-  velocity and constant-velocity neighbours (:mod:`flightstack.control.ecbf`), softened by one slack per
-  neighbour. The slacks carry exact L1 penalties: the
-  solution equals the hard-constrained one whenever that is feasible.
+The optimal control problem (paper section IV-B) and its generated C functions are in
+:mod:`flightstack.control.ocp`: motor thrusts as the decision variables over ``N`` intervals, single shooting
+through the full rigid-body model, hard motor-thrust, tilt, body-rate and arena limits, a softened speed limit and
+one softened ECBF per detected neighbour at the ECBF nodes (``k = 1 .. N-1``, and with
+``controller.ecbf_first_node`` (the paper's form) also node 0, the measured state under the applied input). The
+slacks carry exact L1 penalties: the solution equals the hard-constrained one whenever that is feasible.
 
 Neighbours enter through a fixed number of constraint slots (``max_constraints``), so the compiled problem never
-changes: the C code evaluates every slot and only the rows of occupied slots are handed to the QP.
+changes: only the rows of occupied slots are handed to the QP.
 
-Solution strategy (the speed/safety trade-off of ``shared/notes/nmpc_solver_notes.md``): a *trust-region real-time
-iteration*.
+Solution strategy: a *trust-region real-time iteration*.
 
 1. Gauss-Newton SQP on the condensed problem, warm-started from the previous solution shifted by the elapsed time;
    the dense QP (4 N thrust steps plus one slack per neighbour and one for the speed limit) is solved by DAQP, a
@@ -29,14 +19,14 @@ iteration*.
 2. Without neighbours in range this is a plain real-time iteration: one linearization, one QP, one full step.
    With neighbours in range every step is checked against the *exact nonlinear* ECBF. A quadrotor's position is a
    strongly nonlinear function of its motor thrusts over one second (thrust differences act through the attitude),
-   so a full QP step can promise barrier satisfaction that the rollout does not deliver; this is what cost the
-   one-iteration RTI prototypes up to 0.7 m of the safety distance. Each step is therefore confined to a trust
-   region on the thrust change and applied only if the exact-penalty (L1) merit of the rolled-out plan falls by a
-   fair share of what the QP predicted. A rejected step first gets a second-order correction (the QP once more,
-   its bounds shifted by the overshoot the rollout showed: steps that meet a limit in the QP overshoot it
-   slightly and would be rejected at any radius); if that fails too, the previous plan (shifted) is kept and the
-   region shrinks, which carries over to the next control step. Because the QP minimizes a model of that same merit (an
-   Sl1QP method), steps are accepted whenever the linearization is trustworthy. By default a control step runs one
+   so a full QP step can promise barrier satisfaction that the rollout does not deliver; a one-iteration RTI
+   loses up to 0.7 m of the safety distance this way. Each step is therefore confined to a trust region on the
+   thrust change and applied only if the exact-penalty (L1) merit of the rolled-out plan falls by a fair share of
+   what the QP predicted. A rejected step first gets a second-order correction (the QP once more, its bounds
+   shifted by the overshoot the rollout showed: steps that meet a limit in the QP overshoot it slightly and would
+   be rejected at any radius); if that fails too, the previous plan (shifted) is kept and the region shrinks,
+   which carries over to the next control step. Because the QP minimizes a model of that same merit (an Sl1QP
+   method), steps are accepted whenever the linearization is trustworthy. By default a control step runs one
    such iteration when its result keeps the promises of the QP and a second one otherwise
    (``max_sqp_iterations = 2``).
 3. Outside the flight envelope (tilt or body rates well beyond their limits) the linearization is not trusted:
@@ -44,31 +34,35 @@ iteration*.
 4. A QP failure or a non-finite state never raises: the previous plan (shifted) is reused while it is fresh, and
    after that the braking controller takes over; the step is reported as infeasible.
 
-Measured with ``flightstack bench nmpc`` (the notes' squeeze scene): see the closing notes of the core issue and
-``tools/bench_acados.py`` for the side-by-side comparison.
+Timed with ``flightstack bench nmpc``; ``tools/bench_acados.py`` runs acados on the same problem beside it.
 """
 
 from __future__ import annotations
 
-import functools
 import logging
 import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import TYPE_CHECKING, Protocol
 
 import daqp
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from flightstack.control import ecbf
-from flightstack.control.codegen import build_function, source_digest
 from flightstack.control.deadlock import StuckDetector, right_hand_offset, side_step_goal
 from flightstack.control.fallback import BrakingController, Hazards
+from flightstack.control.ocp import (
+    ECBF_PENALTY,
+    INF,
+    LIMIT_PENALTY,
+    SLOT_PARAMS,
+    CondensedOcp,
+    Linearization,
+    Plan,
+    ecbf_node_weights,
+)
 from flightstack.model import quadrotor
-from flightstack.model.flatness import flat_attitude
 
 log = logging.getLogger(__name__)
 
@@ -77,19 +71,6 @@ if TYPE_CHECKING:
 
 Array = NDArray[np.float64]
 
-#: RK4 steps per shooting interval (one step over 0.1 s keeps rotations at 6 rad/s accurate to ~1e-3).
-RK4_SUBSTEPS = 1
-#: Bump when the generated functions change so cached compiled code is rebuilt.
-FORMULATION_VERSION = "condensed-ss-v13"
-#: Slot parameters: other entity's position (3), velocity (3), required distance D (1).
-SLOT_PARAMS = 7
-#: Exact (L1) penalties of the slack variables, which are shared by the merit function so that the QP minimizes a
-#: model of the merit (an Sl1QP method): per m^2 of ECBF violation (G / alpha1, one slack per neighbour), per unit
-#: of relative speed violation, and per unit of an exact violation of the hard constraints (tilt in cosine, body
-#: rate in rad/s, arena in m) along a nonlinear rollout.
-ECBF_PENALTY = 1e5
-LIMIT_PENALTY = 1e4
-HARD_PENALTY = 1e6
 #: Small quadratic penalty on the slacks (keeps the QP Hessian positive definite).
 SLACK_QUADRATIC = 1e2
 #: A nonlinear ECBF violation below this (m^2, G / alpha1) counts as satisfied, and so does a QP slack below
@@ -98,13 +79,9 @@ ECBF_TOLERANCE = 1e-4
 SLACK_TOLERANCE = 1e-6
 #: Arena walls are kept this far beyond the vehicle radius (m).
 ARENA_MARGIN_M = 0.1
-#: What DAQP takes as an infinite bound.
-INF = 1e30
 #: DAQP exit flag of an infeasible problem, and iteration cap.
 DAQP_EXIT_INFEASIBLE = -1
 QP_ITERATION_LIMIT = 1000
-#: Below this fraction of the speed limit a node's speed row points towards its reference, not along its velocity.
-SPEED_DIRECTION_MIN = 0.2
 #: Hard rows screened out of the QP: body rates below this fraction of the limit, arena walls farther than this.
 SCREEN_FRACTION = 0.5
 SCREEN_DISTANCE_M = 1.5
@@ -217,20 +194,6 @@ class ControlOutput:
         """True when the step could not satisfy the hard problem (relaxed, reused or braking)."""
         return self.status != "ok"
 
-
-@functools.lru_cache(maxsize=8)
-def ecbf_node_weights(n_nodes: int) -> Array:
-    """How much of a neighbour's slack relaxes its ECBF at each node: ``k / K`` for node ``k`` of ``K``, shape (K,).
-
-    One slack per neighbour is shared by its nodes (a small QP); weighting it by node keeps a violation that is
-    unavoidable late in the horizon (a neighbour predicted to keep coming) from relaxing the near-term nodes, which
-    decide the command, for free.
-    """
-    weights = np.arange(1, n_nodes + 1) / n_nodes
-    weights.flags.writeable = False  # shared by every caller
-    return weights
-
-
 @dataclass
 class _Context:
     """What stays fixed during one control step: initial state, the sampled reference (9, N), the node references
@@ -243,66 +206,41 @@ class _Context:
     slots: Array
     n_active: int
 
+@dataclass(frozen=True)
+class _QpBuffers:
+    """The arrays of the QP of one neighbour count, whose constant parts (slack columns, penalties, the slacks'
+    bounds) are set once: ``H`` (nv, nv), ``f`` (nv,), ``A`` (n_rows, nv), ``bu``/``bl`` (nv + n_rows,) with ``nv =
+    4 N + n_active + 1`` and ``n_rows = n_state_rows + K n_active`` (see :meth:`EcbfNmpc._qp`)."""
 
-@dataclass
-class _Plan:
-    """A plan ``U`` (N, 4) rolled out: states ``X`` (N, 13) at nodes 1..N, its cost, the merit's penalty of the
-    state constraints along it, and ``G`` (K, n_active), the exact ``G / alpha1`` (m^2) at the K ECBF nodes.
+    H: Array
+    f: Array
+    A: Array
+    bu: Array
+    bl: Array
 
-    Treated as immutable: the merit is computed once and cached."""
-
-    U: Array
-    X: Array
-    cost: float
-    state_penalty: float
-    G: Array
-
-    @functools.cached_property
-    def ecbf_violation(self) -> float:
-        """Sum over neighbours of the largest node-weighted exact ECBF violation along the plan (m^2).
-
-        Node ``k`` of ``K`` is weighted by ``K / k`` (see :func:`ecbf_node_weights`): a violation in the near future
-        costs more than the same one at the end of the horizon.
-        """
-        if not self.G.size:
-            return 0.0
-        return float(np.sum(np.max(np.maximum(0.0, -self.G) / ecbf_node_weights(self.G.shape[0])[:, None], axis=0)))
-
-    @functools.cached_property
-    def merit(self) -> float:
-        """Exact-penalty merit: cost + L1 penalties of the constraint violations."""
-        if not np.all(np.isfinite(self.X)):
-            return math.inf
-        return self.cost + self.state_penalty + ECBF_PENALTY * self.ecbf_violation
+    @classmethod
+    def allocate(cls, nu: int, n: int, n_state_rows: int, n_ecbf_nodes: int, n_active: int) -> _QpBuffers:
+        """Buffers for ``nu`` thrust steps, ``n`` speed rows, the state rows and ``n_active`` neighbours."""
+        nv = nu + n_active + 1
+        H = np.zeros((nv, nv))
+        H[np.arange(nu, nv), np.arange(nu, nv)] = SLACK_QUADRATIC
+        f = np.empty(nv)
+        f[nu: nu + n_active] = ECBF_PENALTY
+        f[-1] = LIMIT_PENALTY
+        A = np.zeros((n_state_rows + n_ecbf_nodes * n_active, nv))
+        A[:n, -1] = -1.0  # speed: row - s <= upper
+        # ECBF row kk * n_active + j uses slack j with the weight of node kk.
+        A[n_state_rows:, nu: nu + n_active] = np.kron(ecbf_node_weights(n_ecbf_nodes)[:, None], np.eye(n_active))
+        bu = np.full(nv + A.shape[0], INF)
+        bl = np.zeros(nv + A.shape[0])  # the slacks are non-negative
+        return cls(H=H, f=f, A=A, bu=bu, bl=bl)
 
 
-@dataclass
-class _Linearization:
-    """The QP data around a plan: ``S`` (13 N, 4 N) with ``S[13 k + i, 4 j + l] = d x_{k+1, i} / d u_{j, l}``, the
-    cost gradient ``grad`` (4 N), the state-constraint rows (n_state, 4 N) with bounds (``lower <= rows d <=
-    upper``), the ECBF gradients ``dG`` (K, n_active, 17) in ``(x_k, u_k)`` and the unit directions (N, 3) of the
-    speed rows."""
-
-    S: Array
-    grad: Array
-    rows: Array
-    lower: Array
-    upper: Array
-    dG: Array
-    speed_dir: Array
-
-    @property
-    def finite(self) -> bool:
-        """False when a diverging rollout left non-finite sensitivities or gradients."""
-        return bool(np.isfinite(self.S).all() and np.isfinite(self.grad).all() and np.isfinite(self.rows).all())
-
-
-def _merit_ratio(plan: _Plan, trial: _Plan, predicted: float) -> float:
+def _merit_ratio(plan: Plan, trial: Plan, predicted: float) -> float:
     """The merit decrease from ``plan`` to ``trial`` over the QP's predicted decrease (+-1 when none was
     predicted)."""
     actual = plan.merit - trial.merit
     return actual / predicted if predicted > 1e-9 else (1.0 if actual >= 0.0 else -1.0)
-
 
 class EcbfNmpc:
     """Decentralized ECBF-NMPC for one quadrotor.
@@ -335,7 +273,6 @@ class EcbfNmpc:
         # Nodes that carry the ECBF (they have an input); node 0 is the measured state under the applied input.
         self.ecbf_nodes = np.arange(0 if controller.ecbf_first_node else 1, last + 1)
         self.n_ecbf_nodes = len(self.ecbf_nodes)
-        self._first_predicted = int(controller.ecbf_first_node)  # index of the first ECBF node after node 0
         self.nu_total = 4 * self.n
         self._hover_n = quadrotor.hover_thrust_n(vehicle)
         self._umin = vehicle.motor_thrust_min_n
@@ -345,13 +282,17 @@ class EcbfNmpc:
             keep = vehicle.radius_m + ARENA_MARGIN_M
             self._arena = np.concatenate([np.asarray(arena_min_m, dtype=float) + keep,
                                           np.asarray(arena_max_m, dtype=float) - keep])
-        self._n_state_rows = 5 * self.n + (3 * self.n if self._arena is not None else 0)
         self._arena_param = self._arena if self._arena is not None else np.zeros(6)  # the same array when set
         self._floor_limit_m = float(self._arena[2]) if self._arena is not None else -math.inf
         self._yaw_half = np.array([math.cos(self.yaw_rad / 2.0), math.sin(self.yaw_rad / 2.0)])
-        self._compile = compile_code
-        self._layout()
-        self._build()
+        self.ocp = CondensedOcp(vehicle, controller, self.ecbf_nodes, bounded=self._arena is not None,
+                                compile_code=compile_code)
+        self.build_info = self.ocp.build_info
+        self._n_state_rows = self.ocp.n_state_rows
+        self._qp_buffers: dict[int, _QpBuffers] = {}
+        self._cos_tilt = math.cos(vehicle.max_tilt_rad)
+        self._cos_recover = math.cos(min(math.pi, RECOVERY_TILT_FACTOR * vehicle.max_tilt_rad))
+        self._rate_max = vehicle.max_body_rate_rad_s
         self._fallback = BrakingController(vehicle, controller)
         self._u_plan: Array | None = None
         self._t_plan: float | None = None
@@ -382,206 +323,6 @@ class EcbfNmpc:
             return
         limit = self._floor_limit_m if floor_z_m is None else min(self._floor_limit_m, float(floor_z_m))
         self._arena[2] = limit
-
-    # ------------------------------------------------------------------ build
-    def _layout(self) -> None:
-        """Weights and the index arrays the QP assembly reuses every step."""
-        w = self.config.weights
-        q_diag = np.concatenate([w.position, w.velocity, w.attitude, w.body_rate]).astype(float)
-        q_nodes = np.tile(q_diag, (self.n, 1))
-        q_nodes[-1] *= w.terminal_factor
-        self._q_nodes = q_nodes  # (N, 13)
-        self._sqrt_q_col = np.sqrt(q_nodes).reshape(-1, 1)
-        self._r = float(w.thrust)
-        self._diag = np.diag_indices(self.nu_total)
-        n, k = self.n, self.n_ecbf_nodes
-        # ECBF row of node k and slot j: d G / dU = dG/dx_k S_k + dG/du_k E_k, computed as one batched product
-        # with the augmented sensitivity [S_k; E_k] (17 x 4N) whose E_k part never changes (nor does S_0 = 0).
-        self._s_aug = np.zeros((k, 17, self.nu_total))
-        for kk, node in enumerate(self.ecbf_nodes):
-            self._s_aug[kk, 13:17, 4 * node: 4 * node + 4] = np.eye(4)
-        self._no_rows = np.zeros((k, 0))
-        self._no_grad = np.zeros((k, 0, 17))
-        self._slack_cols: dict[int, Array] = {}
-        node_rows = 8 * np.arange(n)[:, None]
-        order = [node_rows[:, 0], node_rows[:, 0] + 1, (node_rows + np.arange(2, 5)).reshape(-1)]
-        if self._arena is not None:
-            order.append((node_rows + np.arange(5, 8)).reshape(-1))
-        self._row_order = np.concatenate(order)
-        nu = self.nu_total
-        self._slack_diag = {na: (np.arange(nu, nu + na + 1), np.arange(nu, nu + na + 1))
-                            for na in range(self.m_slots + 1)}
-        self._cos_tilt = math.cos(self.vehicle.max_tilt_rad)
-        self._cos_recover = math.cos(min(math.pi, RECOVERY_TILT_FACTOR * self.vehicle.max_tilt_rad))
-        self._rate_max = self.vehicle.max_body_rate_rad_s
-
-    def _build(self) -> None:
-        """Generate, compile (cached) and load the four C functions of the controller."""
-        n, m, k = self.n, self.m_slots, self.n_ecbf_nodes
-        vehicle_key = {name: getattr(self.vehicle, name) for name in (
-            "mass_kg", "inertia_kg_m2", "arm_length_m", "yaw_torque_coefficient_m", "motor_thrust_min_n",
-            "motor_thrust_max_n", "max_body_rate_rad_s", "max_tilt_rad")}
-        key = "|".join([
-            FORMULATION_VERSION, repr(vehicle_key),
-            repr((n, self.dt, m, self.ecbf_nodes.tolist(), self.config.alpha1, self.config.alpha2,
-                  self.config.v_max_m_s, RK4_SUBSTEPS, ecbf.NORM_EPS, self._arena is not None,
-                  self.config.relative_velocity)),
-            repr(self._q_nodes.tolist()), repr(self._r), _source_digest(),
-        ])
-        shapes = {
-            "fs_nmpc_lin": ([(13, 1), (4, n), (9, n), (2, 1), (6, 1)],
-                            [(13, n), (13 * n, 4 * n), (4 * n, 1), (8 * n, 4 * n), (13, n), (4, n), (8, n), (1, 1),
-                             (1, 1)]),
-            "fs_nmpc_roll": ([(13, 1), (4, n), (13, n), (4, n), (6, 1)], [(13, n), (1, 1), (1, 1)]),
-            "fs_nmpc_ecbf": ([(13, 1), (13, n), (4, n), (SLOT_PARAMS, m)], [(m * k, 1), (m * k, 17)]),
-            "fs_nmpc_ecbf_value": ([(13, 1), (13, n), (4, n), (SLOT_PARAMS, m)], [(m * k, 1)]),
-        }
-        makers = {"fs_nmpc_lin": lambda: self._make_rollout(True), "fs_nmpc_roll": lambda: self._make_rollout(False),
-                  "fs_nmpc_ecbf": lambda: self._make_barrier(True),
-                  "fs_nmpc_ecbf_value": lambda: self._make_barrier(False)}
-        infos = {}
-        for name, (ins, outs) in shapes.items():
-            fn, infos[name] = build_function(makers[name], key, name, ins, outs, compile_code=self._compile)
-            setattr(self, "_" + name.removeprefix("fs_nmpc_"), fn)
-        self.build_info = {
-            "build_s": sum(float(i["build_s"]) for i in infos.values()),
-            "cached": all(bool(i["cached"]) for i in infos.values()),
-            "backend": infos["fs_nmpc_lin"]["backend"],
-        }
-        log.info("NMPC functions ready in %.2f s (cached=%s, %s)", self.build_info["build_s"],
-                 self.build_info["cached"], self.build_info["backend"])
-
-    def _make_rollout(self, linearize: bool):
-        """RK4 rollout of nodes 1..N from ``x0`` under ``U`` and the state-constraint quantities at each node.
-
-        With ``linearize``: ``(x0, U, ref, yaw_half, arena) -> (X, S, grad, rows, x_ref, u_ref, c, cost,
-        penalty)``: the condensed sensitivities ``S`` (13 N, 4 N), ``S[13 k + i, 4 j + l] = d x_{k+1, i} / d u_{j, l}``
-        (recursion ``S_{k+1} = A_k S_k + B_k E_k`` over each interval's Jacobians), the tracking cost's gradient
-        (4 N), the rows ``d c_k / d U`` (8 N, 4 N, node-major) of the constrained quantities ``c_k = [|v|^2,
-        cos(tilt), omega (3), p (3)]`` whose values are ``c`` (8, N), the node references ``x_ref``/``u_ref``
-        (attitude and thrust from the reference acceleration by differential flatness; ``ref`` (9, N) is the
-        reference position, velocity and acceleration at nodes 1..N), and the plan's cost and penalty (below).
-        Without: ``(x0, U, x_ref, u_ref, arena) -> (X, cost, penalty)``, for the merit of trial steps: the tracking
-        cost ``0.5 (sum |x_k - x*_k|_Q^2 + R |u_k - u*_k|^2)`` and the merit's penalty of the state constraints
-        (weighted by ``LIMIT_PENALTY`` and ``HARD_PENALTY``: the relative speed violation, and the largest tilt
-        (cosine), body-rate (rad/s) and arena (m) violation).
-        """
-        import casadi as ca
-
-        f = quadrotor.casadi_dynamics(self.vehicle)
-        xk = ca.SX.sym("xk", 13)
-        uk = ca.SX.sym("uk", 4)
-        h = self.dt / RK4_SUBSTEPS
-        x = xk
-        for _ in range(RK4_SUBSTEPS):
-            k1 = f(x, uk)
-            k2 = f(x + 0.5 * h * k1, uk)
-            k3 = f(x + 0.5 * h * k2, uk)
-            k4 = f(x + h * k3, uk)
-            x = x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-        xs = ca.SX.sym("xs", 13)
-        v, qx, qy = xs[3:6], xs[7], xs[8]
-        c_of = ca.vertcat(ca.dot(v, v), 1.0 - 2.0 * (qx * qx + qy * qy), xs[10:13], xs[0:3])
-        c_fun = ca.Function("node_c", [xs], [c_of, ca.jacobian(c_of, xs)])
-        c_val, c_jac = c_fun(x)
-        if linearize:
-            step = ca.Function("rk4", [xk, uk], [x, ca.jacobian(x, xk), ca.jacobian(x, uk), c_val, c_jac])
-        else:
-            step = ca.Function("rk4", [xk, uk], [x, c_val])
-        x0 = ca.MX.sym("x0", 13)
-        U = ca.MX.sym("U", 4, self.n)
-        outs: dict[str, list] = {"X": [], "A": [], "B": [], "c": [], "cj": []}
-        x = x0
-        for k in range(self.n):
-            if linearize:
-                x, a, b, c, cj = step(x, U[:, k])
-                outs["A"].append(a)
-                outs["B"].append(b)
-                outs["cj"].append(cj)
-            else:
-                x, c = step(x, U[:, k])
-            outs["X"].append(x)
-            outs["c"].append(c)
-        X, C = ca.horzcat(*outs["X"]), ca.horzcat(*outs["c"])
-        arena = ca.MX.sym("arena", 6)
-
-        def cost_and_penalty(x_ref, u_ref):
-            err, du = X - x_ref, U - u_ref
-            cost = 0.5 * (ca.sum1(ca.sum2(ca.DM(self._q_nodes.T) * err * err)) + self._r * ca.sum1(ca.sum2(du * du)))
-            v2, cos_max, rate_max = self.config.v_max_m_s ** 2, self._cos_tilt, self._rate_max
-            soft = ca.mmax(ca.vertcat(0, ca.vec((C[0, :] - v2) / v2)))
-            hard = [ca.vec(cos_max - C[1, :]), ca.vec(ca.fabs(C[2:5, :]) - rate_max)]
-            if self._arena is not None:
-                hard += [ca.vec(ca.repmat(arena[0:3], 1, self.n) - C[5:8, :]),
-                         ca.vec(C[5:8, :] - ca.repmat(arena[3:6], 1, self.n))]
-            return cost, LIMIT_PENALTY * soft + HARD_PENALTY * ca.mmax(ca.vertcat(0, *hard))
-
-        if not linearize:
-            x_ref = ca.MX.sym("x_ref", 13, self.n)
-            u_ref = ca.MX.sym("u_ref", 4, self.n)
-            return ca.Function("fs_nmpc_roll", [x0, U, x_ref, u_ref, arena], [X, *cost_and_penalty(x_ref, u_ref)])
-        refk = ca.SX.sym("refk", 9)
-        yh = ca.SX.sym("yh", 2)
-        q_ref, thrust_ref = flat_attitude(ca, refk[6], refk[7], refk[8], yh[0], yh[1], self.vehicle.mass_kg)
-        x_ref = ca.vertcat(refk[0:6], *q_ref, 0, 0, 0)
-        u_ref = ca.fmin(ca.fmax(thrust_ref / 4.0, self._umin), self._umax) * ca.DM.ones(4)
-        node_ref = ca.Function("node_ref", [refk, yh], [x_ref, u_ref]).map(self.n)
-        ref = ca.MX.sym("ref", 9, self.n)
-        yaw_half = ca.MX.sym("yaw_half", 2)
-        XR, UR = node_ref(ref, ca.repmat(yaw_half, 1, self.n))
-        # Condensing: S_{k+1} = A_k S_k + B_k E_k, node by node, with the cost gradient and constraint rows.
-        n = self.n
-        grad = self._r * (ca.vec(U) - ca.vec(UR))
-        blocks, rows = [], []
-        sens = None
-        for k in range(n):
-            a, b = ca.densify(outs["A"][k]), ca.densify(outs["B"][k])
-            right = ca.MX(13, 4 * (n - k - 1))
-            if sens is None:
-                sens = ca.horzcat(b, right)
-            else:
-                sens = ca.horzcat(ca.mtimes(a, sens[:, : 4 * k]), b, right)
-            blocks.append(sens)
-            rows.append(ca.mtimes(ca.densify(outs["cj"][k]), sens))
-            grad = grad + ca.mtimes(sens.T, ca.DM(self._q_nodes[k]) * (outs["X"][k] - XR[:, k]))
-        outputs = [X, ca.vertcat(*blocks), grad, ca.vertcat(*rows), XR, UR, C, *cost_and_penalty(XR, UR)]
-        return ca.Function("fs_nmpc_lin", [x0, U, ref, yaw_half, arena], [ca.densify(o) for o in outputs])
-
-    def _make_barrier(self, with_gradient: bool):
-        """``(x0, X, U, slots) -> G [, dG]``: ECBF of every slot at the ECBF nodes, and its gradient in ``(x_k, u_k)``.
-
-        ``x0`` is the state at node 0, ``X`` (13, N) the states at nodes 1..N.
-        """
-        import casadi as ca
-
-        f = quadrotor.casadi_dynamics(self.vehicle)
-        xk = ca.SX.sym("xk", 13)
-        uk = ca.SX.sym("uk", 4)
-        prm = ca.SX.sym("prm", SLOT_PARAMS)
-        tk = ca.SX.sym("tk")
-        acc = f(xk, uk)[3:6]
-        p_other = prm[0:3] + prm[3:6] * tk
-        g_expr = ecbf.ecbf_constraint(ca, p_other - xk[0:3], prm[3:6] - xk[3:6], acc, prm[6],
-                                      self.config.alpha1, self.config.alpha2,
-                                      conservative=self.config.relative_velocity == "conservative") / self.config.alpha1
-        outs = [g_expr, ca.jacobian(g_expr, ca.vertcat(xk, uk))] if with_gradient else [g_expr]
-        g_fun = ca.Function("g_slot", [xk, uk, prm, tk], outs)
-        m, nodes = self.m_slots, self.ecbf_nodes
-        x0 = ca.MX.sym("x0", 13)
-        X = ca.MX.sym("X", 13, self.n)
-        U = ca.MX.sym("U", 4, self.n)
-        slots = ca.MX.sym("slots", SLOT_PARAMS, m)
-        # Columns in node-major order: column kk * m + j is slot j at node nodes[kk].
-        xk_all = ca.horzcat(*[ca.repmat(x0 if k == 0 else X[:, k - 1], 1, m) for k in nodes])
-        uk_all = ca.horzcat(*[ca.repmat(U[:, k], 1, m) for k in nodes])
-        prm_all = ca.repmat(slots, 1, len(nodes))
-        t_all = ca.DM(np.repeat(nodes * self.dt, m)).T
-        res = g_fun.map(m * len(nodes))(xk_all, uk_all, prm_all, t_all)
-        if not with_gradient:
-            return ca.Function("fs_nmpc_ecbf_value", [x0, X, U, slots], [ca.densify(res.T)])
-        g_all, grad_all = res
-        grad = ca.reshape(grad_all, 17, m * len(nodes)).T
-        return ca.Function("fs_nmpc_ecbf", [x0, X, U, slots], [ca.densify(g_all.T), ca.densify(grad)])
 
     # ------------------------------------------------------------------ helpers
     def _log(self, level: int, key: str, msg: str, *args: object, exc_info: bool = False) -> None:
@@ -763,7 +504,7 @@ class EcbfNmpc:
         return on
 
     def _solve(self, t_s: float, x0: Array, ref: Array, slots: Array,
-               n_active: int) -> tuple[_Plan, int, bool] | None:
+               n_active: int) -> tuple[Plan, int, bool] | None:
         """Trust-region SQP on the exact-penalty merit; ``None`` when the very first QP fails.
 
         Returns the applied plan, the iterations used and whether the last accepted QP needed an ECBF slack.
@@ -781,7 +522,8 @@ class EcbfNmpc:
             d = z[:nu]
             U_new = np.clip(U + d.reshape(n, 4), self._umin, self._umax)
             X_new = plan.X + (lin.S @ d).reshape(n, 13)
-            return _Plan(U=U_new, X=X_new, cost=plan.cost, state_penalty=plan.state_penalty, G=plan.G), 1, False
+            return Plan(U=U_new, X=X_new, cost=plan.cost, state_penalty=plan.state_penalty, G=plan.G,
+                        ecbf_violation=0.0), 1, False
         iterations = 0
         relaxed = False
         # The trust radius carries over from the previous control step: it is the last one the model earned.
@@ -821,9 +563,9 @@ class EcbfNmpc:
                 break
         return plan, iterations, relaxed
 
-    def _corrected_step(self, plan: _Plan, lin: _Linearization, ctx: _Context,
+    def _corrected_step(self, plan: Plan, lin: Linearization, ctx: _Context,
                         qp: tuple[Array, Array, Array, Array, Array], z: Array,
-                        trial: _Plan) -> tuple[Array, _Plan] | None:
+                        trial: Plan) -> tuple[Array, Plan] | None:
         """A second-order correction of a rejected step; ``(z, trial)`` when its merit test passes, else ``None``.
 
         A step that takes a constraint to its bound in the QP overshoots it along the nonlinear rollout by a
@@ -835,8 +577,7 @@ class EcbfNmpc:
         H, f, A, bu, bl = qp
         nu, nb = self.nu_total, H.shape[0]
         with np.errstate(over="ignore", invalid="ignore"):  # a diverging rollout: no correction
-            change = self._state_values(trial.X, lin.speed_dir) - self._state_values(plan.X, lin.speed_dir)
-            change[:self.n] /= self.config.v_max_m_s ** 2  # the QP's speed rows are relative to the limit
+            change = self.ocp.state_values(trial.X, lin.speed_dir) - self.ocp.state_values(plan.X, lin.speed_dir)
             if ctx.n_active:
                 change = np.concatenate([change, (trial.G - plan.G).reshape(-1)])
             shift = change - A[:, :nu] @ z[:nu]
@@ -854,159 +595,55 @@ class EcbfNmpc:
             return None
         return z_c, corrected
 
-    def _state_values(self, X: Array, speed_dir: Array) -> Array:
-        """The constrained quantities of the state rows along the plan ``X`` (N, 13), in the rows' order: speed
-        (``2 v_max e_k . v_k``, see :meth:`_speed_rows`), cos(tilt), body rates, position."""
-        c = np.empty((self.n, 8))
-        c[:, 0] = 2.0 * self.config.v_max_m_s * np.sum(speed_dir * X[:, 3:6], axis=1)
-        c[:, 1] = 1.0 - 2.0 * (X[:, 7] ** 2 + X[:, 8] ** 2)
-        c[:, 2:5] = X[:, 10:13]
-        c[:, 5:8] = X[:, 0:3]
-        return c.reshape(-1)[self._row_order]
-
-    def _rollout(self, U: Array, ctx: _Context) -> _Plan:
+    def _rollout(self, U: Array, ctx: _Context) -> Plan:
         """Roll ``U`` (N, 4) out through the nonlinear model: states, cost, penalties, exact ECBF values."""
-        X, cost, penalty = self._roll(ctx.x0, U.T, ctx.x_ref.T, ctx.u_ref.T, self._arena_param)
-        X = X.T.copy()
-        G = self._no_rows
-        if ctx.n_active:
-            G = self._ecbf_value(ctx.x0, X.T, U.T, ctx.slots)[0].reshape(self.n_ecbf_nodes, self.m_slots)
-            G = G[:, :ctx.n_active].copy()
-        return _Plan(U=U, X=X, cost=float(cost[0, 0]), state_penalty=float(penalty[0, 0]), G=G)
+        return self.ocp.rollout(ctx.x0, U, ctx.x_ref, ctx.u_ref, self._arena_param, ctx.slots, ctx.n_active)
 
     def _linearize(self, x0: Array, U: Array, ref: Array, slots: Array,
-                   n_active: int) -> tuple[_Plan, _Linearization, _Context]:
+                   n_active: int) -> tuple[Plan, Linearization, _Context]:
         """First evaluation of a control step: the rollout, its references and linearization."""
-        X, S, grad, rows, XR, UR, C, cost, penalty = self._lin(x0, U.T, ref, self._yaw_half, self._arena_param)
-        ctx = _Context(x0=x0, ref=ref, x_ref=XR.T.copy(), u_ref=UR.T.copy(), slots=slots, n_active=n_active)
-        X = X.T.copy()
-        G, dG = self._no_rows, self._no_grad
-        if n_active:
-            G, dG = self._ecbf(x0, X.T, U.T, slots)
-            k, m = self.n_ecbf_nodes, self.m_slots
-            G = G.reshape(k, m)[:, :n_active].copy()
-            dG = dG.reshape(k, m, 17)[:, :n_active, :].copy()
-        plan = _Plan(U=U, X=X, cost=float(cost[0, 0]), state_penalty=float(penalty[0, 0]), G=G)
-        return plan, self._state_rows(S, grad, rows, C.T, dG, X, ref), ctx
+        plan, lin, x_ref, u_ref = self.ocp.linearize(x0, U, ref, self._yaw_half, self._arena_param, slots, n_active)
+        return plan, lin, _Context(x0=x0, ref=ref, x_ref=x_ref, u_ref=u_ref, slots=slots, n_active=n_active)
 
-    def _linearize_at(self, plan: _Plan, ctx: _Context) -> _Linearization:
+    def _linearize_at(self, plan: Plan, ctx: _Context) -> Linearization:
         """Linearization around an accepted plan (later SQP iterations)."""
-        _, S, grad, rows, _, _, C, _, _ = self._lin(ctx.x0, plan.U.T, ctx.ref, self._yaw_half, self._arena_param)
-        dG = self._no_grad
-        if ctx.n_active:
-            _, dG = self._ecbf(ctx.x0, plan.X.T, plan.U.T, ctx.slots)
-            dG = dG.reshape(self.n_ecbf_nodes, self.m_slots, 17)[:, :ctx.n_active, :].copy()
-        return self._state_rows(S, grad, rows, C.T, dG, plan.X, ctx.ref)
+        return self.ocp.linearize(ctx.x0, plan.U, ctx.ref, self._yaw_half, self._arena_param, ctx.slots,
+                                  ctx.n_active)[1]
 
-    def _state_rows(self, S: Array, grad: Array, rows: Array, C: Array, dG: Array, X: Array,
-                    ref: Array) -> _Linearization:
-        """Order the constraint rows by group (speed, tilt, body rates, arena) and attach their bounds.
-
-        ``rows`` (8 N, 4 N) is node-major ``d c_k / d U``, ``C`` (N, 8) the values ``c_k``, ``X`` (N, 13) the plan's
-        states and ``ref`` (9, N) the reference at nodes 1..N. The speed rows replace ``d |v_k|^2 / d U`` by
-        :meth:`_speed_rows`.
-        """
-        n = self.n
-        inf = np.full(n, INF)
-        speed_rows, speed_upper, speed_dir = self._speed_rows(S, X, ref)
-        rows = rows[self._row_order]  # a copy; the speed rows come first
-        rows[:n] = speed_rows
-        lower = [-inf, self._cos_tilt - C[:, 1], (-self._rate_max - C[:, 2:5]).reshape(-1)]
-        upper = [speed_upper, inf, (self._rate_max - C[:, 2:5]).reshape(-1)]
-        if self._arena is not None:
-            lower.append((self._arena[0:3] - C[:, 5:8]).reshape(-1))
-            upper.append((self._arena[3:6] - C[:, 5:8]).reshape(-1))
-        return _Linearization(S=np.array(S), grad=grad[:, 0].copy(), rows=rows,
-                              lower=np.concatenate(lower), upper=np.concatenate(upper), dG=dG, speed_dir=speed_dir)
-
-    def _speed_rows(self, S: Array, X: Array, ref: Array) -> tuple[Array, Array, Array]:
-        """The speed limit ``|v_k| <= v_max`` linearized along a direction ``e_k`` per node: ``e_k . v_k <= v_max``.
-
-        ``|v|^2`` has no gradient at rest, so its tangent lets a QP step from hover accelerate to any speed; any unit
-        ``e_k`` gives a necessary condition of the limit instead, and the tangent of ``|v|`` when ``e_k = v_k /
-        |v_k|``. Below ``SPEED_DIRECTION_MIN`` of the limit the node's direction towards its reference position is
-        taken (where the step will go), or the row is left out (zero) when the plan sits on it. The rows stand for
-        ``|v_k|^2`` by its tangent at the limit, ``2 v_max e_k . v_k - v_max^2``, so that the QP's speed slack keeps
-        the merit's measure ``(|v|^2 - v_max^2) / v_max^2`` to first order.
-
-        Returns
-        -------
-        rows : ndarray, shape (N, 4 N)
-        upper : ndarray, shape (N,)
-        directions : ndarray, shape (N, 3)
-            The unit ``e_k`` (zero where the row is left out).
-        """
-        n, v_max = self.n, self.config.v_max_m_s
-        v = X[:, 3:6]
-        scale = 2.0 * v_max
-        with np.errstate(invalid="ignore", over="ignore"):  # a diverged rollout: non-finite rows, see ``finite``
-            slow = np.linalg.norm(v, axis=1) < SPEED_DIRECTION_MIN * v_max
-            e = np.where(slow[:, None], ref[0:3, :].T - X[:, 0:3], v)
-            size = np.linalg.norm(e, axis=1)
-            e = np.divide(e, size[:, None], out=np.zeros_like(e), where=size[:, None] > 1e-9)
-            rows = np.einsum("ki,kij->kj", e, S.reshape(n, 13, -1)[:, 3:6, :]) * scale
-            return rows, (v_max - np.sum(e * v, axis=1)) * scale, e
-
-    def _model_merit(self, plan: _Plan, lin: _Linearization, qp: tuple[Array, Array, Array, Array, Array],
+    def _model_merit(self, plan: Plan, lin: Linearization, qp: tuple[Array, Array, Array, Array, Array],
                      z: Array) -> float:
         """The merit the QP's linear-quadratic model predicts for its solution ``z = [d, slacks]``."""
-        H, f, _, _, _ = qp
+        f = qp[1]
         nu = self.nu_total
         d = z[:nu]
-        cost = plan.cost + float(lin.grad @ d + 0.5 * d @ (H[:nu, :nu] @ d))
+        cost = plan.cost + float(lin.grad @ d + 0.5 * d @ (lin.H @ d))
         return cost + float(f[nu:] @ z[nu:])
 
-    def _qp(self, plan: _Plan, lin: _Linearization, ctx: _Context,
+    def _qp(self, plan: Plan, lin: Linearization, ctx: _Context,
             trust_n: float) -> tuple[Array, Array, Array, Array, Array]:
         """The condensed QP in ``z = [d (4 N), s_ecbf (n_active), s_speed]``, ``d`` the thrust step.
 
         ``min 0.5 z'Hz + f'z`` subject to ``bl <= [z; A z] <= bu``. Rows: speed (N), relative to the limit, softened
         by ``s_speed``; tilt (N), body rates (3 N) and arena (3 N, if any), hard; the ECBF rows (K x n_active),
-        each softened by its neighbour's slack.
+        each softened by its neighbour's slack. The arrays are the controller's buffers for this ``n_active``,
+        overwritten by the next call with the same count.
         """
-        nu, n, n_active = self.nu_total, self.n, ctx.n_active
-        nv = nu + n_active + 1
-        J = lin.S * self._sqrt_q_col
-        H = np.zeros((nv, nv))
-        H[:nu, :nu] = J.T @ J
-        H[self._diag] += self._r
-        H[self._slack_diag[n_active]] = SLACK_QUADRATIC
-        f = np.empty(nv)
-        f[:nu] = lin.grad
-        f[nu: nu + n_active] = ECBF_PENALTY
-        f[-1] = LIMIT_PENALTY
-        ns = self._n_state_rows
-        A = np.zeros((ns + self.n_ecbf_nodes * n_active, nv))
-        lo = np.empty(A.shape[0])
-        up = np.empty(A.shape[0])
-        scale = 1.0 / self.config.v_max_m_s ** 2  # the speed rows, relative to the limit
-        A[:n, :nu] = lin.rows[:n] * scale
-        lo[:n] = lin.lower[:n] * scale
-        up[:n] = lin.upper[:n] * scale
-        A[:n, -1] = -1.0  # speed: row - s <= upper
-        A[n:ns, :nu] = lin.rows[n:]
-        lo[n:ns] = lin.lower[n:]
-        up[n:ns] = lin.upper[n:]
+        nu, n_active, ns = self.nu_total, ctx.n_active, self._n_state_rows
+        qp = self._qp_buffers.get(n_active)
+        if qp is None:
+            qp = self._qp_buffers[n_active] = _QpBuffers.allocate(nu, self.n, ns, self.n_ecbf_nodes, n_active)
+        qp.H[:nu, :nu] = lin.H
+        qp.f[:nu] = lin.grad
+        qp.A[:ns, :nu] = lin.rows
+        qp.bl[nu + n_active + 1: nu + n_active + 1 + ns] = lin.lower
+        qp.bu[nu + n_active + 1: nu + n_active + 1 + ns] = lin.upper
         if n_active:
-            k0 = self._first_predicted
-            self._s_aug[k0:, :13, :] = lin.S.reshape(n, 13, nu)[self.ecbf_nodes[k0:] - 1]
-            A[ns:, :nu] = np.matmul(lin.dG, self._s_aug).reshape(-1, nu)
-            A[ns:, nu: nu + n_active] = self._slack_columns(n_active)
-            lo[ns:] = -plan.G.reshape(-1)
-            up[ns:] = INF
-        U = plan.U
-        bl = np.concatenate([np.maximum(self._umin - U, -trust_n).reshape(-1), np.zeros(n_active + 1)])
-        bu = np.concatenate([np.minimum(self._umax - U, trust_n).reshape(-1), np.full(n_active + 1, INF)])
-        return H, f, A, np.concatenate([bu, up]), np.concatenate([bl, lo])
-
-    def _slack_columns(self, n_active: int) -> Array:
-        """The ECBF rows' slack columns: row ``kk * n_active + j`` uses slack ``j`` with the weight of node ``kk``,
-        shape (K n_active, n_active)."""
-        cols = self._slack_cols.get(n_active)
-        if cols is None:
-            weights = ecbf_node_weights(self.n_ecbf_nodes)
-            cols = self._slack_cols[n_active] = np.kron(weights[:, None], np.eye(n_active))
-        return cols
+            qp.A[ns:, :nu] = lin.ecbf_rows
+            qp.bl[nu + n_active + 1 + ns:] = -plan.G.reshape(-1)
+        U = plan.U.reshape(-1)
+        np.maximum(self._umin - U, -trust_n, out=qp.bl[:nu])
+        np.minimum(self._umax - U, trust_n, out=qp.bu[:nu])
+        return qp.H, qp.f, qp.A, qp.bu, qp.bl
 
     def _solve_qp(self, n_active: int, U: Array, H: Array, f: Array, A: Array, bu: Array,
                   bl: Array) -> Array | None:
@@ -1125,8 +762,3 @@ class EcbfNmpc:
             max_violation=math.nan,
         )
 
-
-def _source_digest() -> str:
-    """Hash of the modules whose expressions end up in the generated C function (with FORMULATION_VERSION)."""
-    here = Path(__file__).resolve().parent
-    return source_digest([here / "ecbf.py", here.parent / "model" / "quadrotor.py"])
