@@ -19,7 +19,8 @@ never reach the QP.
 
 Each evaluation is one call into C that returns everything the SQP iteration needs at a plan: the rollout, its
 cost and exact-penalty terms, the barrier values and, for a linearization, the condensed sensitivities, the
-Gauss-Newton Hessian of the cost, its gradient and every constraint row with its bounds.
+gradient of the cost and every constraint row with its bounds (the Gauss-Newton Hessian follows from the
+sensitivities by one BLAS product).
 """
 
 from __future__ import annotations
@@ -62,6 +63,8 @@ HARD_PENALTY = 1e6
 INF = 1e30
 #: Below this fraction of the speed limit a node's speed row points towards its reference, not along its velocity.
 SPEED_DIRECTION_MIN = 0.2
+#: Compiler optimization of the generated functions (-O3 measures about 10 % faster than -O2 here).
+OPT_FLAGS = "-O3"
 #: Slot counts the functions are generated for (besides none and ``max_constraints``).
 SLOT_BUCKETS = (4, 12)
 
@@ -190,6 +193,8 @@ class CondensedOcp:
         self.q_nodes = np.tile(q_diag, (self.n, 1))  # (N, 13)
         self.q_nodes[-1] *= w.terminal_factor
         self.r = float(w.thrust)
+        self._sqrt_q_col = np.sqrt(self.q_nodes).reshape(-1, 1)
+        self._diag = np.diag_indices(self.nu)
         self._cos_tilt = math.cos(vehicle.max_tilt_rad)
         self._rate_max = vehicle.max_body_rate_rad_s
         self._umin, self._umax = vehicle.motor_thrust_min_n, vehicle.motor_thrust_max_n
@@ -248,7 +253,11 @@ class CondensedOcp:
         if n_active:
             k = self.n_ecbf_nodes
             ecbf_rows = out["ecbf_rows"].reshape(k, b, self.nu)[:, :n_active, :].reshape(-1, self.nu)
-        lin = Linearization(S=out["S"].copy(), H=out["H"].copy(), grad=out["grad"][:, 0].copy(),
+        S = out["S"].copy()
+        J = S * self._sqrt_q_col
+        H = J.T @ J  # BLAS: several times faster than the generated sparse products
+        H[self._diag] += self.r
+        lin = Linearization(S=S, H=H, grad=out["grad"][:, 0].copy(),
                             rows=out["rows"].copy(), lower=out["lower"][:, 0].copy(),
                             upper=out["upper"][:, 0].copy(), ecbf_rows=ecbf_rows, speed_dir=out["speed_dir"].T.copy(),
                             finite=math.isfinite(float(out["check"][0, 0])))
@@ -297,16 +306,16 @@ class CondensedOcp:
             roll_in = [(13, 1), (4, n), (13, n), (4, n), (6, 1), *slot_in]
             roll_out = [(13, n), (1, 1), (1, 1), *barrier_out]
             fn, info = build_function(functools.partial(self._make, b, False), key, f"fs_nmpc_roll{b}", roll_in,
-                                      roll_out, compile_code=compile_code)
+                                      roll_out, compile_code=compile_code, opt_flags=OPT_FLAGS)
             self._roll[b] = fn
             infos.append(info)
-            names = ["X", "cost", "penalty", *(["G", "violation"] if b else []), "S", "H", "grad", "rows", "lower",
+            names = ["X", "cost", "penalty", *(["G", "violation"] if b else []), "S", "grad", "rows", "lower",
                      "upper", "speed_dir", "x_ref", "u_ref", "check", *(["ecbf_rows"] if b else [])]
-            lin_out = [(13, n), (1, 1), (1, 1), *barrier_out, (13 * n, nu), (nu, nu), (nu, 1), (ns, nu), (ns, 1),
+            lin_out = [(13, n), (1, 1), (1, 1), *barrier_out, (13 * n, nu), (nu, 1), (ns, nu), (ns, 1),
                        (ns, 1), (3, n), (13, n), (4, n), (1, 1), *([(k * b, nu)] if b else [])]
             lin_in = [(13, 1), (4, n), (9, n), (2, 1), (6, 1), *slot_in]
             fn, info = build_function(functools.partial(self._make, b, True), key, f"fs_nmpc_lin{b}", lin_in,
-                                      lin_out, compile_code=compile_code)
+                                      lin_out, compile_code=compile_code, opt_flags=OPT_FLAGS)
             self._lin[b], self._lin_names[b] = fn, names
             infos.append(info)
         self.build_info = {
@@ -446,8 +455,8 @@ class CondensedOcp:
         return node_ref(ref, ca.repmat(yaw_half, 1, self.n))
 
     def _linear_terms(self, X, U, ref, x_ref, u_ref, arena, jac_x, jac_u, dG, b: int) -> list:
-        """``S, H, grad, rows, lower, upper, speed_dir, x_ref, u_ref, check[, ecbf_rows]`` (MX; see
-        :class:`Linearization`).
+        """``S, grad, rows, lower, upper, speed_dir, x_ref, u_ref, check[, ecbf_rows]`` (MX; see
+        :class:`Linearization`; its Hessian is formed from ``S`` in NumPy).
 
         Condensing follows ``S_{k+1} = A_k S_k + B_k E_k`` node by node; the blocks keep their structural zeros
         (inputs after the node) so that the products skip them.
@@ -463,11 +472,8 @@ class CondensedOcp:
             else:
                 sens.append(ca.horzcat(ca.mtimes(jac_x[k], sens[-1][:, : 4 * k]), jac_u[k], right))
         grad = self.r * (ca.vec(U) - ca.vec(u_ref))
-        H = self.r * ca.DM.eye(4 * n)
         for k in range(n):
-            weighted = ca.mtimes(ca.diag(ca.DM(self.q_nodes[k])), sens[k])
-            H = H + ca.mtimes(sens[k].T, weighted)
-            grad = grad + ca.mtimes(weighted.T, X[:, k] - x_ref[0:13, k])
+            grad = grad + ca.mtimes(sens[k].T, ca.DM(self.q_nodes[k]) * (X[:, k] - x_ref[:, k]))
         speed_rows, speed_upper, directions = [], [], []
         for k in range(n):
             v = X[3:6, k]
@@ -489,7 +495,7 @@ class CondensedOcp:
             upper.append(ca.vec(ca.repmat(arena[3:6], 1, n) - X[0:3, :]))
         S, rows = ca.vertcat(*sens), ca.vertcat(*rows)
         check = ca.sum1(ca.sum2(S)) + ca.sum1(grad) + ca.sum1(ca.sum2(rows))
-        outputs = [S, H, grad, rows, ca.vertcat(*lower), ca.vertcat(*upper), ca.horzcat(*directions), x_ref, u_ref,
+        outputs = [S, grad, rows, ca.vertcat(*lower), ca.vertcat(*upper), ca.horzcat(*directions), x_ref, u_ref,
                    check]
         if b:
             ecbf_rows = []
