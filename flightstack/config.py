@@ -654,6 +654,11 @@ class ControllerConfig(_Validated):
     max_sqp_iterations : int
         Trust-region SQP iterations per control step, 1..20 (see :mod:`flightstack.control.nmpc`; the paper uses
         acados' one-iteration SQP-RTI). The default 2 gives a rejected first step a second chance.
+    trust_region_min_n : float
+        Smallest trust radius of the SQP's thrust step, N per motor and interval (the radius shrinks after a
+        rejected step and grows after good ones). Over a 1 s horizon even small differential thrusts tilt the
+        vehicle far, so a floor much above the linearization's accurate range leaves every step rejected and the
+        previous plan replayed; ``flightstack bench nmpc --set trust_region_min_n=0.05`` shows the difference.
     ecbf_nodes : int or None
         Shooting nodes up to ``ecbf_nodes`` carry the ECBF constraints (at most ``n_intervals - 1``); ``None`` (the
         default, as in the paper) puts them on every node that has an input.
@@ -695,6 +700,7 @@ class ControllerConfig(_Validated):
     detection_range_obstacle_spec: str = field(default='', metadata=_rule(_Text(empty_ok=True), yaml_key=False))
     max_constraints: int = field(default=30, metadata=_rule(_Number(integer=True, ge=1, le=64)))
     max_sqp_iterations: int = field(default=2, metadata=_rule(_Number(integer=True, ge=1, le=20)))
+    trust_region_min_n: float = field(default=0.002, metadata=_rule(_Number(gt=0.0, le=1.0)))
     ecbf_nodes: int | None = field(default=None, metadata=_rule(_Number(integer=True, ge=1, le=1000, none_ok=True)))
     ecbf_first_node: bool = field(default=None, metadata=_rule(_Flag(none_ok=True)))  # type: ignore[assignment]
     ecbf: bool = field(default=True, metadata=_rule(_Flag()))

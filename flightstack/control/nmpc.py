@@ -90,9 +90,9 @@ ECBF_SCREEN_MARGIN = 1e-6
 #: DAQP warm-start flags of an active constraint and of an active lower bound.
 DAQP_ACTIVE = 1
 DAQP_LOWER = 2
-#: Trust region on the thrust change of one SQP iteration (N): initial, smallest, largest.
+#: Trust region on the thrust change of one SQP iteration (N): initial and largest (the smallest is
+#: ``controller.trust_region_min_n``).
 TRUST_INIT_N = 1.0
-TRUST_MIN_N = 0.05
 TRUST_MAX_N = 4.0
 #: Accept an SQP step when the merit falls by at least this fraction of the QP's predicted decrease.
 TRUST_ACCEPT = 0.1
@@ -552,7 +552,7 @@ class EcbfNmpc:
                     d, slack = z[:nu], z[nu: nu + n_active]
                     ratio = TRUST_ACCEPT
             if ratio < TRUST_ACCEPT:
-                self._trust_n = max(TRUST_MIN_N, 0.25 * min(self._trust_n, step_inf))
+                self._trust_n = max(self.config.trust_region_min_n, 0.25 * min(self._trust_n, step_inf))
                 continue
             if ratio > 0.75 and step_inf >= 0.9 * self._trust_n:
                 self._trust_n = min(TRUST_MAX_N, 2.0 * self._trust_n)

@@ -514,6 +514,7 @@ def controller_summary(ctrl: ControllerConfig) -> dict[str, Any]:
         "safety_distance_quad_m": ctrl.safety_distance_quad_m,
         "safety_distance_obstacle_m": ctrl.safety_distance_obstacle_m,
         "max_sqp_iterations": ctrl.max_sqp_iterations,
+        "trust_region_min_n": ctrl.trust_region_min_n,
     }
 
 
