@@ -229,12 +229,17 @@ def test_emulator_ground_truth_is_on_disk_while_it_runs(mission, tmp_path):
 # --------------------------------------------------------------------------------------------------------- onboard
 
 
-class _Solver:
+class _Sqp:
     def _solve_qp(self, *args):
         return "solved"
 
+
+class _Solver:
+    def __init__(self):
+        self.sqp = _Sqp()
+
     def step(self):
-        return self._solve_qp()
+        return self.sqp._solve_qp()
 
 
 def _estimate():

@@ -80,15 +80,17 @@ def test_ecbf_gradient_and_sensitivities_match_finite_differences(nmpc: EcbfNmpc
     slots, chosen = nmpc.slot_parameters(x0, others)
     ref = MinimumJerkReference([0, 0, 1.5], [4, 0, 1.5], peak_speed_m_s=1.5, a_max_m_s2=2.0)
     U = quadrotor.hover_thrust_n(VEHICLE) + 0.2 * rng.normal(size=(nmpc.n, 4))
-    plan, lin, ctx = nmpc._linearize(x0, U, nmpc._reference(0.3, ref), slots, len(chosen))
+    sqp = nmpc.sqp
+    plan, lin, ctx = sqp._linearize(x0, U, nmpc._reference(0.3, ref), nmpc._yaw_half, nmpc._arena_param, slots,
+                                    len(chosen))
     # Row layout of the QP: the ECBF rows come last; their gradient in U against finite differences of G.
-    qp = nmpc._qp(plan, lin, ctx, math.inf)
-    ecbf_rows = qp[2][nmpc._n_state_rows:, : nmpc.nu_total]
+    qp = sqp._qp(plan, lin, ctx, math.inf)
+    ecbf_rows = qp[2][sqp.n_state_rows:, : sqp.nu]
     eps = 1e-6
-    for j in rng.choice(nmpc.nu_total, 8, replace=False):
+    for j in rng.choice(sqp.nu, 8, replace=False):
         Up = U.copy().reshape(-1)
         Up[j] += eps
-        trial = nmpc._rollout(Up.reshape(nmpc.n, 4), ctx)
+        trial = sqp._rollout(Up.reshape(nmpc.n, 4), ctx)
         np.testing.assert_allclose((trial.G - plan.G).reshape(-1) / eps, ecbf_rows[:, j], rtol=1e-3, atol=1e-4)
         np.testing.assert_allclose(((trial.X - plan.X) / eps).reshape(-1), lin.S[:, j], rtol=1e-3, atol=1e-4)
         assert (trial.cost - plan.cost) / eps == pytest.approx(lin.grad[j], rel=1e-3, abs=1e-3)
@@ -155,7 +157,7 @@ def test_qp_failure_replays_the_plan_then_brakes(monkeypatch: pytest.MonkeyPatch
     state = hover_state([0, 0, 1.5])
     first = ctrl.step(0.0, state, ref)
     assert first.status == "ok"
-    monkeypatch.setattr(ctrl, "_solve_qp", lambda *args, **kwargs: None)
+    monkeypatch.setattr(ctrl.sqp, "_solve_qp", lambda *args, **kwargs: None)
     assert ctrl.step(0.01, state, ref).status == "reused"
     assert ctrl.step(0.02 + PLAN_REUSE_S, state, ref).status == "braking"
 
@@ -167,7 +169,7 @@ def test_an_exception_inside_the_solver_never_reaches_the_loop(monkeypatch: pyte
     def boom(*args: object, **kwargs: object) -> None:
         raise FloatingPointError("injected")
 
-    monkeypatch.setattr(ctrl, "_solve", boom)
+    monkeypatch.setattr(ctrl.sqp, "solve", boom)
     out = ctrl.step(0.0, hover_state([0, 0, 1.5]), ref)
     assert out.status == "braking"
     assert out.infeasible

@@ -10,29 +10,14 @@ slacks carry exact L1 penalties: the solution equals the hard-constrained one wh
 Neighbours enter through a fixed number of constraint slots (``max_constraints``), so the compiled problem never
 changes: only the rows of occupied slots are handed to the QP.
 
-Solution strategy: a *trust-region real-time iteration*.
+This module is the controller a vehicle runs: it picks the neighbours inside the detection ranges, samples the
+reference, applies the deadlock rule, warm-starts the trust-region SQP of :mod:`flightstack.control.sqp` from the
+previous plan, and never raises:
 
-1. Gauss-Newton SQP on the condensed problem, warm-started from the previous solution shifted by the elapsed time;
-   the dense QP (4 N thrust steps plus one slack per neighbour and one for the speed limit) is solved by DAQP, a
-   dual active-set solver, warm-started from the previous active set. Hard rows that cannot become active within
-   one step (tilt and body rates well below their limits, walls far away) are screened out.
-2. Without neighbours in range this is a plain real-time iteration: one linearization, one QP, one full step.
-   With neighbours in range every step is checked against the *exact nonlinear* ECBF. A quadrotor's position is a
-   strongly nonlinear function of its motor thrusts over one second (thrust differences act through the attitude),
-   so a full QP step can promise barrier satisfaction that the rollout does not deliver; a one-iteration RTI
-   loses up to 0.7 m of the safety distance this way. Each step is therefore confined to a trust region on the
-   thrust change and applied only if the exact-penalty (L1) merit of the rolled-out plan falls by a fair share of
-   what the QP predicted. A rejected step first gets a second-order correction (the QP once more, its bounds
-   shifted by the overshoot the rollout showed: steps that meet a limit in the QP overshoot it slightly and would
-   be rejected at any radius); if that fails too, the previous plan (shifted) is kept and the region shrinks,
-   which carries over to the next control step. Because the QP minimizes a model of that same merit (an Sl1QP
-   method), steps are accepted whenever the linearization is trustworthy. By default a control step runs one
-   such iteration when its result keeps the promises of the QP and a second one otherwise
-   (``max_sqp_iterations = 2``).
-3. Outside the flight envelope (tilt or body rates well beyond their limits) the linearization is not trusted:
-   the braking controller's attitude loop takes over until the vehicle is back inside.
-4. A QP failure or a non-finite state never raises: the previous plan (shifted) is reused while it is fresh, and
-   after that the braking controller takes over; the step is reported as infeasible.
+- outside the flight envelope (tilt or body rates well beyond their limits) the linearization is not trusted: the
+  braking controller's attitude loop takes over until the vehicle is back inside;
+- a QP failure, an exception or a non-finite state replays the previous plan (shifted) while it is fresh, and
+  after that the braking controller takes over; the step is reported as infeasible.
 
 Timed with ``flightstack bench nmpc``; ``tools/bench_acados.py`` runs acados on the same problem beside it.
 """
@@ -46,22 +31,14 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Protocol
 
-import daqp
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from flightstack.control.deadlock import StuckDetector, right_hand_offset, side_step_goal
+from flightstack.control.eventlog import EventLog
 from flightstack.control.fallback import BrakingController, Hazards
-from flightstack.control.ocp import (
-    ECBF_PENALTY,
-    INF,
-    LIMIT_PENALTY,
-    SLOT_PARAMS,
-    CondensedOcp,
-    Linearization,
-    Plan,
-    ecbf_node_weights,
-)
+from flightstack.control.ocp import SLOT_PARAMS, CondensedOcp
+from flightstack.control.sqp import ECBF_TOLERANCE, TrustRegionSqp
 from flightstack.model import quadrotor
 
 log = logging.getLogger(__name__)
@@ -71,39 +48,12 @@ if TYPE_CHECKING:
 
 Array = NDArray[np.float64]
 
-#: Small quadratic penalty on the slacks (keeps the QP Hessian positive definite).
-SLACK_QUADRATIC = 1e2
-#: A nonlinear ECBF violation below this (m^2, G / alpha1) counts as satisfied, and so does a QP slack below
-#: ``SLACK_TOLERANCE``.
-ECBF_TOLERANCE = 1e-4
-SLACK_TOLERANCE = 1e-6
 #: Arena walls are kept this far beyond the vehicle radius (m).
 ARENA_MARGIN_M = 0.1
-#: DAQP exit flag of an infeasible problem, and iteration cap.
-DAQP_EXIT_INFEASIBLE = -1
-QP_ITERATION_LIMIT = 1000
-#: Hard rows screened out of the QP: body rates below this fraction of the limit, arena walls farther than this.
-SCREEN_FRACTION = 0.5
-SCREEN_DISTANCE_M = 1.5
-#: ECBF rows whose smallest value over the step's bounds exceeds their bound by more than this are screened out.
-ECBF_SCREEN_MARGIN = 1e-6
-#: DAQP warm-start flags of an active constraint and of an active lower bound.
-DAQP_ACTIVE = 1
-DAQP_LOWER = 2
-#: Trust region on the thrust change of one SQP iteration (N): initial and largest (the smallest is
-#: ``controller.trust_region_min_n``).
-TRUST_INIT_N = 1.0
-TRUST_MAX_N = 4.0
-#: Accept an SQP step when the merit falls by at least this fraction of the QP's predicted decrease.
-TRUST_ACCEPT = 0.1
-#: Relative excess of the exact ECBF violation over the QP's slacks that still counts as "as promised".
-PROMISE_SLACK = 0.5
 #: The braking fallback takes over while the tilt exceeds the vehicle's limit by this factor, or the body rates
 #: their limit by ``RECOVERY_RATE_FACTOR``.
 RECOVERY_TILT_FACTOR = 1.3
 RECOVERY_RATE_FACTOR = 1.5
-#: Repeated warnings of one kind are logged at most this often (s).
-LOG_INTERVAL_S = 1.0
 #: How long a previous plan may be replayed after solver failures before braking takes over (s).
 PLAN_REUSE_S = 0.1
 
@@ -194,54 +144,6 @@ class ControlOutput:
         """True when the step could not satisfy the hard problem (relaxed, reused or braking)."""
         return self.status != "ok"
 
-@dataclass
-class _Context:
-    """What stays fixed during one control step: initial state, the sampled reference (9, N), the node references
-    (N, 13) and (N, 4), slots."""
-
-    x0: Array
-    ref: Array
-    x_ref: Array
-    u_ref: Array
-    slots: Array
-    n_active: int
-
-@dataclass(frozen=True)
-class _QpBuffers:
-    """The arrays of the QP of one neighbour count, whose constant parts (slack columns, penalties, the slacks'
-    bounds) are set once: ``H`` (nv, nv), ``f`` (nv,), ``A`` (n_rows, nv), ``bu``/``bl`` (nv + n_rows,) with ``nv =
-    4 N + n_active + 1`` and ``n_rows = n_state_rows + K n_active`` (see :meth:`EcbfNmpc._qp`)."""
-
-    H: Array
-    f: Array
-    A: Array
-    bu: Array
-    bl: Array
-
-    @classmethod
-    def allocate(cls, nu: int, n: int, n_state_rows: int, n_ecbf_nodes: int, n_active: int) -> _QpBuffers:
-        """Buffers for ``nu`` thrust steps, ``n`` speed rows, the state rows and ``n_active`` neighbours."""
-        nv = nu + n_active + 1
-        H = np.zeros((nv, nv))
-        H[np.arange(nu, nv), np.arange(nu, nv)] = SLACK_QUADRATIC
-        f = np.empty(nv)
-        f[nu: nu + n_active] = ECBF_PENALTY
-        f[-1] = LIMIT_PENALTY
-        A = np.zeros((n_state_rows + n_ecbf_nodes * n_active, nv))
-        A[:n, -1] = -1.0  # speed: row - s <= upper
-        # ECBF row kk * n_active + j uses slack j with the weight of node kk.
-        A[n_state_rows:, nu: nu + n_active] = np.kron(ecbf_node_weights(n_ecbf_nodes)[:, None], np.eye(n_active))
-        bu = np.full(nv + A.shape[0], INF)
-        bl = np.zeros(nv + A.shape[0])  # the slacks are non-negative
-        return cls(H=H, f=f, A=A, bu=bu, bl=bl)
-
-
-def _merit_ratio(plan: Plan, trial: Plan, predicted: float) -> float:
-    """The merit decrease from ``plan`` to ``trial`` over the QP's predicted decrease (+-1 when none was
-    predicted)."""
-    actual = plan.merit - trial.merit
-    return actual / predicted if predicted > 1e-9 else (1.0 if actual >= 0.0 else -1.0)
-
 class EcbfNmpc:
     """Decentralized ECBF-NMPC for one quadrotor.
 
@@ -272,8 +174,6 @@ class EcbfNmpc:
         last = self.n - 1 if controller.ecbf_nodes is None else controller.ecbf_nodes
         # Nodes that carry the ECBF (they have an input); node 0 is the measured state under the applied input.
         self.ecbf_nodes = np.arange(0 if controller.ecbf_first_node else 1, last + 1)
-        self.n_ecbf_nodes = len(self.ecbf_nodes)
-        self.nu_total = 4 * self.n
         self._hover_n = quadrotor.hover_thrust_n(vehicle)
         self._umin = vehicle.motor_thrust_min_n
         self._umax = vehicle.motor_thrust_max_n
@@ -288,22 +188,18 @@ class EcbfNmpc:
         self.ocp = CondensedOcp(vehicle, controller, self.ecbf_nodes, bounded=self._arena is not None,
                                 compile_code=compile_code)
         self.build_info = self.ocp.build_info
-        self._n_state_rows = self.ocp.n_state_rows
-        self._qp_buffers: dict[int, _QpBuffers] = {}
-        self._cos_tilt = math.cos(vehicle.max_tilt_rad)
+        self._log = EventLog(log)
+        self.sqp = TrustRegionSqp(self.ocp, vehicle, controller, self._log)
         self._cos_recover = math.cos(min(math.pi, RECOVERY_TILT_FACTOR * vehicle.max_tilt_rad))
         self._rate_max = vehicle.max_body_rate_rad_s
         self._fallback = BrakingController(vehicle, controller)
         self._u_plan: Array | None = None
         self._t_plan: float | None = None
         self._t_last_good: float = -math.inf
-        self._trust_n = TRUST_INIT_N
         self._no_slots = np.zeros((SLOT_PARAMS, self.m_slots))
         self._hazards = Hazards(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0))
-        self._active_set: dict[int, Array] = {}
         self._stuck = StuckDetector()
         self._side_step_goal: Array | None = None
-        self._log_state: dict[str, tuple[float, int]] = {}
 
     @property
     def hazards(self) -> Hazards:
@@ -325,21 +221,6 @@ class EcbfNmpc:
         self._arena[2] = limit
 
     # ------------------------------------------------------------------ helpers
-    def _log(self, level: int, key: str, msg: str, *args: object, exc_info: bool = False) -> None:
-        """Log at most once per ``LOG_INTERVAL_S`` and kind of event; say how many were held back meanwhile.
-
-        A controller in trouble at 100 Hz would otherwise drown the log (and the loop) in identical lines.
-        """
-        now = time.monotonic()
-        last, held = self._log_state.get(key, (-math.inf, 0))
-        if now - last < LOG_INTERVAL_S:
-            self._log_state[key] = (last, held + 1)
-            return
-        if held:
-            msg += f" ({held} more since the last report)"
-        log.log(level, msg, *args, exc_info=exc_info)
-        self._log_state[key] = (now, 0)
-
     def slot_parameters(self, ego_state: Array, others: Sequence[Other]) -> tuple[Array, list[Other]]:
         """Pick the entities inside the detection ranges and fill the constraint slots.
 
@@ -444,7 +325,8 @@ class EcbfNmpc:
         try:
             ref = self._reference(t_s, reference)
             detour = self._deadlock_rule(t_s, x0, reference, ref, slots, n_c)
-            result = self._solve(t_s, x0, ref, slots, len(chosen))
+            result = self.sqp.solve(x0, self._warm_start(t_s), ref, self._yaw_half, self._arena_param, slots,
+                                    len(chosen))
         except Exception as exc:
             self._log(logging.ERROR, "exception", "NMPC step failed: %s", exc, exc_info=True)
             return self._fallback_output(t_s, x0, start, f"exception: {exc}")
@@ -502,229 +384,6 @@ class EcbfNmpc:
             ref[0:3, :] = self._side_step_goal[:, None]
             ref[3:9, :] = 0.0
         return on
-
-    def _solve(self, t_s: float, x0: Array, ref: Array, slots: Array,
-               n_active: int) -> tuple[Plan, int, bool] | None:
-        """Trust-region SQP on the exact-penalty merit; ``None`` when the very first QP fails.
-
-        Returns the applied plan, the iterations used and whether the last accepted QP needed an ECBF slack.
-        """
-        n, nu = self.n, self.nu_total
-        U = self._warm_start(t_s)
-        plan, lin, ctx = self._linearize(x0, U, ref, slots, n_active)
-        if not lin.finite:
-            return None  # the rollout itself diverged: nothing to linearize around
-        if n_active == 0:
-            z = self._solve_qp(n_active, U, *self._qp(plan, lin, ctx, math.inf))
-            if z is None:
-                return None
-            # Nothing to avoid: a plain real-time iteration, one full step, states predicted by the linearization.
-            d = z[:nu]
-            U_new = np.clip(U + d.reshape(n, 4), self._umin, self._umax)
-            X_new = plan.X + (lin.S @ d).reshape(n, 13)
-            return Plan(U=U_new, X=X_new, cost=plan.cost, state_penalty=plan.state_penalty, G=plan.G,
-                        ecbf_violation=0.0), 1, False
-        iterations = 0
-        relaxed = False
-        # The trust radius carries over from the previous control step: it is the last one the model earned.
-        for it in range(1, self.config.max_sqp_iterations + 1):
-            if lin is None:
-                lin = self._linearize_at(plan, ctx)
-                if not lin.finite:
-                    break
-            qp = self._qp(plan, lin, ctx, self._trust_n)
-            z = self._solve_qp(n_active, plan.U, *qp)
-            if z is None:
-                if it == 1:
-                    return None
-                break
-            iterations = it
-            d = z[:nu]
-            slack = z[nu: nu + n_active]
-            predicted = plan.merit - self._model_merit(plan, lin, qp, z)
-            trial = self._rollout(np.clip(plan.U + d.reshape(n, 4), self._umin, self._umax), ctx)
-            ratio = _merit_ratio(plan, trial, predicted)
-            step_inf = float(np.max(np.abs(d)))
-            if ratio < TRUST_ACCEPT:
-                corrected = self._corrected_step(plan, lin, ctx, qp, z, trial)
-                if corrected is not None:
-                    z, trial = corrected
-                    d, slack = z[:nu], z[nu: nu + n_active]
-                    ratio = TRUST_ACCEPT
-            if ratio < TRUST_ACCEPT:
-                self._trust_n = max(self.config.trust_region_min_n, 0.25 * min(self._trust_n, step_inf))
-                continue
-            if ratio > 0.75 and step_inf >= 0.9 * self._trust_n:
-                self._trust_n = min(TRUST_MAX_N, 2.0 * self._trust_n)
-            plan, lin, relaxed = trial, None, bool(np.max(slack, initial=0.0) > SLACK_TOLERANCE)
-            # Stop once the exact ECBF violation along the new plan is no worse than the QP's slacks promised (zero
-            # when the barriers are feasible): the linearization held. Otherwise iterate from the new plan.
-            if plan.ecbf_violation <= float(np.sum(slack)) * (1.0 + PROMISE_SLACK) + ECBF_TOLERANCE:
-                break
-        return plan, iterations, relaxed
-
-    def _corrected_step(self, plan: Plan, lin: Linearization, ctx: _Context,
-                        qp: tuple[Array, Array, Array, Array, Array], z: Array,
-                        trial: Plan) -> tuple[Array, Plan] | None:
-        """A second-order correction of a rejected step; ``(z, trial)`` when its merit test passes, else ``None``.
-
-        A step that takes a constraint to its bound in the QP overshoots it along the nonlinear rollout by a
-        second-order amount, and the merit rejects it however small the trust region (the Maratos effect: a speed
-        limit met at 1.501 m/s, every step rejected, the plan replayed open loop). The correction solves the QP once
-        more, with each row's bound shifted by what the rollout of the rejected step showed beyond the row's linear
-        prediction, and keeps that step when the merit falls by ``TRUST_ACCEPT`` of its predicted decrease.
-        """
-        H, f, A, bu, bl = qp
-        nu, nb = self.nu_total, H.shape[0]
-        with np.errstate(over="ignore", invalid="ignore"):  # a diverging rollout: no correction
-            change = self.ocp.state_values(trial.X, lin.speed_dir) - self.ocp.state_values(plan.X, lin.speed_dir)
-            if ctx.n_active:
-                change = np.concatenate([change, (trial.G - plan.G).reshape(-1)])
-            shift = change - A[:, :nu] @ z[:nu]
-        if not np.all(np.isfinite(shift)):
-            return None
-        bu_c, bl_c = bu.copy(), bl.copy()
-        bu_c[nb:] -= shift
-        bl_c[nb:] -= shift
-        z_c = self._solve_qp(ctx.n_active, plan.U, H, f, A, bu_c, bl_c)
-        if z_c is None:
-            return None
-        predicted = plan.merit - self._model_merit(plan, lin, qp, z_c)
-        corrected = self._rollout(np.clip(plan.U + z_c[:nu].reshape(self.n, 4), self._umin, self._umax), ctx)
-        if _merit_ratio(plan, corrected, predicted) < TRUST_ACCEPT:
-            return None
-        return z_c, corrected
-
-    def _rollout(self, U: Array, ctx: _Context) -> Plan:
-        """Roll ``U`` (N, 4) out through the nonlinear model: states, cost, penalties, exact ECBF values."""
-        return self.ocp.rollout(ctx.x0, U, ctx.x_ref, ctx.u_ref, self._arena_param, ctx.slots, ctx.n_active)
-
-    def _linearize(self, x0: Array, U: Array, ref: Array, slots: Array,
-                   n_active: int) -> tuple[Plan, Linearization, _Context]:
-        """First evaluation of a control step: the rollout, its references and linearization."""
-        plan, lin, x_ref, u_ref = self.ocp.linearize(x0, U, ref, self._yaw_half, self._arena_param, slots, n_active)
-        return plan, lin, _Context(x0=x0, ref=ref, x_ref=x_ref, u_ref=u_ref, slots=slots, n_active=n_active)
-
-    def _linearize_at(self, plan: Plan, ctx: _Context) -> Linearization:
-        """Linearization around an accepted plan (later SQP iterations)."""
-        return self.ocp.linearize(ctx.x0, plan.U, ctx.ref, self._yaw_half, self._arena_param, ctx.slots,
-                                  ctx.n_active)[1]
-
-    def _model_merit(self, plan: Plan, lin: Linearization, qp: tuple[Array, Array, Array, Array, Array],
-                     z: Array) -> float:
-        """The merit the QP's linear-quadratic model predicts for its solution ``z = [d, slacks]``."""
-        f = qp[1]
-        nu = self.nu_total
-        d = z[:nu]
-        cost = plan.cost + float(lin.grad @ d + 0.5 * d @ (lin.H @ d))
-        return cost + float(f[nu:] @ z[nu:])
-
-    def _qp(self, plan: Plan, lin: Linearization, ctx: _Context,
-            trust_n: float) -> tuple[Array, Array, Array, Array, Array]:
-        """The condensed QP in ``z = [d (4 N), s_ecbf (n_active), s_speed]``, ``d`` the thrust step.
-
-        ``min 0.5 z'Hz + f'z`` subject to ``bl <= [z; A z] <= bu``. Rows: speed (N), relative to the limit, softened
-        by ``s_speed``; tilt (N), body rates (3 N) and arena (3 N, if any), hard; the ECBF rows (K x n_active),
-        each softened by its neighbour's slack. The arrays are the controller's buffers for this ``n_active``,
-        overwritten by the next call with the same count.
-        """
-        nu, n_active, ns = self.nu_total, ctx.n_active, self._n_state_rows
-        qp = self._qp_buffers.get(n_active)
-        if qp is None:
-            qp = self._qp_buffers[n_active] = _QpBuffers.allocate(nu, self.n, ns, self.n_ecbf_nodes, n_active)
-        qp.H[:nu, :nu] = lin.H
-        qp.f[:nu] = lin.grad
-        qp.A[:ns, :nu] = lin.rows
-        qp.bl[nu + n_active + 1: nu + n_active + 1 + ns] = lin.lower
-        qp.bu[nu + n_active + 1: nu + n_active + 1 + ns] = lin.upper
-        if n_active:
-            qp.A[ns:, :nu] = lin.ecbf_rows
-            qp.bl[nu + n_active + 1 + ns:] = -plan.G.reshape(-1)
-        U = plan.U.reshape(-1)
-        np.maximum(self._umin - U, -trust_n, out=qp.bl[:nu])
-        np.minimum(self._umax - U, trust_n, out=qp.bu[:nu])
-        return qp.H, qp.f, qp.A, qp.bu, qp.bl
-
-    def _solve_qp(self, n_active: int, U: Array, H: Array, f: Array, A: Array, bu: Array,
-                  bl: Array) -> Array | None:
-        """Solve with DAQP; returns ``z`` or ``None`` (logged) on failure.
-
-        Hard rows far from their bounds (tilt below half the limit, body rates below ``SCREEN_FRACTION`` of the
-        limit, the arena more than ``SCREEN_DISTANCE_M`` away) cannot become active within one step and are left
-        out of the QP, and so are the ECBF rows that every thrust step inside the step's bounds satisfies (an exact
-        reduction: most neighbours in range are far from binding); the rest is solved warm-started from the
-        previous active set of the same layout (``n_active``). If the hard rows cannot be met inside the trust
-        region, the QP is solved once more with the whole thrust range (the ECBF rows screened anew for it), then
-        without the tilt and body-rate rows, then without the arena rows.
-        """
-        nb = H.shape[0]
-        rows = self._screen_rows(bl[nb:], bu[nb:], A, bl[:self.nu_total], bu[:self.nu_total])
-        keep = np.concatenate([np.arange(nb), nb + rows])
-        A_k, bu_k, bl_k = A[rows], bu[keep], bl[keep]
-        sense = np.zeros(len(keep), dtype=np.int32)
-        prev = self._active_set.get(n_active)
-        if prev is not None:
-            lam = prev[keep]
-            sense[lam != 0.0] = DAQP_ACTIVE
-            sense[lam < 0.0] |= DAQP_LOWER
-        z, _, exitflag, info = daqp.solve(H, f, A_k, bu_k, bl_k, sense, iter_limit=QP_ITERATION_LIMIT)
-        if exitflag == DAQP_EXIT_INFEASIBLE:
-            nu = self.nu_total
-            bu_d, bl_d = (self._umax - U).reshape(-1), (self._umin - U).reshape(-1)
-            rows = self._screen_rows(bl[nb:], bu[nb:], A, bl_d, bu_d)
-            keep = np.concatenate([np.arange(nb), nb + rows])
-            A_k, bu_k, bl_k = A[rows], bu[keep], bl[keep]
-            bu_k[:nu], bl_k[:nu] = bu_d, bl_d
-            self._log(logging.INFO, "trust", "hard constraints unreachable within the trust region: solving over the "
-                      "whole thrust range")
-            z, _, exitflag, info = daqp.solve(H, f, A_k, bu_k, bl_k, np.zeros(len(keep), dtype=np.int32),
-                                              iter_limit=QP_ITERATION_LIMIT)
-        n, ns = self.n, self._n_state_rows
-        for (first, last), label in (((n, 5 * n), "tilt and body-rate"), ((n, ns), "tilt, body-rate and arena")):
-            if exitflag != DAQP_EXIT_INFEASIBLE:
-                break
-            # The state is already outside these limits and cannot be brought back within one horizon: solve this
-            # step without their rows (their exact violation still weighs in the merit).
-            kept = np.flatnonzero((rows < first) | (rows >= last))
-            sub = np.concatenate([np.arange(nb), nb + kept])
-            self._log(logging.WARNING, "hard", "hard state constraints infeasible: solving this step without the %s "
-                      "rows", label)
-            z, _, exitflag, info = daqp.solve(H, f, A_k[kept], bu_k[sub], bl_k[sub], np.zeros(len(sub), dtype=np.int32),
-                                              iter_limit=QP_ITERATION_LIMIT)
-            keep = np.concatenate([np.arange(nb), nb + rows[kept]])
-        if exitflag < 1 or not np.all(np.isfinite(z)):
-            self._active_set.pop(n_active, None)  # start the next solve of this layout from scratch
-            self._log(logging.WARNING, "qp", "QP solver failed (DAQP exit flag %d)", exitflag)
-            return None
-        full = np.zeros(len(bu))
-        full[keep] = info["lam"]
-        self._active_set[n_active] = full
-        return np.array(z)
-
-    def _screen_rows(self, lower: Array, upper: Array, A: Array, step_lower: Array, step_upper: Array) -> Array:
-        """Indices of the constraint rows to hand to the QP (see :meth:`_solve_qp`).
-
-        ``lower``/``upper`` are the rows' bounds, ``A`` the rows (their first ``4 N`` columns act on the thrust
-        step ``d``) and ``step_lower <= d <= step_upper`` the step's bounds.
-        """
-        n, ns = self.n, self._n_state_rows
-        keep = np.ones(len(lower), dtype=bool)
-        if len(lower) > ns:
-            # ECBF row r: A_r d + w s >= lower_r. Its smallest value over the step's box, with the slack at zero;
-            # a row that holds there holds for every step the QP can take.
-            a = A[ns:, : len(step_lower)]
-            reach = np.minimum(a * step_lower, a * step_upper).sum(axis=1)
-            keep[ns:] = reach < lower[ns:] + ECBF_SCREEN_MARGIN
-        # Tilt rows: lower = cos(max_tilt) - cos(tilt); far when the tilt is below half the limit.
-        keep[n: 2 * n] = lower[n: 2 * n] > self._cos_tilt - math.cos(0.5 * self.vehicle.max_tilt_rad)
-        rate = slice(2 * n, 5 * n)
-        # Rate rows: lower = -max - omega, upper = max - omega; far from both when |omega| is small.
-        margin = np.minimum(upper[rate], -lower[rate])
-        keep[rate] = margin < (1.0 - SCREEN_FRACTION) * self._rate_max
-        if ns > 5 * n:
-            arena = slice(5 * n, ns)
-            keep[arena] = np.minimum(upper[arena], -lower[arena]) < SCREEN_DISTANCE_M
-        return np.flatnonzero(keep)
 
     # ------------------------------------------------------------------ fallback
     def _fallback_output(self, t_s: float, x0: Array, start: float, why: str) -> ControlOutput:

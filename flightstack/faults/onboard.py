@@ -80,7 +80,8 @@ class OnboardFaults:
 
     def arm_controller(self, nmpc: EcbfNmpc, t_mission_s: float | None) -> None:
         """Before the control step: make every QP of this step fail during ``qp-fail`` (and work otherwise)."""
+        sqp = nmpc.sqp
         if self._on("qp-fail", t_mission_s):
-            nmpc._solve_qp = _failed_qp  # type: ignore[method-assign]
-        elif "_solve_qp" in vars(nmpc):
-            del nmpc._solve_qp
+            sqp._solve_qp = _failed_qp  # type: ignore[method-assign]
+        elif "_solve_qp" in vars(sqp):
+            del sqp._solve_qp
