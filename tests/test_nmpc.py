@@ -70,30 +70,73 @@ def test_conservative_velocity_never_underestimates_the_approach() -> None:
         assert float(t.hdot) <= true_hdot + 1e-12
 
 
-def test_ecbf_gradient_and_sensitivities_match_finite_differences(nmpc: EcbfNmpc) -> None:
+def test_the_linearization_matches_finite_differences_of_the_rollout(nmpc: EcbfNmpc) -> None:
     rng = np.random.default_rng(0)
+    ocp = nmpc.ocp
     x0 = hover_state([0.0, 0.0, 1.5])
     x0[3:6] = [0.7, 0.1, 0.0]
     x0[10:13] = [0.2, -0.1, 0.05]
     others = [Other(np.array([1.8, 0.3, 1.5]), np.array([-0.5, 0.0, 0.0]), 0.2, True, "q"),
               Other(np.array([1.0, -0.9, 1.4]), np.zeros(3), 0.3, False, "o")]
     slots, chosen = nmpc.slot_parameters(x0, others)
-    ref = MinimumJerkReference([0, 0, 1.5], [4, 0, 1.5], peak_speed_m_s=1.5, a_max_m_s2=2.0)
-    U = quadrotor.hover_thrust_n(VEHICLE) + 0.2 * rng.normal(size=(nmpc.n, 4))
-    sqp = nmpc.sqp
-    plan, lin, ctx = sqp._linearize(x0, U, nmpc._reference(0.3, ref), nmpc._yaw_half, nmpc._arena_param, slots,
-                                    len(chosen))
-    # Row layout of the QP: the ECBF rows come last; their gradient in U against finite differences of G.
-    qp = sqp._qp(plan, lin, ctx, math.inf)
-    ecbf_rows = qp[2][sqp.n_state_rows:, : sqp.nu]
+    assert len(chosen) == 2
+    reference = MinimumJerkReference([0, 0, 1.5], [4, 0, 1.5], peak_speed_m_s=1.5, a_max_m_s2=2.0)
+    times = 0.3 + ocp.dt * np.arange(1, ocp.n + 1)
+    ref = np.concatenate(reference.sample(times), axis=1).T
+    arena = np.array([-9.0, -9.0, 0.3, 9.0, 9.0, 4.7])
+    yaw_half = np.array([1.0, 0.0])
+    U = quadrotor.hover_thrust_n(VEHICLE) + 0.2 * rng.normal(size=(ocp.n, 4))
+    plan, lin, x_ref, u_ref = ocp.linearize(x0, U, ref, yaw_half, arena, slots, len(chosen))
+    assert lin.finite and lin.ecbf_rows.shape == (ocp.n_ecbf_nodes * 2, ocp.nu)
+    # The rollout of the same plan gives the same values as the linearization's own rollout.
+    again = ocp.rollout(x0, U, x_ref, u_ref, arena, slots, len(chosen))
+    np.testing.assert_allclose(again.X, plan.X)
+    np.testing.assert_allclose(again.G, plan.G)
+    assert again.merit == pytest.approx(plan.merit)
+    # Gauss-Newton Hessian of the cost.
+    weights = np.sqrt(ocp.q_nodes).reshape(-1, 1)
+    np.testing.assert_allclose(lin.H, (lin.S * weights).T @ (lin.S * weights) + ocp.r * np.eye(ocp.nu))
+    # The state rows' bounds are the limits minus the rows' quantities along the plan.
+    values = ocp.state_values(plan.X, lin.speed_dir)
+    n = ocp.n
+    np.testing.assert_allclose((values + lin.upper)[:n], 2.0)  # speed: 2 e.v / v_max <= 2
+    np.testing.assert_allclose((values + lin.lower)[n:2 * n], math.cos(VEHICLE.max_tilt_rad))
+    np.testing.assert_allclose((values + lin.upper)[2 * n:5 * n], VEHICLE.max_body_rate_rad_s)
+    np.testing.assert_allclose((values + lin.lower)[5 * n:], np.repeat(arena[None, 0:3], n, axis=0).reshape(-1))
     eps = 1e-6
-    for j in rng.choice(sqp.nu, 8, replace=False):
+    for j in rng.choice(ocp.nu, 8, replace=False):
         Up = U.copy().reshape(-1)
         Up[j] += eps
-        trial = sqp._rollout(Up.reshape(nmpc.n, 4), ctx)
-        np.testing.assert_allclose((trial.G - plan.G).reshape(-1) / eps, ecbf_rows[:, j], rtol=1e-3, atol=1e-4)
+        trial = ocp.rollout(x0, Up.reshape(ocp.n, 4), x_ref, u_ref, arena, slots, len(chosen))
+        np.testing.assert_allclose((trial.G - plan.G).reshape(-1) / eps, lin.ecbf_rows[:, j], rtol=1e-3, atol=1e-4)
         np.testing.assert_allclose(((trial.X - plan.X) / eps).reshape(-1), lin.S[:, j], rtol=1e-3, atol=1e-4)
         assert (trial.cost - plan.cost) / eps == pytest.approx(lin.grad[j], rel=1e-3, abs=1e-3)
+        np.testing.assert_allclose((ocp.state_values(trial.X, lin.speed_dir) - values) / eps, lin.rows[:, j],
+                                   rtol=1e-3, atol=1e-4)
+
+
+def test_the_barrier_does_not_depend_on_the_generated_slot_count(nmpc: EcbfNmpc) -> None:
+    """A step's neighbours go to the smallest generated slot count that holds them, the rest of its slots parked
+    far away: five neighbours in 12 slots (of 30) give what five slots of a controller with exactly five give."""
+    small = EcbfNmpc(VEHICLE, replace(CONTROLLER, max_constraints=5), arena_min_m=[-10, -10, 0],
+                     arena_max_m=[10, 10, 5])
+    assert nmpc.ocp.bucket(5) == 12 and small.ocp.bucket(5) == 5
+    x0 = hover_state([0.0, 0.0, 1.5])
+    others = [Other(np.array([1.2 + 0.3 * i, 0.2 * i - 0.4, 1.5]), np.array([-0.3, 0.0, 0.0]), 0.2, True, f"q{i}")
+              for i in range(5)]
+    U = np.full((nmpc.n, 4), quadrotor.hover_thrust_n(VEHICLE))
+    ref = np.zeros((9, nmpc.n))
+    ref[0:3] = x0[0:3, None]
+    arena = np.array([-9.0, -9.0, 0.3, 9.0, 9.0, 4.7])
+    results = []
+    for controller in (nmpc, small):
+        slots, chosen = controller.slot_parameters(x0, others)
+        results.append(controller.ocp.linearize(x0, U, ref, np.array([1.0, 0.0]), arena, slots, len(chosen)))
+    (plan_a, lin_a, _, _), (plan_b, lin_b, _, _) = results
+    np.testing.assert_allclose(plan_a.G, plan_b.G)
+    np.testing.assert_allclose(lin_a.ecbf_rows, lin_b.ecbf_rows, atol=1e-12)
+    assert plan_a.ecbf_violation == pytest.approx(plan_b.ecbf_violation)
+    assert plan_a.merit == pytest.approx(plan_b.merit)
 
 
 def test_detection_ranges_and_slot_order(nmpc: EcbfNmpc) -> None:
