@@ -14,6 +14,7 @@ import pytest
 
 from flightstack.comms.mavlink import read_tlog
 from flightstack.fly import FlyConfig, fly
+from flightstack.records import VEHICLE_COLUMNS
 
 ROOT = Path(__file__).resolve().parents[1]
 VEHICLE_FILE = ROOT / "vehicles" / "voxl2_quad.yaml"
@@ -72,7 +73,9 @@ def test_two_vehicles_pass_each_other_in_rate_mode(tmp_path):
         assert onboard["loop_dt_ms"]["max"] == pytest.approx(10.0, abs=1e-3)  # each tick one period of world time
         assert onboard["neighbour_counters"]["accepted"] > 0
         with (folder / f"vehicle_{k}.csv").open() as stream:
-            rows = list(csv.DictReader(stream))
+            reader = csv.DictReader(stream)
+            rows = list(reader)
+        assert tuple(reader.fieldnames or ()) == VEHICLE_COLUMNS  # the table a simulation writes too
         flying = [r for r in rows if r["phase"] == "mission"]
         assert flying and all(r["status"] for r in flying)
         assert any(f"v{1 - k}" in r["neighbours"] for r in flying)  # the other vehicle was in its constraints

@@ -13,7 +13,7 @@ PACKAGE = Path(flightstack.__file__).resolve().parent
 
 #: Layer of each top-level module or subpackage of ``flightstack`` (a module may import its own layer and below).
 LAYERS = {
-    "errors": 0, "enums": 0, "bounds": 0, "stats": 0,
+    "errors": 0, "enums": 0, "bounds": 0, "stats": 0, "records": 0,
     "config": 1, "frames": 1,
     "model": 2,
     "control": 3,

@@ -14,6 +14,7 @@ import pytest
 
 from flightstack.config import ConfigError, MissionConfig, load_mission, mission_from_dict
 from flightstack.model.quadrotor import hover_thrust_n
+from flightstack.records import VEHICLE_COLUMNS
 from flightstack.sim.metrics import EVENT_COLLISION, EVENT_VIOLATION, GoalMonitor, SafetyMonitor
 from flightstack.sim.world import PAIR_KIND_OBSTACLE, PAIR_KIND_QUAD, World
 
@@ -354,7 +355,10 @@ def test_run_folder_has_every_file(swap_run):
     assert sum(on_disk["status_counts"].values()) == on_disk["control_steps"]
     assert summary["run_dir"] == str(out)
     with (out / "vehicle_0.csv").open() as stream:
-        rows = list(csv.DictReader(stream))
+        reader = csv.DictReader(stream)
+        rows = list(reader)
+    assert tuple(reader.fieldnames or ()) == VEHICLE_COLUMNS  # the onboard process's table
+    assert all(r["health"] == "" and r["latency_ms"] == "" for r in rows)  # what a simulation does not measure
     assert len(rows) == on_disk["control_steps"] // 2
     assert {"t_s", "pos_x_m", "q_w", "ref_pos_x_m", "ref_vel_x_m_s", "thrust_3_n", "solve_ms", "status",
             "sqp_iterations", "n_constraints", "min_h_m2", "min_g", "neighbours"} <= set(rows[0])

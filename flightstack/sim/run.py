@@ -41,6 +41,7 @@ from flightstack.control.nmpc import ControlOutput
 from flightstack.control.reference import MinimumJerkReference
 from flightstack.mission import GOAL_HOLD_S, make_controller, mission_reference
 from flightstack.model.quadrotor import hover_state
+from flightstack.records import STATE_COLUMNS, VEHICLE_COLUMNS, format_cell, vehicle_row
 from flightstack.sim.metrics import GoalMonitor, SafetyMonitor
 from flightstack.sim.world import World
 from flightstack.stats import sample_stats
@@ -62,17 +63,13 @@ Array = NDArray[np.float64]
 MAX_SUMMARY_EVENTS = 100
 
 _AXES = ("x", "y", "z")
-_STATE_COLUMNS = (
-    [f"pos_{a}_m" for a in _AXES] + [f"vel_{a}_m_s" for a in _AXES] + ["q_w", "q_x", "q_y", "q_z"]
-    + [f"omega_{a}_rad_s" for a in _AXES]
-)
+#: The numeric columns of the per-vehicle table a simulation fills (see :mod:`flightstack.records`), in the order
+#: of :meth:`_Recorder.control`.
 _VEHICLE_NUMERIC = (
-    ["t_s", *_STATE_COLUMNS] + [f"ref_pos_{a}_m" for a in _AXES] + [f"ref_vel_{a}_m_s" for a in _AXES]
-    + [f"thrust_{k}_n" for k in range(4)] + ["solve_ms", "sqp_iterations", "n_constraints", "min_h_m2", "min_g",
-                                            "max_violation"]
+    "t_s", *STATE_COLUMNS, *[f"ref_pos_{a}_m" for a in _AXES], *[f"ref_vel_{a}_m_s" for a in _AXES],
+    *[f"thrust_{k}_n" for k in range(4)], "solve_ms", "sqp_iterations", "n_constraints", "min_h_m2", "min_g",
+    "max_violation",
 )
-_VEHICLE_COLUMNS = [*_VEHICLE_NUMERIC, "status", "neighbours"]
-_INTEGER_COLUMNS = frozenset({"sqp_iterations", "n_constraints"})
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -226,20 +223,13 @@ class _Recorder:
         self.k_ctrl += 1
 
 
-def _fmt(value: float, integer: bool = False) -> str:
-    if integer and math.isfinite(value):
-        return str(int(value))
-    return format(float(value), ".9g")
-
-
 def _write_vehicle_csv(path: Path, rec: _Recorder, i: int) -> None:
-    integer = [name in _INTEGER_COLUMNS for name in _VEHICLE_NUMERIC]
     with path.open("w", newline="") as stream:
         writer = csv.writer(stream)
-        writer.writerow(_VEHICLE_COLUMNS)
+        writer.writerow(VEHICLE_COLUMNS)
         for k in range(rec.k_ctrl):
-            row = [_fmt(v, f) for v, f in zip(rec.vehicle[k, i], integer, strict=True)]
-            writer.writerow([*row, rec.status[i][k], rec.neighbours[i][k]])
+            values = dict(zip(_VEHICLE_NUMERIC, rec.vehicle[k, i].tolist(), strict=True))
+            writer.writerow(vehicle_row({**values, "status": rec.status[i][k], "neighbours": rec.neighbours[i][k]}))
 
 
 def _write_ground_truth_csv(path: Path, rec: _Recorder, vehicle_names: Sequence[str],
@@ -255,7 +245,7 @@ def _write_ground_truth_csv(path: Path, rec: _Recorder, vehicle_names: Sequence[
         for k in range(rec.k_truth):
             values = np.concatenate([[rec.truth_t[k]], rec.truth_vehicles[k].reshape(-1),
                                      rec.truth_obstacles[k].reshape(-1)])
-            writer.writerow([_fmt(v) for v in values])
+            writer.writerow([format_cell(v) for v in values])
 
 
 def _write_distances_csv(path: Path, rec: _Recorder, pair_names: Sequence[str]) -> None:
@@ -263,7 +253,7 @@ def _write_distances_csv(path: Path, rec: _Recorder, pair_names: Sequence[str]) 
         writer = csv.writer(stream)
         writer.writerow(["t_s", *[f"{name}_m" for name in pair_names]])
         for k in range(rec.k_truth):
-            writer.writerow([_fmt(rec.truth_t[k]), *[_fmt(v) for v in rec.truth_distances[k]]])
+            writer.writerow([format_cell(rec.truth_t[k]), *[format_cell(v) for v in rec.truth_distances[k]]])
 
 
 def _json_number(value: float) -> float | None:
