@@ -98,9 +98,9 @@ RELATIVE_VELOCITY_MODES = ("conservative", "exact")
 #: ``paper``, exactly the paper's formulation.
 CONTROLLER_PROFILES: Mapping[str, Mapping[str, Any]] = MappingProxyType({
     "default": MappingProxyType({"relative_velocity": "exact", "deadlock": "detect", "barrier_margin_m": 0.05,
-                                 "ecbf_first_node": False}),
+                                 "ecbf_first_node": False, "acceleration_limit": False}),
     "paper": MappingProxyType({"relative_velocity": "conservative", "deadlock": "off", "barrier_margin_m": 0.0,
-                               "ecbf_first_node": True}),
+                               "ecbf_first_node": True, "acceleration_limit": True}),
 })
 
 _GRAVITY_M_S2 = 9.81  # the same value as flightstack.model.quadrotor (which imports this module)
@@ -643,7 +643,13 @@ class ControllerConfig(_Validated):
         shooting nodes only, neighbours are predicted at constant velocity, the motors lag). Violations are still
         counted against ``D``.
     v_max_m_s, a_max_m_s2 : float
-        Speed and acceleration limits, m/s and m/s^2.
+        Speed and acceleration limits, m/s and m/s^2: the reference never exceeds them, and the plan keeps the
+        speed limit (softened) and, with ``acceleration_limit``, the acceleration limit.
+    acceleration_limit : bool
+        Whether the plan keeps ``|a| <= a_max_m_s2`` at every interval (softened like the speed limit, with which it
+        shares a slack; ``a`` is the vehicle's acceleration under the interval's thrusts). Profile ``paper``: true,
+        the assumption the paper's detection-range bounds are derived with. Profile ``default``: false, the vehicle
+        may brake as hard as its motors and tilt limit allow.
     detection_range_quad_m, detection_range_obstacle_m : float
         Resolved detection ranges ``R_d`` and ``R_do``, m (``math.inf``: no limit).
     detection_range_quad_spec, detection_range_obstacle_spec : str
@@ -694,6 +700,7 @@ class ControllerConfig(_Validated):
     barrier_margin_m: float = field(default=None, metadata=_rule(_Number(ge=0.0, none_ok=True)))  # type: ignore[assignment]
     v_max_m_s: float = field(default=1.5, metadata=_rule(_POSITIVE))
     a_max_m_s2: float = field(default=2.0, metadata=_rule(_POSITIVE))
+    acceleration_limit: bool = field(default=None, metadata=_rule(_Flag(none_ok=True)))  # type: ignore[assignment]
     detection_range_quad_m: float = field(default=math.inf, metadata=_rule(_RANGE))
     detection_range_obstacle_m: float = field(default=math.inf, metadata=_rule(_RANGE))
     detection_range_quad_spec: str = field(default='', metadata=_rule(_Text(empty_ok=True), yaml_key=False))

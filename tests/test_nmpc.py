@@ -70,8 +70,11 @@ def test_conservative_velocity_never_underestimates_the_approach() -> None:
         assert float(t.hdot) <= true_hdot + 1e-12
 
 
-def test_the_linearization_matches_finite_differences_of_the_rollout(nmpc: EcbfNmpc) -> None:
+@pytest.mark.parametrize("acceleration_limit", [False, True])
+def test_the_linearization_matches_finite_differences_of_the_rollout(acceleration_limit: bool) -> None:
     rng = np.random.default_rng(0)
+    nmpc = EcbfNmpc(VEHICLE, replace(CONTROLLER, acceleration_limit=acceleration_limit), arena_min_m=[-10, -10, 0],
+                    arena_max_m=[10, 10, 5])
     ocp = nmpc.ocp
     x0 = hover_state([0.0, 0.0, 1.5])
     x0[3:6] = [0.7, 0.1, 0.0]
@@ -97,12 +100,17 @@ def test_the_linearization_matches_finite_differences_of_the_rollout(nmpc: EcbfN
     weights = np.sqrt(ocp.q_nodes).reshape(-1, 1)
     np.testing.assert_allclose(lin.H, (lin.S * weights).T @ (lin.S * weights) + ocp.r * np.eye(ocp.nu))
     # The state rows' bounds are the limits minus the rows' quantities along the plan.
-    values = ocp.state_values(plan.X, lin.speed_dir)
-    n = ocp.n
-    np.testing.assert_allclose((values + lin.upper)[:n], 2.0)  # speed: 2 e.v / v_max <= 2
-    np.testing.assert_allclose((values + lin.lower)[n:2 * n], math.cos(VEHICLE.max_tilt_rad))
-    np.testing.assert_allclose((values + lin.upper)[2 * n:5 * n], VEHICLE.max_body_rate_rad_s)
-    np.testing.assert_allclose((values + lin.lower)[5 * n:], np.repeat(arena[None, 0:3], n, axis=0).reshape(-1))
+    values = ocp.state_values(plan, lin)
+    n, rows = ocp.n, ocp.layout
+    np.testing.assert_allclose((values + lin.upper)[rows.soft], 2.0)  # speed: 2 e.v / v_max <= 2, acceleration too
+    np.testing.assert_allclose((values + lin.lower)[rows.tilt], math.cos(VEHICLE.max_tilt_rad))
+    np.testing.assert_allclose((values + lin.upper)[rows.rates], VEHICLE.max_body_rate_rad_s)
+    np.testing.assert_allclose((values + lin.lower)[rows.arena], np.repeat(arena[None, 0:3], n, axis=0).reshape(-1))
+    assert rows.acceleration.stop - rows.acceleration.start == (n if acceleration_limit else 0)
+    # The intervals' accelerations are the model's dv/dt at their first node under their thrusts.
+    starts = np.vstack([x0, plan.X[:-1]])
+    np.testing.assert_allclose(plan.accel, [numpy_xdot(VEHICLE, x, u)[3:6] for x, u in zip(starts, U, strict=True)],
+                               rtol=1e-9, atol=1e-9)
     eps = 1e-6
     for j in rng.choice(ocp.nu, 8, replace=False):
         Up = U.copy().reshape(-1)
@@ -111,7 +119,7 @@ def test_the_linearization_matches_finite_differences_of_the_rollout(nmpc: EcbfN
         np.testing.assert_allclose((trial.G - plan.G).reshape(-1) / eps, lin.ecbf_rows[:, j], rtol=1e-3, atol=1e-4)
         np.testing.assert_allclose(((trial.X - plan.X) / eps).reshape(-1), lin.S[:, j], rtol=1e-3, atol=1e-4)
         assert (trial.cost - plan.cost) / eps == pytest.approx(lin.grad[j], rel=1e-3, abs=1e-3)
-        np.testing.assert_allclose((ocp.state_values(trial.X, lin.speed_dir) - values) / eps, lin.rows[:, j],
+        np.testing.assert_allclose((ocp.state_values(trial, lin) - values) / eps, lin.rows[:, j],
                                    rtol=1e-3, atol=1e-4)
 
 
@@ -182,6 +190,38 @@ def test_tracks_a_minimum_jerk_leg() -> None:
         worst = max(worst, float(np.linalg.norm(plant.state[0, 0:3] - ref.sample(t + 0.01)[0][0])))
     assert worst < 0.1
     np.testing.assert_allclose(plant.state[0, 0:3], [3, 1, 2.0], atol=0.02)
+
+
+def _peak_acceleration(controller: ControllerConfig, braking: bool) -> float:
+    """Largest acceleration (m/s^2) over 2 s of the plant, from hover 2 m behind a reference parked at the goal, or
+    (``braking``) from 1.5 m/s towards a goal 0.4 m ahead."""
+    goal = np.array([2.0, 0.0, 1.5])
+    start = hover_state([0.0, 0.0, 1.5])
+    if braking:
+        start[3] = 1.5
+        goal = np.array([0.4, 0.0, 1.5])
+    ref = MinimumJerkReference(goal, goal, peak_speed_m_s=1.5, a_max_m_s2=2.0)
+    ctrl = EcbfNmpc(VEHICLE, controller)
+    plant = QuadrotorPlant(VEHICLE, start[None, :])
+    peak = 0.0
+    for k in range(200):
+        v_before = plant.state[0, 3:6].copy()
+        out = ctrl.step(k * 0.01, plant.state[0], ref)
+        for _ in range(10):
+            plant.step(out.thrusts_n[None, :], 1e-3)
+        peak = max(peak, float(np.linalg.norm(plant.state[0, 3:6] - v_before)) / 0.01)
+    return peak
+
+
+@pytest.mark.parametrize("braking", [False, True])
+def test_the_acceleration_limit_keeps_the_vehicle_near_a_max(braking: bool) -> None:
+    """Without the limit the controller accelerates (and brakes) as hard as its tilt limit lets it; with it, the
+    plant stays near ``a_max`` (a softened limit, so a little above)."""
+    a_max = CONTROLLER.a_max_m_s2
+    free = _peak_acceleration(replace(CONTROLLER, acceleration_limit=False), braking)
+    limited = _peak_acceleration(replace(CONTROLLER, acceleration_limit=True), braking)
+    assert free > 2.0 * a_max
+    assert limited < 1.3 * a_max
 
 
 def test_non_finite_state_brakes_without_raising(nmpc: EcbfNmpc) -> None:

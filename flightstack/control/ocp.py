@@ -7,9 +7,10 @@ One vehicle, horizon ``N`` intervals of ``dt``:
   (single shooting, so the QP has only 4 N primal variables plus slacks);
 - cost: ``0.5 (sum_k |x_k - x*_k|_Q^2 + R |u_k - u*_k|^2)`` with a terminal weight, ``x*`` from the reference
   (position, velocity, the flat attitude of the reference acceleration) and ``u*`` its flat thrust;
-- state rows, in this order: the speed limit (N), linearized along a direction per node (see
-  :meth:`CondensedOcp.linearize`); the tilt (N); the body rates (3 N, node-major); the arena walls, floor and
-  ceiling (3 N, node-major, when the flight volume is bounded);
+- state rows, in this order (:class:`RowLayout`): the speed limit (N), linearized along a direction per node
+  (see :meth:`CondensedOcp.linearize`); with ``controller.acceleration_limit`` the acceleration limit (N), the
+  same way; the tilt (N); the body rates (3 N, node-major); the arena walls, floor and ceiling (3 N, node-major,
+  when the flight volume is bounded). The speed and acceleration rows are soft and share one slack;
 - barrier rows: one ECBF ``G_jk / alpha1 >= 0`` per neighbour slot ``j`` and ECBF node ``k``, node-major.
 
 Neighbours enter through slots of 7 parameters (position, velocity, required distance). The functions are
@@ -50,7 +51,7 @@ Array = NDArray[np.float64]
 #: RK4 steps per shooting interval (one step over 0.1 s keeps rotations at 6 rad/s accurate to ~1e-3).
 RK4_SUBSTEPS = 1
 #: Bump when the generated functions change so cached compiled code is rebuilt.
-FORMULATION_VERSION = "condensed-ss-v14"
+FORMULATION_VERSION = "condensed-ss-v15"
 #: Slot parameters: other entity's position (3), velocity (3), required distance D (1).
 SLOT_PARAMS = 7
 #: Exact (L1) penalties of the merit, shared by the QP's slacks (an Sl1QP method): per m^2 of ECBF violation
@@ -89,6 +90,38 @@ def slot_buckets(max_constraints: int) -> tuple[int, ...]:
 
 
 @dataclass(frozen=True)
+class RowLayout:
+    """Where each group of state rows sits (see the module's docstring).
+
+    Attributes
+    ----------
+    soft : slice
+        The speed and acceleration rows, which share the QP's limit slack.
+    speed, acceleration, tilt, rates, arena : slice
+        Each group (``acceleration`` and ``arena`` may be empty).
+    total : int
+        Number of state rows.
+    """
+
+    soft: slice
+    speed: slice
+    acceleration: slice
+    tilt: slice
+    rates: slice
+    arena: slice
+    total: int
+
+    @classmethod
+    def of(cls, n: int, *, acceleration: bool, bounded: bool) -> RowLayout:
+        """The layout for ``n`` nodes."""
+        soft = n * (2 if acceleration else 1)
+        arena_end = soft + 4 * n + (3 * n if bounded else 0)
+        return cls(soft=slice(0, soft), speed=slice(0, n), acceleration=slice(n, soft),
+                   tilt=slice(soft, soft + n), rates=slice(soft + n, soft + 4 * n),
+                   arena=slice(soft + 4 * n, arena_end), total=arena_end)
+
+
+@dataclass(frozen=True)
 class Plan:
     """A plan ``U`` (N, 4) rolled out.
 
@@ -98,6 +131,8 @@ class Plan:
         Motor thrusts of each interval, N.
     X : ndarray, shape (N, 13)
         States at nodes 1..N.
+    accel : ndarray, shape (N, 3)
+        Acceleration of each interval (ENU, m/s^2): at its first node, under its thrusts.
     cost : float
         Tracking cost.
     state_penalty : float
@@ -112,6 +147,7 @@ class Plan:
 
     U: Array
     X: Array
+    accel: Array
     cost: float
     state_penalty: float
     G: Array
@@ -142,8 +178,9 @@ class Linearization:
         Their bounds on the thrust step ``d``: ``lower <= rows d <= upper``.
     ecbf_rows : ndarray, shape (K n_active, 4 N)
         ``d (G / alpha1) / dU`` of the occupied slots, node-major (row ``kk * n_active + j``).
-    speed_dir : ndarray, shape (N, 3)
-        The unit directions of the speed rows (zero where a row is left out).
+    speed_dir, accel_dir : ndarray, shape (N, 3)
+        The unit directions of the speed and acceleration rows (zero where a row is left out, and every
+        ``accel_dir`` without the acceleration limit).
     finite : bool
         False when a diverging rollout left non-finite sensitivities, gradients or rows.
     """
@@ -156,6 +193,7 @@ class Linearization:
     upper: Array
     ecbf_rows: Array
     speed_dir: Array
+    accel_dir: Array
     finite: bool
 
 
@@ -186,7 +224,9 @@ class CondensedOcp:
         self.n_ecbf_nodes = len(self.ecbf_nodes)
         self.nu = 4 * self.n
         self.bounded = bounded
-        self.n_state_rows = 5 * self.n + (3 * self.n if bounded else 0)
+        self.acceleration_limit = bool(controller.acceleration_limit)
+        self.layout = RowLayout.of(self.n, acceleration=self.acceleration_limit, bounded=bounded)
+        self.n_state_rows = self.layout.total
         self.buckets = slot_buckets(controller.max_constraints)
         w = controller.weights
         q_diag = np.concatenate([w.position, w.velocity, w.attitude, w.body_rate]).astype(float)
@@ -217,9 +257,7 @@ class CondensedOcp:
         """
         b = self.bucket(n_active)
         args = [x0, U.T, x_ref.T, u_ref.T, arena] + ([slots[:, :b]] if b else [])
-        out = self._roll[b](*args)
-        G, violation = (out[3], float(out[4][0, 0])) if b else (None, 0.0)
-        return self._plan(U, out[0], out[1], out[2], G, violation, b, n_active)
+        return self._plan(U, dict(zip(self._roll_names[b], self._roll[b](*args), strict=True)), b, n_active)
 
     def linearize(self, x0: Array, U: Array, ref: Array, yaw_half: Array, arena: Array, slots: Array,
                   n_active: int) -> tuple[Plan, Linearization, Array, Array]:
@@ -247,8 +285,7 @@ class CondensedOcp:
         b = self.bucket(n_active)
         args = [x0, U.T, ref, yaw_half, arena] + ([slots[:, :b]] if b else [])
         out = dict(zip(self._lin_names[b], self._lin[b](*args), strict=True))
-        plan = self._plan(U, out["X"], out["cost"], out["penalty"], out.get("G"),
-                          float(out["violation"][0, 0]) if b else 0.0, b, n_active)
+        plan = self._plan(U, out, b, n_active)
         ecbf_rows = self._no_ecbf_rows
         if n_active:
             k = self.n_ecbf_nodes
@@ -260,26 +297,31 @@ class CondensedOcp:
         lin = Linearization(S=S, H=H, grad=out["grad"][:, 0].copy(),
                             rows=out["rows"].copy(), lower=out["lower"][:, 0].copy(),
                             upper=out["upper"][:, 0].copy(), ecbf_rows=ecbf_rows, speed_dir=out["speed_dir"].T.copy(),
+                            accel_dir=out["accel_dir"].T.copy(),
                             finite=math.isfinite(float(out["check"][0, 0])))
         return plan, lin, out["x_ref"].T.copy(), out["u_ref"].T.copy()
 
-    def state_values(self, X: Array, speed_dir: Array) -> Array:
-        """The quantities of the state rows along a plan ``X`` (N, 13) in the rows' order and scale, shape
-        (n_state_rows,): ``2 e_k . v_k / v_max`` along ``speed_dir`` (N, 3), cos(tilt), body rates, position."""
-        parts = [2.0 / self.config.v_max_m_s * np.sum(speed_dir * X[:, 3:6], axis=1),
-                 1.0 - 2.0 * (X[:, 7] ** 2 + X[:, 8] ** 2), X[:, 10:13].reshape(-1)]
+    def state_values(self, plan: Plan, lin: Linearization) -> Array:
+        """The quantities of the state rows along ``plan`` in the rows' order and scale, shape (n_state_rows,):
+        ``2 e_k . v_k / v_max`` along the speed rows' directions of ``lin``, ``2 e_k . a_k / a_max`` along its
+        acceleration rows' (with the acceleration limit), cos(tilt), body rates, position."""
+        X = plan.X
+        parts = [2.0 / self.config.v_max_m_s * np.sum(lin.speed_dir * X[:, 3:6], axis=1)]
+        if self.acceleration_limit:
+            parts.append(2.0 / self.config.a_max_m_s2 * np.sum(lin.accel_dir * plan.accel, axis=1))
+        parts += [1.0 - 2.0 * (X[:, 7] ** 2 + X[:, 8] ** 2), X[:, 10:13].reshape(-1)]
         if self.bounded:
             parts.append(X[:, 0:3].reshape(-1))
         return np.concatenate(parts)
 
-    def _plan(self, U: Array, X: Array, cost: Array, penalty: Array, G: Array | None, violation: float, b: int,
-              n_active: int) -> Plan:
-        """A :class:`Plan` from one evaluation's outputs (copied out of the function's buffers)."""
+    def _plan(self, U: Array, out: dict[str, Array], b: int, n_active: int) -> Plan:
+        """A :class:`Plan` from one evaluation's named outputs (copied out of the function's buffers)."""
         G_active = self._no_rows
-        if n_active and G is not None:
-            G_active = G.reshape(self.n_ecbf_nodes, b)[:, :n_active].copy()
-        return Plan(U=U, X=X.T.copy(), cost=float(cost[0, 0]), state_penalty=float(penalty[0, 0]), G=G_active,
-                    ecbf_violation=violation)
+        if n_active:
+            G_active = out["G"].reshape(self.n_ecbf_nodes, b)[:, :n_active].copy()
+        return Plan(U=U, X=out["X"].T.copy(), accel=out["A"].T.copy(), cost=float(out["cost"][0, 0]),
+                    state_penalty=float(out["penalty"][0, 0]), G=G_active,
+                    ecbf_violation=float(out["violation"][0, 0]) if b else 0.0)
 
     # ------------------------------------------------------------------ generation
     def _build(self, compile_code: bool) -> None:
@@ -292,11 +334,12 @@ class CondensedOcp:
         key = "|".join([
             FORMULATION_VERSION, repr(vehicle_key),
             repr((n, self.dt, self.ecbf_nodes.tolist(), cfg.alpha1, cfg.alpha2, cfg.v_max_m_s, RK4_SUBSTEPS,
-                  ecbf.NORM_EPS, self.bounded, cfg.relative_velocity)),
+                  ecbf.NORM_EPS, self.bounded, cfg.relative_velocity, self.acceleration_limit, cfg.a_max_m_s2)),
             repr(self.q_nodes.tolist()), repr(self.r), _source_digest(),
         ])
         ns, nu = self.n_state_rows, self.nu
         self._roll: dict[int, object] = {}
+        self._roll_names: dict[int, list[str]] = {}
         self._lin: dict[int, object] = {}
         self._lin_names: dict[int, list[str]] = {}
         infos = []
@@ -304,15 +347,16 @@ class CondensedOcp:
             slot_in = [(SLOT_PARAMS, b)] if b else []
             barrier_out = [(k * b, 1), (1, 1)] if b else []
             roll_in = [(13, 1), (4, n), (13, n), (4, n), (6, 1), *slot_in]
-            roll_out = [(13, n), (1, 1), (1, 1), *barrier_out]
+            roll_out = [(13, n), (1, 1), (1, 1), (3, n), *barrier_out]
             fn, info = build_function(functools.partial(self._make, b, False), key, f"fs_nmpc_roll{b}", roll_in,
                                       roll_out, compile_code=compile_code, opt_flags=OPT_FLAGS)
             self._roll[b] = fn
+            self._roll_names[b] = ["X", "cost", "penalty", "A", *(["G", "violation"] if b else [])]
             infos.append(info)
-            names = ["X", "cost", "penalty", *(["G", "violation"] if b else []), "S", "grad", "rows", "lower",
-                     "upper", "speed_dir", "x_ref", "u_ref", "check", *(["ecbf_rows"] if b else [])]
-            lin_out = [(13, n), (1, 1), (1, 1), *barrier_out, (13 * n, nu), (nu, 1), (ns, nu), (ns, 1),
-                       (ns, 1), (3, n), (13, n), (4, n), (1, 1), *([(k * b, nu)] if b else [])]
+            names = [*self._roll_names[b], "S", "grad", "rows", "lower", "upper", "speed_dir", "accel_dir", "x_ref",
+                     "u_ref", "check", *(["ecbf_rows"] if b else [])]
+            lin_out = [*roll_out, (13 * n, nu), (nu, 1), (ns, nu), (ns, 1), (ns, 1), (3, n), (3, n), (13, n), (4, n),
+                       (1, 1), *([(k * b, nu)] if b else [])]
             lin_in = [(13, 1), (4, n), (9, n), (2, 1), (6, 1), *slot_in]
             fn, info = build_function(functools.partial(self._make, b, True), key, f"fs_nmpc_lin{b}", lin_in,
                                       lin_out, compile_code=compile_code, opt_flags=OPT_FLAGS)
@@ -344,11 +388,13 @@ class CondensedOcp:
         outs = [x, ca.jacobian(x, xk), ca.jacobian(x, uk)] if linearize else [x]
         return ca.Function("rk4", [xk, uk], outs)
 
-    def _cost_and_penalty(self, X, U, x_ref, u_ref, arena):
-        """The tracking cost and the merit's penalty of the state constraints along ``X`` (13, N) (MX).
+    def _cost_and_penalty(self, X, U, accel, x_ref, u_ref, arena):
+        """The tracking cost and the merit's penalty of the state constraints along ``X`` (13, N), with the
+        intervals' accelerations ``accel`` (3, N) (MX).
 
-        The penalty weighs the relative speed violation by ``LIMIT_PENALTY`` and the largest tilt (cosine),
-        body-rate (rad/s) and arena (m) violation by ``HARD_PENALTY``.
+        The penalty weighs the largest relative speed (and, with the limit, acceleration) violation by
+        ``LIMIT_PENALTY`` and the largest tilt (cosine), body-rate (rad/s) and arena (m) violation by
+        ``HARD_PENALTY``.
         """
         import casadi as ca
 
@@ -357,12 +403,15 @@ class CondensedOcp:
         v2 = self.config.v_max_m_s ** 2
         speed2 = ca.sum1(X[3:6, :] * X[3:6, :])
         cos_tilt = 1.0 - 2.0 * (X[7, :] * X[7, :] + X[8, :] * X[8, :])
-        soft = ca.mmax(ca.vertcat(0, ca.vec((speed2 - v2) / v2)))
+        soft = [ca.vec((speed2 - v2) / v2)]
+        if self.acceleration_limit:
+            a2 = self.config.a_max_m_s2 ** 2
+            soft.append(ca.vec((ca.sum1(accel * accel) - a2) / a2))
         hard = [ca.vec(self._cos_tilt - cos_tilt), ca.vec(ca.fabs(X[10:13, :]) - self._rate_max)]
         if self.bounded:
             hard += [ca.vec(ca.repmat(arena[0:3], 1, self.n) - X[0:3, :]),
                      ca.vec(X[0:3, :] - ca.repmat(arena[3:6], 1, self.n))]
-        return cost, LIMIT_PENALTY * soft + HARD_PENALTY * ca.mmax(ca.vertcat(0, *hard))
+        return cost, LIMIT_PENALTY * ca.mmax(ca.vertcat(0, *soft)) + HARD_PENALTY * ca.mmax(ca.vertcat(0, *hard))
 
     def _barrier(self, x0, X, U, slots, b: int, with_gradient: bool):
         """``G / alpha1`` of ``b`` slots at the ECBF nodes, node-major (1, K b), and its gradient in ``(x_k, u_k)``
@@ -422,6 +471,8 @@ class CondensedOcp:
                 jac_x.append(ca.densify(out[1]))
                 jac_u.append(ca.densify(out[2]))
         X = ca.horzcat(*xs)
+        starts = ca.horzcat(x0, X[:, : n - 1])  # the first node of each interval
+        accel, accel_x, accel_u = self._accelerations(starts, U, linearize)
         if linearize:
             ref = ca.MX.sym("ref", 9, n)
             yaw_half = ca.MX.sym("yaw_half", 2)
@@ -430,7 +481,7 @@ class CondensedOcp:
         else:
             x_ref, u_ref = ca.MX.sym("x_ref", 13, n), ca.MX.sym("u_ref", 4, n)
             inputs = [x0, U, x_ref, u_ref, arena]
-        outputs = [X, *self._cost_and_penalty(X, U, x_ref, u_ref, arena)]
+        outputs = [X, *self._cost_and_penalty(X, U, accel, x_ref, u_ref, arena), accel]
         G = dG = None
         if b:
             slots = ca.MX.sym("slots", SLOT_PARAMS, b)
@@ -439,8 +490,25 @@ class CondensedOcp:
             outputs += [G.T, self._violation(G, b)]
         name = f"fs_nmpc_{'lin' if linearize else 'roll'}{b}"
         if linearize:
-            outputs += self._linear_terms(X, U, ref, x_ref, u_ref, arena, jac_x, jac_u, dG, b)
+            outputs += self._linear_terms(X, U, ref, x_ref, u_ref, arena, jac_x, jac_u, dG, b,
+                                          (starts, accel, accel_x, accel_u))
         return ca.Function(name, inputs, [ca.densify(o) for o in outputs])
+
+    def _accelerations(self, states, U, with_jacobians: bool):
+        """The acceleration ``dv/dt`` (3, N) of each interval at its first node ``states`` (13, N) under ``U`` (4,
+        N), and with ``with_jacobians`` the lists of its (3, 13) and (3, 4) Jacobians per interval (MX)."""
+        import casadi as ca
+
+        xk = ca.SX.sym("xk", 13)
+        uk = ca.SX.sym("uk", 4)
+        acc = quadrotor.casadi_dynamics(self.vehicle)(xk, uk)[3:6]
+        outs = [acc, ca.jacobian(acc, xk), ca.jacobian(acc, uk)] if with_jacobians else [acc]
+        res = ca.Function("accel", [xk, uk], outs).map(self.n).call([states, U])
+        if not with_jacobians:
+            return res[0], None, None
+        jx = [res[1][:, 13 * k: 13 * (k + 1)] for k in range(self.n)]
+        ju = [res[2][:, 4 * k: 4 * (k + 1)] for k in range(self.n)]
+        return res[0], jx, ju
 
     def _node_references(self, ref, yaw_half):
         """Node references ``x_ref`` (13, N) and ``u_ref`` (4, N) from the reference ``ref`` (9, N) (MX)."""
@@ -454,9 +522,43 @@ class CondensedOcp:
         node_ref = ca.Function("node_ref", [refk, yh], [x_node, u_node]).map(self.n)
         return node_ref(ref, ca.repmat(yaw_half, 1, self.n))
 
-    def _linear_terms(self, X, U, ref, x_ref, u_ref, arena, jac_x, jac_u, dG, b: int) -> list:
-        """``S, grad, rows, lower, upper, speed_dir, x_ref, u_ref, check[, ecbf_rows]`` (MX; see
-        :class:`Linearization`; its Hessian is formed from ``S`` in NumPy).
+    @staticmethod
+    def _row_direction(value, towards, slow_below: float):
+        """The unit direction of a soft row (MX, 3): along ``value``, or along ``towards`` while ``|value| <
+        slow_below``; zero when that has no length."""
+        import casadi as ca
+
+        e = ca.if_else(ca.norm_2(value) < slow_below, towards, value)
+        size = ca.norm_2(e)
+        return e / ca.fmax(size, 1e-9) * (size > 1e-9)
+
+    def _acceleration_rows(self, ref, sens, accel_terms) -> tuple[list, list, list]:
+        """The acceleration rows ``|a_k| <= a_max`` of the intervals (none without the limit), linearized along a
+        direction like the speed rows: rows (1, 4 N) standing for ``(|a_k|^2 - a_max^2) / a_max^2`` by
+        ``2 e_k . a_k / a_max - 2``, their upper bounds, and the directions (3, N; zero without the limit) (MX).
+        Interval 0 starts at the measured state, so only its thrusts move its row."""
+        import casadi as ca
+
+        n, a_max = self.n, self.config.a_max_m_s2
+        starts, accel, jx, ju = accel_terms
+        if not self.acceleration_limit:
+            return [], [], [ca.DM.zeros(3)] * n
+        rows, upper, directions = [], [], []
+        for k in range(n):
+            a = accel[:, k]
+            e = self._row_direction(a, ref[0:3, k] - starts[0:3, k], SPEED_DIRECTION_MIN * a_max)
+            directions.append(e)
+            row = ca.horzcat(ca.MX(1, 4 * k), ca.mtimes(e.T, ju[k]), ca.MX(1, 4 * (n - k - 1)))
+            if k:
+                row = row + ca.mtimes(ca.mtimes(e.T, jx[k]), sens[k - 1])
+            rows.append(2.0 / a_max * row)
+            upper.append(2.0 / a_max * (a_max - ca.dot(e, a)))
+        return rows, upper, directions
+
+    def _linear_terms(self, X, U, ref, x_ref, u_ref, arena, jac_x, jac_u, dG, b: int, accel_terms) -> list:
+        """``S, grad, rows, lower, upper, speed_dir, accel_dir, x_ref, u_ref, check[, ecbf_rows]`` (MX; see
+        :class:`Linearization`; its Hessian is formed from ``S`` in NumPy). ``accel_terms`` are the intervals' first
+        nodes (13, N), accelerations (3, N) and their Jacobians (:meth:`_accelerations`).
 
         Condensing follows ``S_{k+1} = A_k S_k + B_k E_k`` node by node; the blocks keep their structural zeros
         (inputs after the node) so that the products skip them.
@@ -477,26 +579,25 @@ class CondensedOcp:
         speed_rows, speed_upper, directions = [], [], []
         for k in range(n):
             v = X[3:6, k]
-            slow = ca.norm_2(v) < SPEED_DIRECTION_MIN * v_max
-            e = ca.if_else(slow, ref[0:3, k] - X[0:3, k], v)
-            size = ca.norm_2(e)
-            e = e / ca.fmax(size, 1e-9) * (size > 1e-9)
+            e = self._row_direction(v, ref[0:3, k] - X[0:3, k], SPEED_DIRECTION_MIN * v_max)
             directions.append(e)
             speed_rows.append(2.0 / v_max * ca.mtimes(e.T, sens[k][3:6, :]))
             speed_upper.append(2.0 / v_max * (v_max - ca.dot(e, v)))
+        accel_rows, accel_upper, accel_dirs = self._acceleration_rows(ref, sens, accel_terms)
         tilt_rows = [-4.0 * (X[7, k] * sens[k][7, :] + X[8, k] * sens[k][8, :]) for k in range(n)]
         cos_tilt = 1.0 - 2.0 * (X[7, :] * X[7, :] + X[8, :] * X[8, :])
-        rows = [*speed_rows, *tilt_rows, *[sens[k][10:13, :] for k in range(n)]]
-        lower = [-INF * ca.DM.ones(n), ca.vec(self._cos_tilt - cos_tilt), ca.vec(-self._rate_max - X[10:13, :])]
-        upper = [ca.vertcat(*speed_upper), INF * ca.DM.ones(n), ca.vec(self._rate_max - X[10:13, :])]
+        rows = [*speed_rows, *accel_rows, *tilt_rows, *[sens[k][10:13, :] for k in range(n)]]
+        n_soft = n + len(accel_rows)
+        lower = [-INF * ca.DM.ones(n_soft), ca.vec(self._cos_tilt - cos_tilt), ca.vec(-self._rate_max - X[10:13, :])]
+        upper = [ca.vertcat(*speed_upper, *accel_upper), INF * ca.DM.ones(n), ca.vec(self._rate_max - X[10:13, :])]
         if self.bounded:
             rows += [sens[k][0:3, :] for k in range(n)]
             lower.append(ca.vec(ca.repmat(arena[0:3], 1, n) - X[0:3, :]))
             upper.append(ca.vec(ca.repmat(arena[3:6], 1, n) - X[0:3, :]))
         S, rows = ca.vertcat(*sens), ca.vertcat(*rows)
         check = ca.sum1(ca.sum2(S)) + ca.sum1(grad) + ca.sum1(ca.sum2(rows))
-        outputs = [S, grad, rows, ca.vertcat(*lower), ca.vertcat(*upper), ca.horzcat(*directions), x_ref, u_ref,
-                   check]
+        outputs = [S, grad, rows, ca.vertcat(*lower), ca.vertcat(*upper), ca.horzcat(*directions),
+                   ca.horzcat(*accel_dirs), x_ref, u_ref, check]
         if b:
             ecbf_rows = []
             for kk, node in enumerate(self.ecbf_nodes):

@@ -1,18 +1,19 @@
 """Trust-region SQP on the condensed ECBF-NMPC problem (:mod:`flightstack.control.ocp`).
 
-Each iteration linearizes the problem at the current plan, assembles the dense QP in ``z = [d, s_ecbf, s_speed]``
-(the thrust step, one slack per neighbour, one for the speed limit), screens out the rows that cannot become
-active within the step, solves it with DAQP warm-started from the previous active set, and tests the rolled-out
-step against the exact-penalty (L1) merit: a step is applied only if the merit falls by ``TRUST_ACCEPT`` of what
-the QP predicted. A rejected step gets a second-order correction (the QP once more, its bounds shifted by the
-overshoot the rollout showed); if that fails too, the plan is kept and the trust region shrinks, which carries
-over to the next control step. Because the QP minimizes a model of that same merit (an Sl1QP method), steps are
-accepted whenever the linearization is trustworthy. Without neighbours an iteration is a plain real-time
-iteration: one QP, one full step.
+Each iteration linearizes the problem at the current plan, assembles the dense QP in ``z = [d, s_ecbf,
+s_limit]`` (the thrust step, one slack per neighbour, one for the speed and acceleration limits), screens out the
+rows that cannot become active within the step, solves it with DAQP warm-started from the previous active set,
+and tests the rolled-out step against the exact-penalty (L1) merit: a step is applied only if the merit falls by
+``TRUST_ACCEPT`` of what the QP predicted. A rejected step gets a second-order correction (the QP once more, its
+bounds shifted by the overshoot the rollout showed); if that fails too, the plan is kept and the trust region
+shrinks, which carries over to the next control step. Because the QP minimizes a model of that same merit (an
+Sl1QP method), steps are accepted whenever the linearization is trustworthy. Without neighbours (and without the
+acceleration limit) an iteration is a plain real-time iteration: one QP, one full step.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from dataclasses import dataclass
@@ -94,8 +95,9 @@ class _QpBuffers:
     bl: Array
 
     @classmethod
-    def allocate(cls, nu: int, n: int, n_state_rows: int, n_ecbf_nodes: int, n_active: int) -> _QpBuffers:
-        """Buffers for ``nu`` thrust steps, ``n`` speed rows, the state rows and ``n_active`` neighbours."""
+    def allocate(cls, nu: int, n_soft: int, n_state_rows: int, n_ecbf_nodes: int, n_active: int) -> _QpBuffers:
+        """Buffers for ``nu`` thrust steps, ``n_soft`` speed and acceleration rows, the state rows and ``n_active``
+        neighbours."""
         nv = nu + n_active + 1
         H = np.zeros((nv, nv))
         H[np.arange(nu, nv), np.arange(nu, nv)] = SLACK_QUADRATIC
@@ -103,7 +105,7 @@ class _QpBuffers:
         f[nu: nu + n_active] = ECBF_PENALTY
         f[-1] = LIMIT_PENALTY
         A = np.zeros((n_state_rows + n_ecbf_nodes * n_active, nv))
-        A[:n, -1] = -1.0  # speed: row - s <= upper
+        A[:n_soft, -1] = -1.0  # speed and acceleration: row - s <= upper
         # ECBF row kk * n_active + j uses slack j with the weight of node kk.
         A[n_state_rows:, nu: nu + n_active] = np.kron(ecbf_node_weights(n_ecbf_nodes)[:, None], np.eye(n_active))
         bu = np.full(nv + A.shape[0], INF)
@@ -142,6 +144,7 @@ class TrustRegionSqp:
         self.n = ocp.n
         self.nu = ocp.nu
         self.n_state_rows = ocp.n_state_rows
+        self.layout = ocp.layout
         self.n_ecbf_nodes = ocp.n_ecbf_nodes
         self._umin = vehicle.motor_thrust_min_n
         self._umax = vehicle.motor_thrust_max_n
@@ -181,7 +184,9 @@ class TrustRegionSqp:
         plan, lin, ctx = self._linearize(x0, U, ref, yaw_half, arena, slots, n_active)
         if not lin.finite:
             return None  # the rollout itself diverged: nothing to linearize around
-        if n_active == 0:
+        # The acceleration rows' linearization is poor for full steps (the attitude that produces the acceleration
+        # moves with every thrust change): with the limit, steps are checked like those with neighbours.
+        if n_active == 0 and not self.ocp.acceleration_limit:
             z = self._solve_qp(n_active, U, *self._qp(plan, lin, ctx, math.inf))
             if z is None:
                 return None
@@ -189,8 +194,7 @@ class TrustRegionSqp:
             d = z[:nu]
             U_new = np.clip(U + d.reshape(n, 4), self._umin, self._umax)
             X_new = plan.X + (lin.S @ d).reshape(n, 13)
-            return Plan(U=U_new, X=X_new, cost=plan.cost, state_penalty=plan.state_penalty, G=plan.G,
-                        ecbf_violation=0.0), 1, False
+            return dataclasses.replace(plan, U=U_new, X=X_new), 1, False
         iterations = 0
         relaxed = False
         # The trust radius carries over from the previous control step: it is the last one the model earned.
@@ -244,7 +248,7 @@ class TrustRegionSqp:
         H, f, A, bu, bl = qp
         nu, nb = self.nu, H.shape[0]
         with np.errstate(over="ignore", invalid="ignore"):  # a diverging rollout: no correction
-            change = self.ocp.state_values(trial.X, lin.speed_dir) - self.ocp.state_values(plan.X, lin.speed_dir)
+            change = self.ocp.state_values(trial, lin) - self.ocp.state_values(plan, lin)
             if ctx.n_active:
                 change = np.concatenate([change, (trial.G - plan.G).reshape(-1)])
             shift = change - A[:, :nu] @ z[:nu]
@@ -289,17 +293,19 @@ class TrustRegionSqp:
 
     def _qp(self, plan: Plan, lin: Linearization, ctx: _Context,
             trust_n: float) -> tuple[Array, Array, Array, Array, Array]:
-        """The condensed QP in ``z = [d (4 N), s_ecbf (n_active), s_speed]``, ``d`` the thrust step.
+        """The condensed QP in ``z = [d (4 N), s_ecbf (n_active), s_limit]``, ``d`` the thrust step.
 
-        ``min 0.5 z'Hz + f'z`` subject to ``bl <= [z; A z] <= bu``. Rows: speed (N), relative to the limit, softened
-        by ``s_speed``; tilt (N), body rates (3 N) and arena (3 N, if any), hard; the ECBF rows (K x n_active),
+        ``min 0.5 z'Hz + f'z`` subject to ``bl <= [z; A z] <= bu``. Rows: speed (N) and acceleration (N, with the
+        limit), relative to their limits, softened by ``s_limit``; tilt (N), body rates (3 N) and arena (3 N, if
+        any), hard; the ECBF rows (K x n_active),
         each softened by its neighbour's slack. The arrays are the controller's buffers for this ``n_active``,
         overwritten by the next call with the same count.
         """
         nu, n_active, ns = self.nu, ctx.n_active, self.n_state_rows
         qp = self._qp_buffers.get(n_active)
         if qp is None:
-            qp = self._qp_buffers[n_active] = _QpBuffers.allocate(nu, self.n, ns, self.n_ecbf_nodes, n_active)
+            qp = self._qp_buffers[n_active] = _QpBuffers.allocate(nu, self.layout.soft.stop, ns, self.n_ecbf_nodes,
+                                                                  n_active)
         qp.H[:nu, :nu] = lin.H
         qp.f[:nu] = lin.grad
         qp.A[:ns, :nu] = lin.rows
@@ -347,8 +353,9 @@ class TrustRegionSqp:
                       "whole thrust range")
             z, _, exitflag, info = daqp.solve(H, f, A_k, bu_k, bl_k, np.zeros(len(keep), dtype=np.int32),
                                               iter_limit=QP_ITERATION_LIMIT)
-        n, ns = self.n, self.n_state_rows
-        for (first, last), label in (((n, 5 * n), "tilt and body-rate"), ((n, ns), "tilt, body-rate and arena")):
+        rows_of = self.layout
+        for (first, last), label in (((rows_of.tilt.start, rows_of.rates.stop), "tilt and body-rate"),
+                                     ((rows_of.tilt.start, rows_of.total), "tilt, body-rate and arena")):
             if exitflag != DAQP_EXIT_INFEASIBLE:
                 break
             # The state is already outside these limits and cannot be brought back within one horizon: solve this
@@ -375,7 +382,7 @@ class TrustRegionSqp:
         ``lower``/``upper`` are the rows' bounds, ``A`` the rows (their first ``4 N`` columns act on the thrust
         step ``d``) and ``step_lower <= d <= step_upper`` the step's bounds.
         """
-        n, ns = self.n, self.n_state_rows
+        ns, layout = self.n_state_rows, self.layout
         keep = np.ones(len(lower), dtype=bool)
         if len(lower) > ns:
             # ECBF row r: A_r d + w s >= lower_r. Its smallest value over the step's box, with the slack at zero;
@@ -384,12 +391,10 @@ class TrustRegionSqp:
             reach = np.minimum(a * step_lower, a * step_upper).sum(axis=1)
             keep[ns:] = reach < lower[ns:] + ECBF_SCREEN_MARGIN
         # Tilt rows: lower = cos(max_tilt) - cos(tilt); far when the tilt is below half the limit.
-        keep[n: 2 * n] = lower[n: 2 * n] > self._cos_tilt - math.cos(0.5 * self.vehicle.max_tilt_rad)
-        rate = slice(2 * n, 5 * n)
+        tilt, rate, arena = layout.tilt, layout.rates, layout.arena
+        keep[tilt] = lower[tilt] > self._cos_tilt - math.cos(0.5 * self.vehicle.max_tilt_rad)
         # Rate rows: lower = -max - omega, upper = max - omega; far from both when |omega| is small.
         margin = np.minimum(upper[rate], -lower[rate])
         keep[rate] = margin < (1.0 - SCREEN_FRACTION) * self._rate_max
-        if ns > 5 * n:
-            arena = slice(5 * n, ns)
-            keep[arena] = np.minimum(upper[arena], -lower[arena]) < SCREEN_DISTANCE_M
+        keep[arena] = np.minimum(upper[arena], -lower[arena]) < SCREEN_DISTANCE_M
         return np.flatnonzero(keep)
