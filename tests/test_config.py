@@ -340,11 +340,12 @@ def test_a_mission_without_switches_flies_the_default_profile_and_one_key_gives_
     governed = {key: getattr(default.controller, key) for key in CONTROLLER_PROFILES["paper"]}
     assert default.controller.profile == "default"
     assert governed == {"relative_velocity": "exact", "deadlock": "detect", "barrier_margin_m": 0.05,
-                        "ecbf_first_node": False}
+                        "ecbf_first_node": False, "acceleration_limit": False}
     text = _write(folder, _mission_dict()).read_text().replace("controller:\n", "controller:\n  profile: paper\n")
     paper = load_mission(_write(folder, text)).controller
     assert {key: getattr(paper, key) for key in governed} == dict(CONTROLLER_PROFILES["paper"])
     assert paper.relative_velocity == "conservative" and paper.deadlock == "off" and paper.barrier_margin_m == 0.0
+    assert paper.acceleration_limit
     # A key the mission sets itself wins over its profile.
     mixed = load_mission(_write(folder, text.replace("profile: paper\n", "profile: paper\n  deadlock: detect\n")))
     assert mixed.controller.deadlock == "detect" and mixed.controller.relative_velocity == "conservative"
