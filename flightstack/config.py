@@ -44,7 +44,7 @@ import operator
 import os
 import re
 import reprlib
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -478,6 +478,17 @@ class _Items(_Rule):
     def load(self, value: Any, path: str) -> Any:
         items = _sequence(value, path, self.describe())
         return tuple(_build(self.cls, item, f"{path}[{i}]") for i, item in enumerate(items))
+
+
+def check_numbers(checks: Iterable[tuple[str, Any, Callable[[Any], bool], str]], *, integer: Sequence[str] = ()
+                   ) -> None:
+    """Raise a ConfigError for the first ``(key, value, ok, allowed)`` whose value is not a finite number (an integer
+    if ``key`` is in ``integer``) or for which ``ok(value)`` is false: the check of settings that a component takes
+    in code rather than from a mission file."""
+    for key, value, ok, allowed in checks:
+        kinds = (int, np.integer) if key in integer else (int, float, np.integer, np.floating)
+        if isinstance(value, bool) or not isinstance(value, kinds) or not math.isfinite(value) or not ok(value):
+            raise ConfigError("out of range", key_path=key, value=value, allowed=allowed)
 
 
 def _rule(rule: _Rule, *, yaml_key: bool = True, omittable: bool = False) -> dict[str, Any]:

@@ -77,14 +77,9 @@ from flightstack.comms.mavlink import (
     mav,
     split_packets,
 )
-from flightstack.comms.neighbours import (
-    COMPONENT_ID,
-    NeighbourChannel,
-    NeighbourChannelConfig,
-    NeighbourState,
-    NeighbourTable,
-    encode_state,
-)
+from flightstack.comms.neighbour_table import NeighbourTable
+from flightstack.comms.neighbour_wire import COMPONENT_ID, NeighbourState, encode_state
+from flightstack.comms.neighbours import NeighbourChannel, NeighbourChannelConfig
 from flightstack.config import load_vehicle
 from flightstack.emulator.emulator import Emulator, EmulatorConfig, line_mission
 from flightstack.emulator.testing import free_udp_port

@@ -69,15 +69,9 @@ from flightstack.comms.mavlink import (
     TlogWriter,
     mav,
 )
-from flightstack.comms.neighbours import (
-    NeighbourChannel,
-    NeighbourChannelConfig,
-    NeighbourState,
-    NeighbourStatus,
-    NeighbourTable,
-    Phase,
-    load_signing_key,
-)
+from flightstack.comms.neighbour_table import NeighbourStatus, NeighbourTable
+from flightstack.comms.neighbour_wire import NeighbourState, Phase
+from flightstack.comms.neighbours import NeighbourChannel, NeighbourChannelConfig, load_signing_key
 from flightstack.comms.team_start import START_MODES, StartListener
 from flightstack.config import ConfigError, MissionConfig, VehicleEntry, require_positive, vehicle_name
 from flightstack.control.landing import clear_land_point

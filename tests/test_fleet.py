@@ -29,7 +29,8 @@ from flightstack.comms.mavlink import (
     mav,
     nan_params,
 )
-from flightstack.comms.neighbours import NeighbourChannel, NeighbourChannelConfig, NeighbourState, Phase
+from flightstack.comms.neighbour_wire import NeighbourState, Phase
+from flightstack.comms.neighbours import NeighbourChannel, NeighbourChannelConfig
 from flightstack.comms.team_start import STALE_AFTER_S, StartListener, decode_ack, decode_start, encode_start
 from flightstack.config import ConfigError, load_mission, load_vehicle
 from flightstack.emulator.emulator import EmulatorConfig, line_mission

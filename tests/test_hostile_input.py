@@ -26,14 +26,9 @@ from flightstack.comms.mavlink import (
     param_to_wire,
     split_packets,
 )
-from flightstack.comms.neighbours import (
-    COMPONENT_ID,
-    NeighbourChannel,
-    NeighbourChannelConfig,
-    NeighbourState,
-    NeighbourTable,
-    encode_state,
-)
+from flightstack.comms.neighbour_table import NeighbourTable
+from flightstack.comms.neighbour_wire import COMPONENT_ID, NeighbourState, encode_state
+from flightstack.comms.neighbours import NeighbourChannel, NeighbourChannelConfig
 from flightstack.config import MAX_FILE_BYTES, ConfigError, load_mission, load_vehicle
 from flightstack.emulator.testing import free_udp_port
 

@@ -14,18 +14,9 @@ import pytest
 
 from flightstack import frames
 from flightstack.comms.mavlink import MavlinkCodec, SigningCodec, TlogWriter, mav, read_tlog, split_packets
-from flightstack.comms.neighbours import (
-    COMPONENT_ID,
-    NeighbourChannel,
-    NeighbourChannelConfig,
-    NeighbourState,
-    NeighbourStatus,
-    NeighbourTable,
-    Phase,
-    decode_states,
-    encode_state,
-    load_signing_key,
-)
+from flightstack.comms.neighbour_table import NeighbourStatus, NeighbourTable
+from flightstack.comms.neighbour_wire import COMPONENT_ID, NeighbourState, Phase, decode_states, encode_state
+from flightstack.comms.neighbours import NeighbourChannel, NeighbourChannelConfig, load_signing_key
 from flightstack.config import ConfigError
 
 KEY = bytes(range(1, 33))
@@ -409,7 +400,7 @@ def test_silent_neighbour_growth_law_and_hazard(caplog):
     table = NeighbourTable(own_id=0, v_max_m_s=1.5, stale_after_s=0.25, max_radius_growth_m=1.0)
     table.update(_state(), T0)
     held = [1.0 + 0.5 * 0.25, 2.0 - 0.25 * 0.25, 3.0]
-    with caplog.at_level(logging.INFO, logger="flightstack.comms.neighbours"):
+    with caplog.at_level(logging.INFO, logger="flightstack.comms.neighbour_table"):
         for dt in np.arange(0.0, 0.5, 0.01):
             table.others(T0 + dt)
         silent = _one(table, T0 + 0.5)
@@ -435,7 +426,7 @@ def test_neighbour_that_talks_again_is_normal_again(caplog):
     table.update(_state(), T0)
     assert _one(table, T0 + 10.0).radius_m == _approx(1.2)
     assert table.update(_state(t_s=T0 + 10.0, pos=(5.0, 5.0, 1.0)), T0 + 10.0)
-    with caplog.at_level(logging.INFO, logger="flightstack.comms.neighbours"):
+    with caplog.at_level(logging.INFO, logger="flightstack.comms.neighbour_table"):
         other = _one(table, T0 + 10.1)
     _close(other.pos_enu_m, [5.05, 4.975, 1.0])
     assert other.radius_m == 0.2
@@ -454,7 +445,7 @@ def test_older_and_duplicate_states_are_ignored():
 def test_failed_estimate_is_held_like_a_silent_neighbour(caplog):
     table = NeighbourTable(own_id=0, v_max_m_s=1.5)
     table.update(_state(), T0)
-    with caplog.at_level(logging.WARNING, logger="flightstack.comms.neighbours"):
+    with caplog.at_level(logging.WARNING, logger="flightstack.comms.neighbour_table"):
         assert table.update(_state(t_s=T0 + 0.1, pos=(math.nan,) * 3, quality=-1), T0 + 0.1)
     assert "failed estimate" in caplog.text
     _close(_one(table, T0 + 0.2).pos_enu_m, [1.1, 1.95, 3.0])  # still from the good state

@@ -28,7 +28,8 @@ from flightstack.comms.mavlink import (
     decode_mocap_pose,
     encode_mocap_pose,
 )
-from flightstack.comms.neighbours import NeighbourChannel, NeighbourChannelConfig, NeighbourState, Phase
+from flightstack.comms.neighbour_wire import NeighbourState, Phase
+from flightstack.comms.neighbours import NeighbourChannel, NeighbourChannelConfig
 from flightstack.config import ConfigError, MissionConfig, load_mission
 from flightstack.emulator.emulator import EmulatorConfig
 from flightstack.emulator.testing import free_udp_port, running_emulator

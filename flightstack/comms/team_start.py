@@ -26,7 +26,7 @@ The answer: ``COMMAND_ACK`` (#77), signed by the vehicle with its neighbour-chan
 component ``MAV_COMP_ID_ONBOARD_COMPUTER``), sent to the address the start came from:
 
 - ``command`` 300; ``result`` (below); ``progress`` (``result_param1``) the vehicle's phase code
-  (:attr:`~flightstack.comms.neighbours.Phase.code`); ``result_param2`` the start the vehicle holds (scheduled or
+  (:attr:`~flightstack.comms.neighbour_wire.Phase.code`); ``result_param2`` the start the vehicle holds (scheduled or
   flown) as Unix milliseconds modulo 2**31 (:func:`start_tag`), -1 for none; ``target_system`` and
   ``target_component`` the sender's.
 - ``MAV_RESULT_ACCEPTED``: in phase ``ready`` the start is scheduled (the vehicle hovers until then); in phase
@@ -57,7 +57,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from flightstack.comms.mavlink import MavlinkCodec, mav
-from flightstack.comms.neighbours import Phase
+from flightstack.comms.neighbour_wire import Phase
 from flightstack.config import vehicle_name
 
 __all__ = [

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from flightstack.comms.mavlink import MavlinkCodec, SigningCodec, UdpEndpoint
-from flightstack.comms.neighbours import COMPONENT_ID, NeighbourState, encode_state
+from flightstack.comms.neighbour_wire import COMPONENT_ID, NeighbourState, encode_state
 from flightstack.comms.netem import ImpairmentConfig, ImpairmentProxy
 from flightstack.config import MissionConfig
 from flightstack.faults.spec import FaultSpec, check_faults

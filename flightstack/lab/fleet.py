@@ -56,13 +56,8 @@ from flightstack.comms.mavlink import (
     UdpEndpoint,
     mav,
 )
-from flightstack.comms.neighbours import (
-    MAX_VEHICLE_ID,
-    NeighbourChannel,
-    NeighbourChannelConfig,
-    NeighbourState,
-    load_signing_key,
-)
+from flightstack.comms.neighbour_wire import MAX_VEHICLE_ID, NeighbourState
+from flightstack.comms.neighbours import NeighbourChannel, NeighbourChannelConfig, load_signing_key
 from flightstack.comms.team_start import MAX_LEAD_S, STALE_AFTER_S, START_COMMAND, StartAck, decode_ack, encode_start
 from flightstack.config import ConfigError
 from flightstack.lab.site import SiteConfig

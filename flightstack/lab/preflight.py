@@ -71,14 +71,8 @@ from flightstack import frames
 from flightstack.bridge.px4 import Px4Link
 from flightstack.bridge.setpoints import vision_odometry_message
 from flightstack.comms.mavlink import DecodeResult, MavlinkCodec, MavlinkError, MavlinkLink, mav, nan_params
-from flightstack.comms.neighbours import (
-    MAX_VEHICLE_ID,
-    NeighbourChannel,
-    NeighbourChannelConfig,
-    NeighbourState,
-    Phase,
-    load_signing_key,
-)
+from flightstack.comms.neighbour_wire import MAX_VEHICLE_ID, NeighbourState, Phase
+from flightstack.comms.neighbours import NeighbourChannel, NeighbourChannelConfig, load_signing_key
 from flightstack.config import ConfigError, MissionConfig
 from flightstack.estimation.ekf import EstimatorConfig
 from flightstack.estimation.mocap import MocapSample, MocapSource, MocapSourceError, open_mocap_source
