@@ -57,7 +57,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 def _cmd_bench(args: argparse.Namespace) -> int:
     from flightstack.config import load_mission
     from flightstack.control.bench import DEFAULT_MISSION, run_nmpc_benchmark
-    from flightstack.sim.campaign import override_tag, parse_overrides
+    from flightstack.sim.campaign_runs import override_tag, parse_overrides
     from flightstack.sim.run import apply_controller_overrides
 
     mission = load_mission(args.mission or DEFAULT_MISSION)
@@ -203,15 +203,17 @@ def _worker_log_level(verbose: int) -> int:
 def _cmd_campaign(args: argparse.Namespace) -> int:
     import dataclasses
 
-    from flightstack.sim import campaign
+    from flightstack.sim.campaign import default_campaign_dir, run_campaign
+    from flightstack.sim.campaign_report import write_report
+    from flightstack.sim.campaign_runs import GRIDS, parse_overrides
 
-    overrides = campaign.parse_overrides(args.set)
-    out = args.out or campaign.default_campaign_dir(args.grid, overrides)
+    overrides = parse_overrides(args.set)
+    out = args.out or default_campaign_dir(args.grid, overrides)
     try:
         if args.report_only:
-            report = campaign.write_report(out)
+            report = write_report(out)
         else:
-            grid = campaign.GRIDS[args.grid]
+            grid = GRIDS[args.grid]
             if args.max_time is not None:
                 grid = dataclasses.replace(grid, max_time_s=args.max_time)
             if args.detection:
@@ -221,10 +223,10 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
                           f"{grid.name} grid ({', '.join(grid.detections)})", file=sys.stderr)
                     return 2
                 grid = dataclasses.replace(grid, detections=tuple(d for d in grid.detections if d in args.detection))
-            report = campaign.run_campaign(grid, out, workers=args.workers, executor=args.executor,
-                                           scheduler=args.scheduler, resume=args.resume, overrides=overrides,
-                                           keep_runs=args.keep_runs, progress=not args.no_progress,
-                                           log_level=_worker_log_level(args.verbose))
+            report = run_campaign(grid, out, workers=args.workers, executor=args.executor,
+                                  scheduler=args.scheduler, resume=args.resume, overrides=overrides,
+                                  keep_runs=args.keep_runs, progress=not args.no_progress,
+                                  log_level=_worker_log_level(args.verbose))
     except KeyboardInterrupt:
         print(f"flightstack campaign: interrupted; finished runs are in {out}/runs.jsonl, continue with --resume",
               file=sys.stderr)

@@ -1,4 +1,4 @@
-"""Tests of flightstack.sim.campaign: random scenes, run set-up, resumable campaigns, executors and the report."""
+"""Tests of the simulation campaigns: random scenes, run set-up, resumable campaigns, executors and the report."""
 
 from __future__ import annotations
 
@@ -16,17 +16,18 @@ from hypothesis import strategies as st
 from flightstack.cli import main
 from flightstack.config import ConfigError
 from flightstack.sim import campaign as cmp
+from flightstack.sim import campaign_report, campaign_runs, executors, scenes
 from flightstack.sim.compare import compare_campaigns
 from flightstack.sim.run import build_references
 
-PAPER = cmp.GRIDS["paper"]
-SMOKE = cmp.GRIDS["smoke"]
+PAPER = campaign_runs.GRIDS["paper"]
+SMOKE = campaign_runs.GRIDS["smoke"]
 #: The smoke grid with 1.5 s runs, for the resume and executor tests.
 SHORT = dataclasses.replace(SMOKE, name="short", max_time_s=1.5)
 #: Two runs in a 1 m x 1 m box: one vehicle fits, three cannot keep 1.3 m apart (the scene draw fails).
-CRAMPED = cmp.CampaignGrid(name="cramped", vehicle_counts=(1, 3), obstacle_counts=(0,), detections=("unlimited",),
-                           seeds=(0,), scene=cmp.SceneSpec(box_min_m=(-0.5, -0.5, 1.0), box_max_m=(0.5, 0.5, 1.0),
-                                                           max_draws=200), max_time_s=1.0)
+CRAMPED = campaign_runs.CampaignGrid(
+    name="cramped", vehicle_counts=(1, 3), obstacle_counts=(0,), detections=("unlimited",), seeds=(0,),
+    scene=scenes.SceneSpec(box_min_m=(-0.5, -0.5, 1.0), box_max_m=(0.5, 0.5, 1.0), max_draws=200), max_time_s=1.0)
 SPACING_M = 0.4 + 2 * 0.2 + 0.5  # d_s + 2 r_q + margin
 OBSTACLE_CLEARANCE_M = 0.2 + 0.2 + 0.5  # + r_o: r_q + d_so + margin
 
@@ -38,7 +39,8 @@ def _pairwise_min(points: np.ndarray) -> float:
     return float(d[np.triu_indices(len(points), 1)].min())
 
 
-def _spec(grid: cmp.CampaignGrid, n: int, n_o: int, detection: str, seed: int, **overrides) -> cmp.RunSpec:
+def _spec(grid: campaign_runs.CampaignGrid, n: int, n_o: int, detection: str, seed: int,
+          **overrides) -> campaign_runs.RunSpec:
     [spec] = [s for s in grid.runs(overrides) if (s.n_vehicles, s.n_obstacles, s.detection, s.seed)
               == (n, n_o, detection, seed)]
     return spec
@@ -51,7 +53,7 @@ def _spec(grid: cmp.CampaignGrid, n: int, n_o: int, detection: str, seed: int, *
 @settings(derandomize=True, max_examples=40, deadline=None, database=None)
 @given(n=st.integers(1, 10), n_o=st.sampled_from([0, 5, 10, 20]), seed=st.integers(0, 10_000))
 def test_scenes_follow_the_rejection_rules(n, n_o, seed):
-    scene = cmp.generate_scene(n, n_o, seed)
+    scene = scenes.generate_scene(n, n_o, seed)
     lo, hi = np.array([-8.0, -8.0, 0.5]), np.array([8.0, 8.0, 2.0])
     for points in (scene.starts_m, scene.goals_m, scene.obstacle_pos_m):
         assert np.all((points >= lo) & (points <= hi))
@@ -63,21 +65,21 @@ def test_scenes_follow_the_rejection_rules(n, n_o, seed):
     for points in (scene.starts_m, scene.goals_m):
         gaps = np.linalg.norm(points[:, None, :] - scene.obstacle_pos_m[None, :, :], axis=-1)
         assert np.all(gaps >= scene.obstacle_radius_m[None, :] + OBSTACLE_CLEARANCE_M)
-    again = cmp.generate_scene(n, n_o, seed)
+    again = scenes.generate_scene(n, n_o, seed)
     for a, b in zip(dataclasses.astuple(scene), dataclasses.astuple(again), strict=True):
         np.testing.assert_array_equal(a, b)
 
 
 def test_scenes_differ_between_seeds_and_setups_and_fail_clearly_when_crowded():
-    a, b, c = cmp.generate_scene(3, 5, 0), cmp.generate_scene(3, 5, 1), cmp.generate_scene(3, 10, 0)
+    a, b, c = scenes.generate_scene(3, 5, 0), scenes.generate_scene(3, 5, 1), scenes.generate_scene(3, 10, 0)
     assert not np.allclose(a.starts_m, b.starts_m)
     assert not np.allclose(a.obstacle_pos_m, c.obstacle_pos_m[:5])
-    with pytest.raises(cmp.SceneError, match="could not place start"):
-        cmp.generate_scene(3, 0, 0, CRAMPED.scene)
+    with pytest.raises(scenes.SceneError, match="could not place start"):
+        scenes.generate_scene(3, 0, 0, CRAMPED.scene)
     with pytest.raises(ValueError):
-        cmp.generate_scene(0, 0, 0)
+        scenes.generate_scene(0, 0, 0)
     with pytest.raises(ConfigError, match="radius range"):
-        cmp.SceneSpec(obstacle_radius_range_m=(0.5, 0.1))
+        scenes.SceneSpec(obstacle_radius_range_m=(0.5, 0.1))
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -85,7 +87,7 @@ def test_scenes_differ_between_seeds_and_setups_and_fail_clearly_when_crowded():
 
 
 def test_every_detection_setting_of_a_seed_flies_the_same_scene():
-    missions = {d: cmp.build_run_mission(_spec(PAPER, 5, 10, d, 3)) for d in cmp.DETECTION_SETTINGS}
+    missions = {d: campaign_runs.build_run_mission(_spec(PAPER, 5, 10, d, 3)) for d in campaign_runs.DETECTION_SETTINGS}
     first = missions["unlimited"]
     for mission in missions.values():
         assert mission.vehicles == first.vehicles
@@ -104,37 +106,38 @@ def test_every_detection_setting_of_a_seed_flies_the_same_scene():
 
 
 def test_time_limit_is_the_slowest_reference_plus_the_extra_time_and_can_be_capped():
-    mission = cmp.build_run_mission(_spec(PAPER, 3, 0, "bounds", 0))
+    mission = campaign_runs.build_run_mission(_spec(PAPER, 3, 0, "bounds", 0))
     end = max(ref.end_time_s for ref in build_references(mission))
     assert mission.duration_s == pytest.approx(end + 5.0)
-    capped = cmp.build_run_mission(_spec(dataclasses.replace(PAPER, max_time_s=4.0), 3, 0, "bounds", 0))
+    capped = campaign_runs.build_run_mission(_spec(dataclasses.replace(PAPER, max_time_s=4.0), 3, 0, "bounds", 0))
     assert capped.duration_s == 4.0
 
 
 def test_overrides_reach_the_controller_and_keep_the_scene():
-    plain = cmp.build_run_mission(_spec(PAPER, 3, 5, "bounds", 2))
-    changed = cmp.build_run_mission(_spec(PAPER, 3, 5, "bounds", 2, deadlock="right_hand", v_max_m_s=1.0))
+    plain = campaign_runs.build_run_mission(_spec(PAPER, 3, 5, "bounds", 2))
+    changed = campaign_runs.build_run_mission(_spec(PAPER, 3, 5, "bounds", 2, deadlock="right_hand", v_max_m_s=1.0))
     assert changed.controller.deadlock == "right_hand"
     assert changed.vehicles == plain.vehicles and changed.obstacles == plain.obstacles
     assert changed.controller.detection_range_quad_m < plain.controller.detection_range_quad_m  # bounds follow v_max
     with pytest.raises(ConfigError, match="detection setting owns"):
-        cmp.build_run_mission(_spec(PAPER, 3, 0, "bounds", 0, detection_range_quad_m=3.0))
+        campaign_runs.build_run_mission(_spec(PAPER, 3, 0, "bounds", 0, detection_range_quad_m=3.0))
     with pytest.raises(ConfigError, match="unknown controller override"):
-        cmp.build_run_mission(_spec(PAPER, 3, 0, "bounds", 0, no_such_field=1))
+        campaign_runs.build_run_mission(_spec(PAPER, 3, 0, "bounds", 0, no_such_field=1))
 
 
 def test_override_parsing_and_names():
-    overrides = cmp.parse_overrides(["deadlock=right_hand", "alpha1=30", "weights.thrust=0.2", "ecbf=false"])
+    overrides = campaign_runs.parse_overrides(["deadlock=right_hand", "alpha1=30", "weights.thrust=0.2", "ecbf=false"])
     assert overrides == {"deadlock": "right_hand", "alpha1": 30, "weights": {"thrust": 0.2}, "ecbf": False}
-    assert cmp.override_tag({"deadlock": "right_hand"}) == "deadlock=right_hand"
-    assert cmp.override_tag(overrides) == "alpha1=30,deadlock=right_hand,ecbf=false,weights.thrust=0.2"
+    assert campaign_runs.override_tag({"deadlock": "right_hand"}) == "deadlock=right_hand"
+    assert campaign_runs.override_tag(overrides) == "alpha1=30,deadlock=right_hand,ecbf=false,weights.thrust=0.2"
     assert cmp.default_campaign_dir("paper", {"deadlock": "right_hand"}) == Path("runs/campaign-paper-deadlock="
                                                                                  "right_hand")
     assert cmp.default_campaign_dir("smoke") == Path("runs/campaign-smoke")
     with pytest.raises(ConfigError, match="KEY=VALUE"):
-        cmp.parse_overrides(["deadlock"])
+        campaign_runs.parse_overrides(["deadlock"])
     with pytest.raises(ConfigError, match="unknown detection setting"):
-        cmp.CampaignGrid(name="x", vehicle_counts=(3,), obstacle_counts=(0,), detections=("near",), seeds=(0,))
+        campaign_runs.CampaignGrid(name="x", vehicle_counts=(3,), obstacle_counts=(0,), detections=("near",),
+                                   seeds=(0,))
 
 
 def test_the_paper_grid_has_480_runs_with_unique_keys():
@@ -153,12 +156,12 @@ def test_read_rows_tolerates_a_truncated_line_and_keeps_one_row_per_key(tmp_path
     rows = [{"key": "a", "status": "error"}, {"key": "b", "status": "ok", "x": 1}, {"key": "a", "status": "ok"},
             {"key": "a", "status": "error"}]
     path.write_text("".join(json.dumps(r) + "\n" for r in rows) + '{"key": "c", "sta', encoding="utf-8")
-    assert cmp.read_rows(path) == [{"key": "a", "status": "ok"}, {"key": "b", "status": "ok", "x": 1}]
+    assert campaign_runs.read_rows(path) == [{"key": "a", "status": "ok"}, {"key": "b", "status": "ok", "x": 1}]
     assert path.read_text(encoding="utf-8").endswith('"sta')  # untouched without repair
-    cmp.read_rows(path, repair=True)
+    campaign_runs.read_rows(path, repair=True)
     lines = path.read_text(encoding="utf-8").splitlines()
     assert [json.loads(line)["key"] for line in lines] == ["a", "b"]
-    assert cmp.read_rows(tmp_path / "missing.jsonl") == []
+    assert campaign_runs.read_rows(tmp_path / "missing.jsonl") == []
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -168,11 +171,11 @@ def test_read_rows_tolerates_a_truncated_line_and_keeps_one_row_per_key(tmp_path
 def _row(n, n_o, detection, seed, violations, *, goals=None, times=None, status="ok", infeasible=5):
     goals = n if goals is None else goals
     if status != "ok":
-        return {"key": cmp.run_key(n, n_o, detection, seed), "n_vehicles": n, "n_obstacles": n_o,
+        return {"key": campaign_runs.run_key(n, n_o, detection, seed), "n_vehicles": n, "n_obstacles": n_o,
                 "detection": detection, "seed": seed, "status": status, "error": "RuntimeError: boom", "wall_s": 1.0}
-    return {"key": cmp.run_key(n, n_o, detection, seed), "n_vehicles": n, "n_obstacles": n_o, "detection": detection,
-            "seed": seed, "status": "ok", "violations": violations, "violations_quad": violations,
-            "violations_obstacle": 0, "collisions": 0, "goals_reached": goals,
+    return {"key": campaign_runs.run_key(n, n_o, detection, seed), "n_vehicles": n, "n_obstacles": n_o,
+            "detection": detection, "seed": seed, "status": "ok", "violations": violations,
+            "violations_quad": violations, "violations_obstacle": 0, "collisions": 0, "goals_reached": goals,
             "time_to_goal_s": times if times is not None else [10.0] * goals + [None] * (n - goals),
             "infeasible_steps": infeasible, "control_steps": 100, "solve_ms": {"median": 1.0, "p95": 2.0, "max": 3.0},
             "sim_s": 20.0, "wall_s": 30.0, "stop_reason": "goals reached", "detection_range_quad_m": None,
@@ -182,7 +185,7 @@ def _row(n, n_o, detection, seed, violations, *, goals=None, times=None, status=
 def test_summarise_totals_per_setup_and_detection():
     rows = [_row(3, 0, "bounds", 0, 1, goals=2, times=[4.0, None, 8.0]), _row(3, 0, "bounds", 1, 2, times=[1.0] * 3),
             _row(3, 0, "unlimited", 0, 0), _row(3, 0, "unlimited", 1, 0, status="error")]
-    groups = cmp.summarise(rows)
+    groups = campaign_report.summarise(rows)
     assert [(g["detection"], g["runs"], g["errors"]) for g in groups] == [("unlimited", 1, 1), ("bounds", 2, 0)]
     bounds = groups[1]
     assert bounds["violations"] == 3 and bounds["runs_with_violations"] == 2
@@ -197,13 +200,13 @@ def test_claims_follow_the_paper_statements():
         (3, 5, "bounds", 0), (5, 5, "bounds", 0), (10, 10, "bounds", 3), (10, 20, "bounds", 4),
         (3, 5, "unlimited", 0), (5, 5, "unlimited", 0), (10, 10, "unlimited", 2), (10, 20, "unlimited", 4),
         (3, 5, "1.0/1.5", 5), (5, 5, "1.0/1.5", 9), (10, 10, "1.0/1.5", 20), (10, 20, "1.0/1.5", 30)]]
-    verdicts = [c["verdict"] for c in cmp.check_claims(cmp.summarise(good))]
+    verdicts = [c["verdict"] for c in campaign_report.check_claims(campaign_report.summarise(good))]
     assert verdicts == ["holds"] * 4
     bad = [dict(r, violations=r["violations"] + (10 if r["detection"] == "bounds" else 0)) for r in good]
-    verdicts = [c["verdict"] for c in cmp.check_claims(cmp.summarise(bad))]
+    verdicts = [c["verdict"] for c in campaign_report.check_claims(campaign_report.summarise(bad))]
     assert verdicts == ["does not hold"] * 4
-    assert [c["verdict"] for c in cmp.check_claims(cmp.summarise(good[:1]))] == ["holds", "not covered",
-                                                                                 "not covered", "not covered"]
+    verdicts = [c["verdict"] for c in campaign_report.check_claims(campaign_report.summarise(good[:1]))]
+    assert verdicts == ["holds", "not covered", "not covered", "not covered"]
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -219,7 +222,7 @@ def smoke_dir(tmp_path_factory) -> Path:
 
 
 def test_smoke_campaign_with_two_local_workers(smoke_dir):
-    rows = cmp.read_rows(smoke_dir / "runs.jsonl")
+    rows = campaign_runs.read_rows(smoke_dir / "runs.jsonl")
     assert sorted(r["key"] for r in rows) == sorted(s.key for s in SMOKE.runs())
     assert len((smoke_dir / "runs.jsonl").read_text().splitlines()) == 4
     for row in rows:
@@ -246,7 +249,7 @@ def test_smoke_campaign_with_two_local_workers(smoke_dir):
 def test_detection_option_runs_only_those_settings_of_the_grid(tmp_path, capsys):
     out = tmp_path / "bounds"
     assert main(["campaign", "--grid", "smoke", "--detection", "bounds", "--out", str(out), "--no-progress"]) == 0
-    rows = cmp.read_rows(out / "runs.jsonl")
+    rows = campaign_runs.read_rows(out / "runs.jsonl")
     assert sorted(r["key"] for r in rows) == sorted(s.key for s in SMOKE.runs() if s.detection == "bounds")
     assert main(["campaign", "--grid", "smoke", "--detection", "2.0/2.0", "--out", str(tmp_path / "x")]) == 2
     assert "not a setting of the smoke grid" in capsys.readouterr().err
@@ -271,9 +274,9 @@ def test_resume_after_an_interruption_runs_only_the_missing_runs(tmp_path):
     first_lines = (out / "runs.jsonl").read_text().splitlines()
     kept = first_lines[:2]
     (out / "runs.jsonl").write_text("\n".join(kept) + "\n" + first_lines[2][:40])  # killed writing the third row
-    with pytest.raises(cmp.CampaignError, match="--resume"):
+    with pytest.raises(campaign_runs.CampaignError, match="--resume"):
         cmp.run_campaign(SHORT, out, workers=1, progress=False)
-    with pytest.raises(cmp.CampaignError, match="overrides"):
+    with pytest.raises(campaign_runs.CampaignError, match="overrides"):
         cmp.run_campaign(SHORT, out, workers=1, progress=False, resume=True, overrides={"deadlock": "right_hand"})
     second = cmp.run_campaign(SHORT, out, workers=2, progress=False, resume=True)
     assert (second["ran"], second["skipped"]) == (2, 2)
@@ -291,19 +294,19 @@ def test_resume_after_an_interruption_runs_only_the_missing_runs(tmp_path):
 
 
 def test_executor_settings_are_checked_before_anything_is_written(tmp_path):
-    with pytest.raises(cmp.CampaignError, match="needs --executor dask"):
+    with pytest.raises(campaign_runs.CampaignError, match="needs --executor dask"):
         cmp.run_campaign(SHORT, tmp_path / "a", scheduler="tcp://127.0.0.1:1", progress=False)
-    with pytest.raises(cmp.CampaignError, match="workers"):
+    with pytest.raises(campaign_runs.CampaignError, match="workers"):
         cmp.run_campaign(SHORT, tmp_path / "b", workers=0, progress=False)
-    with pytest.raises(cmp.CampaignError, match="unknown executor"):
-        list(cmp.execute_runs(SHORT.runs(), executor="slurm"))
+    with pytest.raises(campaign_runs.CampaignError, match="unknown executor"):
+        list(executors.execute_runs(SHORT.runs(), executor="slurm"))
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
 
 
 def test_a_failing_run_is_an_error_row_and_is_retried_on_resume(tmp_path):
     out = tmp_path / "cramped"
     report = cmp.run_campaign(CRAMPED, out, workers=1, progress=False)
-    rows = {r["key"]: r for r in cmp.read_rows(out / "runs.jsonl")}
+    rows = {r["key"]: r for r in campaign_runs.read_rows(out / "runs.jsonl")}
     assert rows["N1-No0-unlimited-s0"]["status"] == "ok"
     error = rows["N3-No0-unlimited-s0"]
     assert error["status"] == "error" and error["error"].startswith("SceneError: could not place start")
@@ -322,7 +325,7 @@ def test_dask_executor_on_a_local_cluster_records_overrides(tmp_path):
                                   dashboard_address=None) as cluster:
         report = cmp.run_campaign(grid, tmp_path / "dask", executor="dask", scheduler=cluster.scheduler_address,
                                   overrides={"deadlock": "right_hand"}, progress=False)
-    rows = cmp.read_rows(tmp_path / "dask" / "runs.jsonl")
+    rows = campaign_runs.read_rows(tmp_path / "dask" / "runs.jsonl")
     assert (report["ok"], report["errors"]) == (2, 0)
     assert sorted(r["key"] for r in rows) == ["N3-No0-bounds-s0", "N3-No0-unlimited-s0"]
     assert all(r["overrides"] == {"deadlock": "right_hand"} and r["status"] == "ok" for r in rows)
@@ -383,5 +386,5 @@ def test_comparison_matches_runs_by_key_and_checks_the_feature(tmp_path):
 def test_comparison_needs_common_runs(tmp_path):
     a = _campaign_folder(tmp_path / "a", [_row(3, 0, "bounds", 0, 0)], {})
     b = _campaign_folder(tmp_path / "b", [_row(3, 0, "bounds", 1, 0)], {})
-    with pytest.raises(cmp.CampaignError, match="share no finished run"):
+    with pytest.raises(campaign_runs.CampaignError, match="share no finished run"):
         compare_campaigns(a, b)

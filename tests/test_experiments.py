@@ -13,7 +13,7 @@ import pytest
 from flightstack.config import load_vehicle
 from flightstack.control.reference import MinimumJerkReference
 from flightstack.sim import experiments as ex
-from flightstack.sim.campaign import DEFAULT_VEHICLE_FILE
+from flightstack.sim.campaign_runs import DEFAULT_VEHICLE_FILE
 
 VEHICLE = load_vehicle(DEFAULT_VEHICLE_FILE)
 

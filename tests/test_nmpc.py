@@ -464,7 +464,7 @@ def test_a_step_that_meets_the_speed_limit_is_corrected_not_rejected_forever() -
     """Campaign scene N3-No0-bounds-s9 with the feature: a step that meets 1.5 m/s in the QP reaches 1.501 m/s along
     the rollout. Without the second-order correction every such step was rejected, the old plan was flown open loop
     and one vehicle fell to the floor (2 of 3 goals, 243 infeasible steps); with it all three get home."""
-    from flightstack.sim.campaign import GRIDS, execute_run
+    from flightstack.sim.campaign_runs import GRIDS, execute_run
 
     overrides = {"relative_velocity": "exact", "deadlock": "detect", "barrier_margin_m": 0.05}
     spec = next(s for s in GRIDS["paper"].runs(overrides)

@@ -20,16 +20,8 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from flightstack.sim.campaign import (
-    MANIFEST_FILE,
-    RUNS_FILE,
-    STATUS_OK,
-    CampaignError,
-    detection_order,
-    override_tag,
-    read_rows,
-    summarise,
-)
+from flightstack.sim.campaign_report import detection_order, summarise
+from flightstack.sim.campaign_runs import MANIFEST_FILE, RUNS_FILE, STATUS_OK, CampaignError, override_tag, read_rows
 
 __all__ = ["GOAL_REACH_TARGET_PCT", "INFEASIBLE_FACTOR", "compare_campaigns", "comparison_checks"]
 
@@ -59,7 +51,7 @@ def _pct(part: float, whole: float) -> float | None:
 
 
 def comparison_checks(base: Sequence[Group], feature: Sequence[Group]) -> list[dict[str, str]]:
-    """The issue's checks on two :func:`~flightstack.sim.campaign.summarise` outputs of the same runs.
+    """The issue's checks on two :func:`~flightstack.sim.campaign_report.summarise` outputs of the same runs.
 
     Parameters
     ----------

@@ -95,7 +95,7 @@ _CSV_COLUMNS = ("v_max_m_s", "simulated_min_range_m", "conservative_discrete_m",
 
 
 def _controller(v_max_m_s: float, detection_range_quad_m: float) -> ControllerConfig:
-    from flightstack.sim.campaign import PAPER_CONTROLLER
+    from flightstack.sim.campaign_runs import PAPER_CONTROLLER
 
     return ControllerConfig(**{**PAPER_CONTROLLER, "profile": "paper", "v_max_m_s": v_max_m_s,
                                "a_max_m_s2": A_MAX_M_S2, "detection_range_quad_m": detection_range_quad_m})
@@ -213,7 +213,7 @@ def find_min_detection_range(v_max_m_s: float, *, resolution_m: float = 0.05, ve
         ``unlimited_safe`` (``None`` when not simulated), ``evaluations`` (every run: ``range_m`` (``None`` =
         unlimited), ``violations``, ``collisions``, ``min_margin_m``, ``infeasible_steps``, ``wall_s``) and ``wall_s``.
     """
-    from flightstack.sim.campaign import DEFAULT_VEHICLE_FILE
+    from flightstack.sim.campaign_runs import DEFAULT_VEHICLE_FILE
 
     if not (math.isfinite(resolution_m) and resolution_m > 0.0):
         raise ValueError(f"resolution_m must be > 0, got {resolution_m!r}")
@@ -342,7 +342,7 @@ def run_detection_range_experiment(out_dir: str | os.PathLike[str], *, speeds_m_
 
     from tqdm.auto import tqdm
 
-    from flightstack.sim.campaign import local_pool
+    from flightstack.sim.executors import local_pool
 
     start = time.perf_counter()
     rows = []
