@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import yaml
 
-import flightstack.config
+import flightstack.bounds
 from flightstack.config import (
     MAX_FILE_BYTES,
     ConfigError,
@@ -226,7 +226,7 @@ def test_auto_passes_the_papers_worst_case(folder: Path, monkeypatch: pytest.Mon
         calls.append(kwargs)
         return types.SimpleNamespace(non_conservative_discrete_m=10 * kwargs["required_distance_m"])
 
-    monkeypatch.setattr(flightstack.config.bounds, "detection_range_bounds", fake_bounds)
+    monkeypatch.setattr(flightstack.bounds, "detection_range_bounds", fake_bounds)
     data = _mission_dict()
     data["controller"] = {"v_max_m_s": 1.2, "a_max_m_s2": 2.5, "dt_s": 0.05, "detection_range_quad_m": "auto",
                           "detection_range_obstacle_m": "auto"}

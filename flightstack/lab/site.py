@@ -42,18 +42,17 @@ from typing import Any
 
 from flightstack.comms.mavlink import PORT_MOCAP, PORT_NEIGHBOURS
 from flightstack.comms.team_start import START_MODES
-from flightstack.config import (
+from flightstack.config import ConfigError, MissionConfig
+from flightstack.config.files import _read_yaml
+from flightstack.config.rules import (
     _NON_NEGATIVE,
     _POSITIVE,
-    ConfigError,
-    MissionConfig,
     _construct,
     _Flag,
     _Items,
     _Number,
     _OptionalPath,
     _read_section,
-    _read_yaml,
     _Rule,
     _rule,
     _Section,
