@@ -69,7 +69,7 @@ from flightstack.faults.spec import LOCKSTEP_KINDS, FaultSpec, check_faults
 from flightstack.mission import make_controller, mission_reference
 from flightstack.sim.run import controller_summary, default_run_dir
 from flightstack.sim.world import PairSet
-from flightstack.stats import sample_stats
+from flightstack.summary import RunSummary, write_summary
 
 __all__ = ["FlyConfig", "fly", "mission_t0_from_table", "summarize_run"]
 
@@ -583,34 +583,21 @@ def summarize_run(run_dir: str | os.PathLike[str], mission: MissionConfig, *, ch
                     solve.append(float(row["solve_ms"]))
 
     exits = {c.name: c.exit_code for c in children}
-    summary: dict[str, Any] = {
-        "mission": mission.name,
-        "mission_file": str(mission.source) if mission.source is not None else None,
-        "kind": "fly",
-        "setpoint_mode": setpoint_mode,
-        "duration_s": emu.get("world_time_s"),
-        "stop_reason": "interrupted" if interrupted else "mission ended",
-        "vehicles": mission.n_vehicles,
-        "vehicle_ids": [e.id for e in mission.vehicles],
-        "obstacles": len(mission.obstacles),
-        "violations": emu.get("violations"),
-        "collisions": emu.get("collisions"),
-        "min_margin_m": emu.get("min_margin_m"),
-        "goals_reached": goals_reached,
-        "time_to_goal_s": time_to_goal,
-        "goal_distance_m": goal_distance,
-        "legs_total": ref_cfg.legs,
-        "legs_completed": legs_completed,
-        "all_legs_completed": all(v == ref_cfg.legs for v in legs_completed.values()),
-        "solve_ms": sample_stats(solve),
-        "control_steps": len(solve),
-        "infeasible_steps": infeasible,
-        "status_counts": dict(sorted(statuses.items())),
-        "events": emu.get("events", []),
-        "pairs": emu.get("pairs", {}),
-        "hard_landings": emu.get("hard_landings", []),
-        "controller": controller_summary(mission.controller),
-        "onboard": {vehicle_name(i): {
+    extra: dict[str, Any] = {}
+    if faults is not None or "faults" in emu:
+        extra["faults"] = {**(faults or {}), "emulator": emu.get("faults", [])}
+    run_summary = RunSummary.of_mission(
+        "fly", mission, solve_ms=solve, statuses=statuses, infeasible_steps=infeasible,
+        controller=controller_summary(mission.controller),
+        duration_s=emu.get("world_time_s"), stop_reason="interrupted" if interrupted else "mission ended",
+        violations=emu.get("violations"), collisions=emu.get("collisions"), min_margin_m=emu.get("min_margin_m"),
+        goals_reached=goals_reached, time_to_goal_s=time_to_goal, goal_distance_m=goal_distance,
+        events=emu.get("events", []), pairs=emu.get("pairs", {}), wall_s=wall_s,
+        # a flight's own keys
+        setpoint_mode=setpoint_mode, legs_total=ref_cfg.legs, legs_completed=legs_completed,
+        all_legs_completed=all(v == ref_cfg.legs for v in legs_completed.values()),
+        hard_landings=emu.get("hard_landings", []),
+        onboard={vehicle_name(i): {
             "exit_reason": o.get("exit_reason"),
             "achieved_rate_hz": o.get("achieved_rate_hz"),
             "cpu_share": o.get("cpu_share"),
@@ -619,15 +606,9 @@ def summarize_run(run_dir: str | os.PathLike[str], mission: MissionConfig, *, ch
             "solve_ms": o.get("solve_ms"),
             "late_ticks": (o.get("counters") or {}).get("late_ticks", 0),
         } for i, o in onboard.items()},
-        "emulator_loop": emu.get("loop"),
-        "processes": exits,
-        "wall_s": wall_s,
-    }
-    if faults is not None or "faults" in emu:
-        summary["faults"] = {**(faults or {}), "emulator": emu.get("faults", [])}
-    with (run_dir / "summary.json").open("w") as stream:
-        json.dump(summary, stream, indent=2, default=lambda v: None)
-        stream.write("\n")
+        emulator_loop=emu.get("loop"), processes=exits, **extra,
+    )
+    summary = write_summary(run_dir / "summary.json", run_summary, lenient=True)
     if truth.size:
         _plots(run_dir, mission, header, truth, leg_windows)
     return summary

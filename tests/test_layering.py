@@ -18,7 +18,7 @@ LAYERS = {
     "model": 2,
     "control": 3,
     "estimation": 4, "comms": 4,
-    "bridge": 5, "mission": 5,
+    "bridge": 5, "mission": 5, "summary": 5,
     "onboard": 6,
     "sim": 7, "emulator": 7, "fly": 7, "lab": 7, "faults": 7, "hil": 7, "fuzz": 7,
     "cli": 8, "__main__": 8,

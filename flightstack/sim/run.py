@@ -16,7 +16,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import datetime as _dt
-import json
 import logging
 import math
 import os
@@ -44,7 +43,7 @@ from flightstack.model.quadrotor import hover_state
 from flightstack.records import STATE_COLUMNS, VEHICLE_COLUMNS, format_cell, vehicle_row
 from flightstack.sim.metrics import GoalMonitor, SafetyMonitor
 from flightstack.sim.world import World
-from flightstack.stats import sample_stats
+from flightstack.summary import RunSummary, write_summary
 
 __all__ = [
     "MAX_SUMMARY_EVENTS",
@@ -428,11 +427,11 @@ def run_simulation(
         final_states = world.vehicle_states()
         rec.truth(t_end, final_states, world.obstacle_positions(), world.pair_distances())
         goals.update(t_end, final_states[:, 0:3])
-        summary = _summary(mission, seed=seed, limit_s=limit_s, t_end=t_end, stop_reason=stop_reason,
-                           monitor=monitor, goals=goals, solve_ms=solve_ms, statuses=statuses,
-                           infeasible=infeasible, detour_steps=detour_steps, build_s=build_s, wall_s=wall_s,
-                           left_arena=left_arena)
-        _write_outputs(run_dir, summary, rec, world, pairs)
+        run_summary = _summary(mission, seed=seed, limit_s=limit_s, t_end=t_end, stop_reason=stop_reason,
+                               monitor=monitor, goals=goals, solve_ms=solve_ms, statuses=statuses,
+                               infeasible=infeasible, detour_steps=detour_steps, build_s=build_s, wall_s=wall_s,
+                               left_arena=left_arena)
+        summary = _write_outputs(run_dir, run_summary, rec, world, pairs)
     if plots:
         _write_plots(run_dir, mission, rec, world, references)
     summary["run_dir"] = str(run_dir)
@@ -453,41 +452,24 @@ def _short(value: float | None) -> str:
 def _summary(mission: MissionConfig, *, seed: int, limit_s: float, t_end: float, stop_reason: str,
              monitor: SafetyMonitor, goals: GoalMonitor, solve_ms: list[float], statuses: Counter[str],
              infeasible: int, detour_steps: int, build_s: float, wall_s: float,
-             left_arena: NDArray[np.bool_]) -> dict[str, Any]:
-    ctrl = mission.controller
-    stats = sample_stats(solve_ms)
+             left_arena: NDArray[np.bool_]) -> RunSummary:
     min_distance = float(np.min(monitor.min_distance_m, initial=math.inf))
-    return {
-        "mission": mission.name,
-        "mission_file": str(mission.source) if mission.source is not None else None,
-        "seed": int(seed),
-        "duration_s": round(float(t_end), 9),
-        "duration_limit_s": float(limit_s),
-        "stop_reason": stop_reason,
-        "vehicles": mission.n_vehicles,
-        "vehicle_ids": [entry.id for entry in mission.vehicles],
-        "obstacles": len(mission.obstacles),
-        "violations": monitor.violations,
-        "collisions": monitor.collisions,
-        "min_margin_m": _json_number(monitor.min_margin_m),
-        "min_distance_m": _json_number(min_distance),
-        "goals_reached": goals.goals_reached,
-        "time_to_goal_s": [None if t is None else round(t, 9) for t in goals.time_to_goal_s],
-        "goal_distance_m": [float(d) for d in goals.distance_m],
-        "left_arena": [entry.id for entry, left in zip(mission.vehicles, left_arena, strict=True) if left],
-        "solve_ms": stats,
-        "control_steps": len(solve_ms),
-        "infeasible_steps": int(infeasible),
-        "detour_steps": int(detour_steps),
-        "status_counts": dict(sorted(statuses.items())),
-        "events": [{**event.as_dict(), "t_s": round(event.t_s, 9)} for event in monitor.events[:MAX_SUMMARY_EVENTS]],
-        "events_total": len(monitor.events),
-        "pairs": monitor.pair_summary(),
-        "controller": controller_summary(ctrl),
-        "build_s": float(build_s),
-        "wall_s": float(wall_s),
-        "realtime_factor": _json_number(t_end / wall_s) if wall_s > 0 else None,
-    }
+    return RunSummary.of_mission(
+        "sim", mission, solve_ms=solve_ms, statuses=statuses, infeasible_steps=infeasible,
+        controller=controller_summary(mission.controller),
+        duration_s=round(float(t_end), 9), stop_reason=stop_reason,
+        violations=monitor.violations, collisions=monitor.collisions, min_margin_m=_json_number(monitor.min_margin_m),
+        goals_reached=goals.goals_reached,
+        time_to_goal_s=[None if t is None else round(t, 9) for t in goals.time_to_goal_s],
+        goal_distance_m=[float(d) for d in goals.distance_m],
+        events=[{**event.as_dict(), "t_s": round(event.t_s, 9)} for event in monitor.events[:MAX_SUMMARY_EVENTS]],
+        pairs=monitor.pair_summary(), wall_s=float(wall_s),
+        # a simulation's own keys
+        seed=int(seed), duration_limit_s=float(limit_s), min_distance_m=_json_number(min_distance),
+        left_arena=[entry.id for entry, left in zip(mission.vehicles, left_arena, strict=True) if left],
+        detour_steps=int(detour_steps), events_total=len(monitor.events), build_s=float(build_s),
+        realtime_factor=_json_number(t_end / wall_s) if wall_s > 0 else None,
+    )
 
 
 def controller_summary(ctrl: ControllerConfig) -> dict[str, Any]:
@@ -508,14 +490,14 @@ def controller_summary(ctrl: ControllerConfig) -> dict[str, Any]:
     }
 
 
-def _write_outputs(run_dir: Path, summary: dict[str, Any], rec: _Recorder, world: World, pairs: Any) -> None:
-    with (run_dir / "summary.json").open("w") as stream:
-        json.dump(summary, stream, indent=2, allow_nan=False)
-        stream.write("\n")
+def _write_outputs(run_dir: Path, summary: RunSummary, rec: _Recorder, world: World, pairs: Any) -> dict[str, Any]:
+    """Write the run folder's files; returns the summary as written."""
+    data = write_summary(run_dir / "summary.json", summary)
     for i, entry in enumerate(world.mission.vehicles):
         _write_vehicle_csv(run_dir / f"vehicle_{entry.id}.csv", rec, i)
     _write_ground_truth_csv(run_dir / "ground_truth.csv", rec, world.vehicle_names, world.obstacle_names)
     _write_distances_csv(run_dir / "distances.csv", rec, pairs.names)
+    return data
 
 
 def _write_plots(run_dir: Path, mission: MissionConfig, rec: _Recorder, world: World,
