@@ -291,8 +291,9 @@ class CondensedOcp:
             k = self.n_ecbf_nodes
             ecbf_rows = out["ecbf_rows"].reshape(k, b, self.nu)[:, :n_active, :].reshape(-1, self.nu)
         S = out["S"].copy()
-        J = S * self._sqrt_q_col
-        H = J.T @ J  # BLAS: several times faster than the generated sparse products
+        with np.errstate(over="ignore", invalid="ignore"):  # a diverged rollout: see ``finite``
+            J = S * self._sqrt_q_col
+            H = J.T @ J  # BLAS: several times faster than the generated sparse products
         H[self._diag] += self.r
         lin = Linearization(S=S, H=H, grad=out["grad"][:, 0].copy(),
                             rows=out["rows"].copy(), lower=out["lower"][:, 0].copy(),
