@@ -15,7 +15,8 @@ What one invocation does
    ``flightstack.model.quadrotor.casadi_dynamics``, ``flightstack.control.ecbf.ecbf_constraint(ca, ...)`` and
    ``flightstack.model.flatness.flat_attitude(ca, ...)``; so the acados OCP is built from literally the same
    expressions as ours (evaluated by the casadi that acados vendors). The NMPC's penalty constants are read from
-   ``flightstack/control/ocp.py`` and ``nmpc.py`` with ``ast`` (nmpc imports DAQP and cannot be imported there).
+   ``flightstack/control/ocp.py``, ``sqp.py`` and ``nmpc.py`` with ``ast`` (sqp imports DAQP and cannot be imported
+   there).
 2. For each constraint count M (``--constraints``), alternately: runs ``<this python> -m flightstack.cli bench nmpc
    --json --steps S --constraints M`` (the project's own interpreter, ``sys.executable`` of this process), then
    re-executes this file with the venv's interpreter and ``--inner``, which sets ``ACADOS_SOURCE_DIR``,
@@ -294,10 +295,10 @@ def setup_acados() -> str:
 
 
 def nmpc_constants() -> dict[str, float]:
-    """Module-level numeric constants of ``flightstack/control/ocp.py`` and ``nmpc.py``, read without importing
-    them."""
+    """Module-level numeric constants of ``flightstack/control/ocp.py``, ``sqp.py`` and ``nmpc.py``, read without
+    importing them."""
     values = {}
-    for module in ("ocp.py", "nmpc.py"):
+    for module in ("ocp.py", "sqp.py", "nmpc.py"):
         tree = ast.parse((REPO / "flightstack" / "control" / module).read_text())
         for node in tree.body:
             if isinstance(node, ast.Assign) and len(node.targets) == 1 and isinstance(node.targets[0], ast.Name):
