@@ -81,7 +81,7 @@ from flightstack.errors import FlightstackError
 from flightstack.estimation.ekf import Estimate, Estimator, EstimatorConfig
 from flightstack.estimation.mocap import MocapSourceError, open_mocap_source
 from flightstack.mission import GOAL_HOLD_S, make_controller, mission_reference
-from flightstack.records import STATE_COLUMNS, VEHICLE_COLUMNS, vehicle_row
+from flightstack.records import VEHICLE_COLUMNS, format_row
 from flightstack.stats import sample_stats
 
 __all__ = ["Onboard", "OnboardConfig", "OnboardError", "default_links"]
@@ -784,22 +784,17 @@ class Onboard:
         report = self.table.report(now) if self.table is not None else []
         silent = sum(1 for r in report if r.status is NeighbourStatus.SILENT)
         hazards = sum(1 for r in report if r.status is NeighbourStatus.HAZARD)
-        values: dict[str, Any] = {
-            "t_s": t_mission, "unix_s": f"{now:.6f}", "phase": self.phase, "offboard": self.offboard.state,
-            **dict(zip(STATE_COLUMNS, est.state.tolist(), strict=True)), "health": est.health,
-            "mocap_age_s": est.mocap_age_s, "pos_std_m": float(np.max(est.pos_std_m)),
-            **_axes("ref_pos_{}_m", ref_pos), **_axes("ref_vel_{}_m_s", ref_vel),
-            **_axes("rate_sp_{}_frd_rad_s", rates), "collective": collective,
-            **{f"motor_cmd_{k}": float(m) for k, m in enumerate(motors)},
-            "silent": silent, "hazards": hazards, "loop_dt_ms": loop_dt_ms, "latency_ms": latency_ms,
-            "sqp_iterations": 0, "n_constraints": 0,
-        }
+        nan4 = (math.nan,) * 4
+        row: list[Any] = [t_mission, f"{now:.6f}", self.phase, self.offboard.state, *est.state.tolist(), est.health,
+                          est.mocap_age_s, float(np.max(est.pos_std_m)), *ref_pos, *ref_vel,
+                          *(out.thrusts_n.tolist() if out is not None else nan4), *rates, collective, *motors]
         if out is not None:
-            values.update({f"thrust_{k}_n": float(u) for k, u in enumerate(out.thrusts_n)})
-            values.update(solve_ms=out.solve_ms, status=out.status, sqp_iterations=out.sqp_iterations,
-                          n_constraints=out.n_constraints, min_h_m2=out.min_h_m2, min_g=out.min_g,
-                          max_violation=out.max_violation, neighbours=";".join(out.neighbours))
-        self._table.writerow(vehicle_row(values))
+            row += [out.solve_ms, out.status, out.sqp_iterations, out.n_constraints, out.min_h_m2, out.min_g,
+                    out.max_violation, ";".join(out.neighbours)]
+        else:
+            row += [math.nan, "", 0, 0, math.nan, math.nan, math.nan, ""]
+        row += [silent, hazards, loop_dt_ms, latency_ms]
+        self._table.writerow(format_row(row))  # VEHICLE_COLUMNS order
         if now >= self._next_flush_s:
             self._next_flush_s = now + _LOG_FLUSH_S
             self._table_file.flush()
@@ -872,10 +867,5 @@ class Onboard:
         if hasattr(self, "selector"):
             self.selector.close()
         log.info("%s: onboard process stopped: %s", self.name, getattr(self, "exit_reason", ""))
-
-
-def _axes(pattern: str, values: Array) -> dict[str, float]:
-    """``{pattern.format(axis): value}`` for the x, y and z components of ``values`` (3,)."""
-    return {pattern.format(a): float(v) for a, v in zip("xyz", values, strict=True)}
 
 

@@ -8,12 +8,12 @@ columns empty. An empty cell means "not measured" (a non-finite number is writte
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 
-__all__ = ["INTEGER_COLUMNS", "STATE_COLUMNS", "VEHICLE_COLUMNS", "format_cell", "vehicle_row"]
+__all__ = ["INTEGER_COLUMNS", "STATE_COLUMNS", "VEHICLE_COLUMNS", "format_cell", "format_row", "vehicle_row"]
 
 _AXES = ("x", "y", "z")
 
@@ -36,17 +36,30 @@ VEHICLE_COLUMNS = (
 INTEGER_COLUMNS = frozenset({"sqp_iterations", "n_constraints", "silent", "hazards"})
 
 _INDEX = {name: i for i, name in enumerate(VEHICLE_COLUMNS)}
+_IS_INTEGER = tuple(name in INTEGER_COLUMNS for name in VEHICLE_COLUMNS)
 
 
 def format_cell(value: Any, integer: bool = False) -> str:
     """One cell: a float with 9 significant digits (``integer``: as a whole number), empty when not finite;
     anything else as its text."""
-    if isinstance(value, (float, np.floating, int, np.integer)) and not isinstance(value, bool):
+    if type(value) is float or (isinstance(value, (np.floating, int, np.integer)) and not isinstance(value, bool)):
         number = float(value)
-        if not math.isfinite(number):
+        if number != number or number in (math.inf, -math.inf):
             return ""
         return str(int(number)) if integer else format(number, ".9g")
     return str(value)
+
+
+def format_row(values: Sequence[Any]) -> list[str]:
+    """A whole table row from ``values`` in :data:`VEHICLE_COLUMNS` order, formatted (the onboard process fills
+    every column at 100 Hz: no name lookups).
+
+    Raises
+    ------
+    ValueError
+        If there are not as many values as columns.
+    """
+    return [format_cell(value, integer) for value, integer in zip(values, _IS_INTEGER, strict=True)]
 
 
 def vehicle_row(values: Mapping[str, Any]) -> list[str]:
