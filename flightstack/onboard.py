@@ -81,7 +81,7 @@ from flightstack.errors import FlightstackError
 from flightstack.estimation.ekf import Estimate, Estimator, EstimatorConfig
 from flightstack.estimation.mocap import MocapSourceError, open_mocap_source
 from flightstack.mission import GOAL_HOLD_S, make_controller, mission_reference
-from flightstack.records import VEHICLE_COLUMNS, format_row
+from flightstack.records import VEHICLE_COLUMNS, format_line, format_row
 from flightstack.stats import sample_stats
 
 __all__ = ["Onboard", "OnboardConfig", "OnboardError", "default_links"]
@@ -349,14 +349,6 @@ class Onboard:
         self._opened.append(self._table_file)
         self._table = csv.writer(self._table_file)
         self._table.writerow(VEHICLE_COLUMNS)
-        self.selector = selectors.DefaultSelector()
-        for source in (self.px4.link, self.mocap, self.channel):
-            fileno = getattr(source, "fileno", None)
-            if source is not None and fileno is not None:
-                try:
-                    self.selector.register(fileno(), selectors.EVENT_READ)
-                except (OSError, ValueError, TypeError):
-                    pass  # a source without a pollable descriptor is read on every tick anyway
 
     # ------------------------------------------------------------------ inputs
     def _on_imu(self, t_s: float, accel_frd_m_s2: Array, gyro_frd_rad_s: Array) -> None:
@@ -445,10 +437,7 @@ class Onboard:
         waiting_since = time.time()
         timeout = max(self.config.lockstep_timeout_s, 120.0)  # the first tick waits for the emulator to start
         ticks = selectors.DefaultSelector()  # only the PX4 link brings the tick: wake on it alone
-        try:
-            ticks.register(self.px4.link.fileno(), selectors.EVENT_READ)
-        except (OSError, ValueError, TypeError, AttributeError):
-            ticks = self.selector
+        ticks.register(self.px4.link.fileno(), selectors.EVENT_READ)
         while True:
             now = self.px4.poll_tick()
             if now is None:
@@ -478,8 +467,8 @@ class Onboard:
         last_tick = None
         while True:
             now = time.time()
-            if now < next_tick:
-                self._wait(next_tick - now)
+            if now < next_tick:  # inputs wait in their sockets: the tick reads them all, at once
+                time.sleep(next_tick - now)
                 continue
             if last_tick is not None:
                 self.loop_dt_ms.add((now - last_tick) * 1e3)
@@ -493,15 +482,6 @@ class Onboard:
                 next_tick = now + self.period_s
             if self._finished(now):
                 return
-
-    def _wait(self, timeout_s: float) -> None:
-        try:
-            events = self.selector.select(timeout_s)
-        except (OSError, ValueError):
-            time.sleep(min(timeout_s, 0.001))
-            return
-        if events:
-            self._read_inputs(time.time())
 
     def _finished(self, now: float) -> bool:
         off = self.offboard
@@ -794,7 +774,11 @@ class Onboard:
         else:
             row += [math.nan, "", 0, 0, math.nan, math.nan, math.nan, ""]
         row += [silent, hazards, loop_dt_ms, latency_ms]
-        self._table.writerow(format_row(row))  # VEHICLE_COLUMNS order
+        line = format_line(row)  # VEHICLE_COLUMNS order
+        if line is None:
+            self._table.writerow(format_row(row))
+        else:
+            self._table_file.write(line + "\r\n")  # the csv writer's line end
         if now >= self._next_flush_s:
             self._next_flush_s = now + _LOG_FLUSH_S
             self._table_file.flush()
@@ -864,8 +848,6 @@ class Onboard:
                 item.close()
             except Exception as exc:  # closing must not hide the summary
                 log.debug("close %r: %s", item, exc)
-        if hasattr(self, "selector"):
-            self.selector.close()
         log.info("%s: onboard process stopped: %s", self.name, getattr(self, "exit_reason", ""))
 
 

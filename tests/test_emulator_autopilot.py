@@ -26,6 +26,7 @@ from flightstack.emulator.emulator import line_mission
 from flightstack.emulator.params import ParameterStore, default_param_specs, hover_collective
 from flightstack.emulator.physics import (
     BATCH_STEPS,
+    CATCH_UP_STEPS,
     HARD_LANDING_M_S,
     VehiclePhysics,
     ground_states,
@@ -103,6 +104,31 @@ def test_body_rate_setpoints_are_frd():
     sp.rates_frd = np.array([0.5, 0.0, 0.0])
     rig.run(0.3, keep_alive=sp)
     assert rig.state[10] == pytest.approx(0.5, abs=0.1)  # roll axes agree
+
+
+def test_a_catch_up_batch_is_the_same_plant_steps_as_the_short_batches_it_replaces():
+    """Under one body-rate setpoint the rate loop's command is the same at every outer-loop update, so one
+    CATCH_UP_STEPS batch must give exactly the states of the BATCH_STEPS batches it stands for, step by step."""
+    rigs = [Rig(), Rig()]
+    sp = Setpoint(KIND_BODY_RATE, 0.0, rates_frd=np.array([0.4, -0.2, 0.3]), thrust=0.62)
+    for rig in rigs:
+        rig.ap.arm_disarm(1.0, math.nan, rig.t)
+        rig.ap.set_setpoint(sp)
+        rig.ap.request_mode(6, 0, rig.t)
+        rig.run(0.2, keep_alive=sp)  # airborne, turning
+    short, long = rigs
+    steps = []
+    for _ in range(CATCH_UP_STEPS // BATCH_STEPS):
+        short.ap.update(short.t, short.state, bool(short.physics.on_ground[0]))
+        steps.append(short.physics.advance([short.ap], short.t))
+    long.ap.update(long.t, long.state, bool(long.physics.on_ground[0]))
+    catch_up = long.physics.advance([long.ap], long.t, CATCH_UP_STEPS)
+    assert catch_up.shape == (CATCH_UP_STEPS, 1, 17)
+    np.testing.assert_allclose(catch_up, np.concatenate(steps), rtol=0, atol=1e-12)
+    assert long.physics.step_count == short.physics.step_count
+    np.testing.assert_allclose(long.ap.rate_memory, short.ap.rate_memory, rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="steps long"):
+        long.physics.advance([long.ap], long.t, 7)
 
 
 def test_takeoff_hold_land_and_auto_disarm():
@@ -185,3 +211,13 @@ def test_the_accelerometer_integral_holds_the_touchdown_however_seldom_it_is_sam
     t0, dv_rest = rig.t, rig.physics.dv_enu_m_s[0].copy()
     rig.run(0.2)  # resting: no acceleration at all, the accelerometer feels only the floor holding it up
     np.testing.assert_allclose((rig.physics.dv_enu_m_s[0] - dv_rest) / (rig.t - t0), 0.0, atol=1e-9)
+
+
+def test_a_stream_that_missed_instants_resumes_on_its_grid():
+    from flightstack.emulator.telemetry import next_due_s
+
+    assert next_due_s(0.010, 0.010, 0.010) == pytest.approx(0.020)  # on time: the next instant
+    assert next_due_s(0.020, 0.010, 0.040) == pytest.approx(0.050)  # a 20 ms batch skipped 0.03 and 0.04
+    assert next_due_s(0.020, 0.010, 0.035) == pytest.approx(0.040)  # never at 0.035 + 0.01: off the grid
+    assert next_due_s(1.0 / 30.0, 1.0 / 30.0, 0.05) == pytest.approx(2.0 / 30.0)
+    assert next_due_s(0.0, math.inf, 5.0) == math.inf  # switched off

@@ -164,6 +164,7 @@ def test_a_stalled_emulator_keeps_honest_stamps_and_the_vehicle_flies_on(tmp_pat
     emu = json.loads((tmp_path / "run" / "emulator" / "summary.json").read_text())
     assert [f["fault"] for f in emu["faults"]] == ["stall:at_s=14,for_s=0.3"]
     assert emu["loop"]["slips"] >= 1 and 0.1 < emu["loop"]["slipped_s"] < 0.3, emu["loop"]  # 0.1 s caught up
+    assert emu["loop"]["catch_up_batches"] >= 1, emu["loop"]  # in longer batches
     onboard = json.loads((tmp_path / "run" / "vehicle0" / "onboard.json").read_text())
     assert "failsafe" not in [p["phase"] for p in onboard["phases"]]
     header, truth = _truth(tmp_path / "run")

@@ -140,6 +140,9 @@ MOCAP_SYSTEM_ID = 200
 MOCAP_COMPONENT_ID = _dialect.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY
 
 _HEADER_LEN_V1 = 6
+_HEADER_LEN_V2 = 10
+_SIGNATURE_LEN = 13
+_MARKER_V2 = 0xFD
 
 
 class MavlinkError(FlightstackError):
@@ -220,12 +223,26 @@ class MavlinkCodec:
         -------
         DecodeResult
         """
+        if _one_v2_packet(data):  # the usual datagram: pymavlink's packet decoder, without its byte-wise framing
+            return self._decode_packet(data)
         rx = self._rx
         rx.buf = bytearray()
         rx.buf_index = 0
         rx.expected_length = _HEADER_LEN_V1 + 2
         rx.have_prefix_error = False
         return self._parse(data, stream=False)
+
+    def _decode_packet(self, packet: bytes) -> DecodeResult:
+        """Decode one whole MAVLink 2 packet (CRC and, with signing set up, signature checked) into a result."""
+        result = DecodeResult()
+        try:
+            msg = self._rx.decode(bytearray(packet))
+        except Exception as exc:  # a bad CRC, signature or payload: the packet is dropped and counted
+            log.debug("MAVLink decoder raised %r", exc)
+            result.bad = 1
+            return result
+        _sort(msg, result)
+        return result
 
     def decode_stream(self, data: bytes) -> DecodeResult:
         """Decode the packets completed by the next chunk of a byte stream (serial, TCP).
@@ -248,12 +265,7 @@ class MavlinkCodec:
             rx.buf_index = 0
             rx.expected_length = _HEADER_LEN_V1 + 2
         for msg in msgs:
-            if isinstance(msg, _dialect.MAVLink_bad_data):
-                result.bad += 1
-            elif isinstance(msg, _dialect.MAVLink_unknown):
-                result.unknown += 1
-            else:
-                result.messages.append(msg)
+            _sort(msg, result)
         if not stream:
             try:
                 if rx.buf_len() > 0:
@@ -261,6 +273,24 @@ class MavlinkCodec:
             except Exception:  # pragma: no cover - defensive
                 result.truncated = 1
         return result
+
+
+def _one_v2_packet(data: bytes) -> bool:
+    """Whether ``data`` is framed as exactly one MAVLink 2 packet (marker, known incompat flags, its length)."""
+    if len(data) < _HEADER_LEN_V2 + 2 or data[0] != _MARKER_V2 or data[2] & ~_dialect.MAVLINK_IFLAG_SIGNED:
+        return False
+    signature = _SIGNATURE_LEN if data[2] & _dialect.MAVLINK_IFLAG_SIGNED else 0
+    return len(data) == _HEADER_LEN_V2 + data[1] + 2 + signature
+
+
+def _sort(msg: Any, result: DecodeResult) -> None:
+    """Count ``msg`` (a pymavlink parse result) as bad, unknown or a message of ``result``."""
+    if isinstance(msg, _dialect.MAVLink_bad_data):
+        result.bad += 1
+    elif isinstance(msg, _dialect.MAVLink_unknown):
+        result.unknown += 1
+    else:
+        result.messages.append(msg)
 
 
 def nan_params(*values: float) -> list[float]:

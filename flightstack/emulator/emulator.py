@@ -2,8 +2,11 @@
 
 One thread runs one selector-based loop. The world advances against the wall clock times ``speedup`` in batches
 of :data:`~flightstack.emulator.physics.BATCH_STEPS` plant steps (``plant_dt_s``, 1 kHz; one call of generated C
-per vehicle and batch, :mod:`flightstack.emulator.physics`), catching up after a late wake-up and giving up time
-rather than spiralling when it falls more than ``max_catch_up_s`` behind; between batches every socket is drained.
+per vehicle and batch, :mod:`flightstack.emulator.physics`). Sockets are drained before each batch (the loop
+sleeps in between, one wake-up per batch). A world behind the wall clock catches up: at once, and in batches of
+:data:`~flightstack.emulator.physics.CATCH_UP_STEPS` steps while it is several batches behind (the same plant
+steps, fewer outer-loop updates and frames, so less work per simulated second; counted in ``loop.catch_up_batches``
+and logged). It gives up time rather than spiralling when it falls more than ``max_catch_up_s`` behind.
 Before each batch every autopilot runs its flight logic and outer loops; after it, each vehicle sends the telemetry
 and mocap frames that are due.
 
@@ -71,7 +74,7 @@ from flightstack.emulator.autopilot import Autopilot
 from flightstack.emulator.faults import VehicleFaults, faults_by_vehicle
 from flightstack.emulator.mocap import MocapConfig, MocapPublisher
 from flightstack.emulator.params import ParameterError, ParameterStore, default_param_specs, hover_collective
-from flightstack.emulator.physics import BATCH_STEPS, VehiclePhysics, ground_states
+from flightstack.emulator.physics import BATCH_STEPS, CATCH_UP_STEPS, VehiclePhysics, ground_states
 from flightstack.emulator.telemetry import ImuNoise
 from flightstack.emulator.vehicle import API_LINK_RATES_HZ, GCS_LINK_RATES_HZ, EmulatedVehicle, GlobalOrigin, Link
 from flightstack.errors import FlightstackError
@@ -91,6 +94,8 @@ COUNT_SPACING_M = 1.5
 #: Lockstep: the stamp clock at world time 0 (2026-01-01 00:00 UTC), Unix us.
 LOCKSTEP_EPOCH_US = 1_767_225_600_000_000
 _REPORT_EVERY_S = 10.0
+#: Batches due at once from which the world catches up in one longer batch (CATCH_UP_STEPS plant steps).
+_CATCH_UP_BATCHES = CATCH_UP_STEPS // BATCH_STEPS
 _TICK_RESEND_S = 0.2  # lockstep: a tick request not answered yet is sent again after this much wall time
 _TRUTH_FLUSH_S = 1.0
 
@@ -288,7 +293,7 @@ class Emulator:
         self._truth_every = max(1, round(1.0 / (cfg.truth_rate_hz * self.plant_dt_s)))
         self.stats: dict[str, Any] = {"steps": 0, "slipped_s": 0.0, "slips": 0, "wall_s": 0.0, "world_s": 0.0,
                                       "achieved_rate_hz": 0.0, "real_time_factor": 0.0, "max_lag_s": 0.0,
-                                      "cpu_s": 0.0, "cpu_share": 0.0}
+                                      "catch_up_batches": 0, "cpu_s": 0.0, "cpu_share": 0.0}
         ids = [e.id for e in mission.vehicles]
         check_faults(cfg.faults, vehicle_ids=ids, layer="emulator")
         try:
@@ -301,6 +306,7 @@ class Emulator:
                                       self._stamp_unix_s)
                         for k, specs in sorted(faults_by_vehicle(cfg.faults, ids).items())]
         #: ``stall`` faults not fired yet (world time, wall seconds), soonest first.
+        self._next_catch_up_report = -math.inf  # wall clock (perf_counter), s
         self._stalls = sorted((float(f.at_s), float(f.for_s), str(f)) for f in cfg.faults if f.kind == "stall")
         self._stall_events: list[dict[str, Any]] = []
         for faults in self._faults:
@@ -518,14 +524,20 @@ class Emulator:
                 due = max_batches
             self.stats["max_lag_s"] = max(self.stats["max_lag_s"], max(0, due - 1) * batch_s)
             if due > 0:
-                self._batch()
+                self._poll(0.0)  # what arrived since the last batch acts from this one on
+                # Well behind: one longer batch, less work per simulated second. It starts on its own grid, so its
+                # end (where the frames are taken) stays on the grid of the 100 Hz and 50 Hz streams.
+                if due >= _CATCH_UP_BATCHES and self.physics.step_count % CATCH_UP_STEPS == 0:
+                    self._batch(CATCH_UP_STEPS)
+                    self._count_catch_up(now)
+                else:
+                    self._batch()
                 if due > 1:  # behind: the next batch at once, the lag measured anew (a batch may have stalled)
                     continue
-            self._poll(0.0)
             now = time.perf_counter()
             wait = (self.time_s + batch_s - t0) / cfg.speedup + wall0 + offset - now
-            if wait > 0:
-                self._poll(wait)
+            if wait > 0:  # datagrams wait in their sockets until the batch is due (one wake-up per batch)
+                time.sleep(wait)
             if now >= next_report:
                 rate = (self.stats["steps"] - steps_at_report) / (now - wall_at_report)
                 rtf = (self.time_s - world_at_report) / (now - wall_at_report)
@@ -533,6 +545,15 @@ class Emulator:
                          rate, cfg.speedup / dt, rtf, cfg.speedup, self.stats["slips"])
                 steps_at_report, world_at_report, wall_at_report = self.stats["steps"], self.time_s, now
                 next_report = now + _REPORT_EVERY_S
+
+    def _count_catch_up(self, now: float) -> None:
+        """Count one catch-up batch; say so in the log at most every few seconds."""
+        self.stats["catch_up_batches"] += 1
+        if now >= self._next_catch_up_report:
+            self._next_catch_up_report = now + _REPORT_EVERY_S
+            log.warning("the world is %d or more batches behind the wall clock: catching up in %d-step batches "
+                        "(%d so far; the frames are late, their stamps stay true)", _CATCH_UP_BATCHES,
+                        CATCH_UP_STEPS, self.stats["catch_up_batches"])
 
     def _finish_stats(self, wall0: float, t0: float) -> None:
         wall = time.perf_counter() - wall0
@@ -546,8 +567,8 @@ class Emulator:
                  "CPU %.3f of a core", self.stats["steps"], wall, self.stats["achieved_rate_hz"],
                  self.stats["real_time_factor"], self.stats["slipped_s"], self.stats["cpu_share"])
 
-    def _batch(self) -> None:
-        """One batch of plant steps: flight logic, physics, safety, ground truth, then the telemetry due."""
+    def _batch(self, steps: int = BATCH_STEPS) -> None:
+        """One batch of ``steps`` plant steps: flight logic, physics, safety, ground truth, then the telemetry due."""
         t = self.time_s
         physics = self.physics
         if self._stalls and t >= self._stalls[0][0]:
@@ -561,14 +582,14 @@ class Emulator:
         autopilots = [v.autopilot for v in self.vehicles]
         for i, ap in enumerate(autopilots):
             ap.update(t, physics.states[i], bool(physics.on_ground[i]))
-        trajectory = physics.advance(autopilots, t)
-        self.stats["steps"] += BATCH_STEPS
-        steps = physics.step_count - BATCH_STEPS + 1 + np.arange(BATCH_STEPS)
-        times = steps * self.plant_dt_s
+        trajectory = physics.advance(autopilots, t, steps)
+        self.stats["steps"] += steps
+        step_numbers = physics.step_count - steps + 1 + np.arange(steps)
+        times = step_numbers * self.plant_dt_s
         obstacles = self._obstacle_positions(times)
         distances = self.pairs.distances(trajectory[:, :, 0:3], obstacles)
         self.safety.update_series(times, distances)
-        for k in np.flatnonzero(steps % self._truth_every == 0):
+        for k in np.flatnonzero(step_numbers % self._truth_every == 0):
             self._record_truth(float(times[k]), trajectory[k], obstacles[k] if obstacles.ndim == 3 else obstacles,
                                distances[k])
         self._tick_vehicles()

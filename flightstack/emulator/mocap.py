@@ -29,6 +29,7 @@ from flightstack.comms.mavlink import (
     encode_mocap_pose,
 )
 from flightstack.config import ConfigError
+from flightstack.emulator.telemetry import next_due_s
 
 Array = NDArray[np.float64]
 
@@ -120,7 +121,7 @@ class MocapPublisher:
     def tick(self, t_s: float, state: Array) -> None:
         """Capture a frame if one is due at world time ``t_s`` and send the frames whose latency has passed."""
         if t_s + 1e-9 >= self._next_capture_s:
-            self._next_capture_s = max(self._next_capture_s + self.period_s, t_s)
+            self._next_capture_s = next_due_s(self._next_capture_s, self.period_s, t_s)
             self._capture(t_s, state)
         while self._queue and self._queue[0][0] <= t_s + 1e-9:
             _, packet = self._queue.popleft()

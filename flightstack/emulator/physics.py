@@ -41,7 +41,7 @@ if TYPE_CHECKING:
 
 Array = NDArray[np.float64]
 
-__all__ = ["BATCH_STEPS", "HARD_LANDING_M_S", "GroundImpact", "VehiclePhysics", "ground_states",
+__all__ = ["BATCH_STEPS", "CATCH_UP_STEPS", "HARD_LANDING_M_S", "GroundImpact", "VehiclePhysics", "ground_states",
            "plant_step_expression"]
 
 #: Touch-down speed above which an impact is recorded as a hard landing, m/s.
@@ -49,6 +49,9 @@ HARD_LANDING_M_S = 1.0
 #: Plant steps per call of the generated physics, and so per pass of the emulator's loop (the outer loops' period:
 #: 5 ms at 1 kHz, which every 100 Hz and 50 Hz stream divides).
 BATCH_STEPS = OUTER_LOOP_DIVIDER
+#: Plant steps of the longer batch a world that fell behind the wall clock runs to catch up (the same 1 ms steps
+#: under one outer-loop update: less work per simulated second).
+CATCH_UP_STEPS = 4 * BATCH_STEPS
 
 # Rows of one vehicle's physics state: rigid body, motor thrusts (after the lag), rate-loop memory, on the floor.
 _X = slice(0, STATE_SIZE)
@@ -223,7 +226,9 @@ class VehiclePhysics:
     floor_z_m : float
         Floor height (ENU z), m.
     steps : int
-        Plant steps per :meth:`advance`.
+        Plant steps per :meth:`advance` (the usual batch).
+    catch_up_steps : int
+        The other batch length :meth:`advance` can run.
 
     Attributes
     ----------
@@ -242,16 +247,19 @@ class VehiclePhysics:
     """
 
     def __init__(self, vehicles: Sequence[VehicleConfig], names: Sequence[str], initial_states: Array, *,
-                 plant_dt_s: float, floor_z_m: float = 0.0, steps: int = BATCH_STEPS) -> None:
+                 plant_dt_s: float, floor_z_m: float = 0.0, steps: int = BATCH_STEPS,
+                 catch_up_steps: int = CATCH_UP_STEPS) -> None:
         self.plant_dt_s = float(plant_dt_s)
         self.steps = int(steps)
+        self.catch_up_steps = int(catch_up_steps)
         self.names = tuple(names)
         self.floor_z_m = float(floor_z_m)
         groups: dict[VehicleConfig, list[int]] = {}  # vehicles of one airframe share one call
         for i, v in enumerate(vehicles):
             groups.setdefault(v, []).append(i)
-        self._groups = [(_compiled_batch(v, self.plant_dt_s, self.floor_z_m, self.steps, len(idx)), _selector(idx))
-                        for v, idx in groups.items()]
+        self._groups = {length: [(_compiled_batch(v, self.plant_dt_s, self.floor_z_m, length, len(idx)),
+                                  _selector(idx)) for v, idx in groups.items()]
+                        for length in {self.steps, self.catch_up_steps}}
         n = len(vehicles)
         self.states = np.array(initial_states, dtype=float).reshape(n, STATE_SIZE)
         self.thrusts_n = np.array([[v.motor_thrust_min_n] * INPUT_SIZE for v in vehicles], dtype=float)
@@ -266,8 +274,8 @@ class VehiclePhysics:
         self.states[index] = state
         self.on_ground[index] = bool(state[2] <= self.floor_z_m + 1e-9)
 
-    def advance(self, autopilots: Sequence[Autopilot], t0_s: float) -> Array:
-        """Run :attr:`steps` plant steps of every vehicle under its autopilot's :attr:`~Autopilot.command`.
+    def advance(self, autopilots: Sequence[Autopilot], t0_s: float, steps: int | None = None) -> Array:
+        """Run a batch of plant steps of every vehicle under its autopilot's :attr:`~Autopilot.command`.
 
         Each autopilot's rate-loop memory is read and written back.
 
@@ -277,13 +285,23 @@ class VehiclePhysics:
             Mission order.
         t0_s : float
             World time at the start of the batch (for the impact records), s.
+        steps : int, optional
+            :attr:`steps` (the default) or :attr:`catch_up_steps`.
 
         Returns
         -------
         ndarray, shape (steps, n, 17)
             After each step: the rigid-body state (13) and the motor thrusts (4) of every vehicle.
+
+        Raises
+        ------
+        ValueError
+            If ``steps`` is neither batch length.
         """
-        n, steps = len(autopilots), self.steps
+        steps = self.steps if steps is None else int(steps)
+        if steps not in self._groups:
+            raise ValueError(f"batches are {sorted(self._groups)} steps long, not {steps}")
+        n = len(autopilots)
         out = np.empty((steps, n, STATE_SIZE + INPUT_SIZE))
         z = self._z
         z[:, _X] = self.states
@@ -292,7 +310,7 @@ class VehiclePhysics:
         z[:, _MEMORY] = [ap.rate_memory for ap in autopilots]
         commands = np.array([ap.command for ap in autopilots]).T
         params = np.array([ap.rate_params for ap in autopilots]).T
-        for fn, sel in self._groups:
+        for fn, sel in self._groups[steps]:
             zs, extra = fn(z[sel].T, commands[:, sel], params[:, sel])
             count = zs.shape[1] // steps
             zs = zs.reshape(_Z_SIZE, steps, count, order="F")  # [row, step, vehicle of the group]
@@ -311,6 +329,6 @@ class VehiclePhysics:
                                                      float(extra[1, k, j])))
         self.states = out[-1, :, _X].copy()
         self.thrusts_n = out[-1, :, _THRUST].copy()
-        self.step_count += self.steps
+        self.step_count += steps
         return out
 

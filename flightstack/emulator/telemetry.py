@@ -7,6 +7,7 @@ message object built with a :class:`~flightstack.comms.mavlink.MavlinkCodec`'s e
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
@@ -22,6 +23,16 @@ Array = NDArray[np.float64]
 #: Earth magnetic field at the PX4 SITL default home (Zurich), NED, gauss (approximate).
 MAG_FIELD_NED_GAUSS = np.array([0.21, 0.01, 0.43])
 _SEA_LEVEL_PA = 101325.0
+
+
+def next_due_s(due_s: float, interval_s: float, now_s: float) -> float:
+    """When a stream sent (or a frame taken) at ``now_s`` for its instant ``due_s`` is due next, s: the first
+    instant ``due_s + k interval_s`` (``k >= 1``) after ``now_s``, so that a stream whose instants a longer batch
+    skipped resumes on its own grid, never off it; infinite for a stream switched off (``interval_s`` infinite)."""
+    if not math.isfinite(interval_s):
+        return math.inf
+    skipped = max(0, math.floor((now_s - due_s) / interval_s + 1e-9))
+    return due_s + (skipped + 1) * interval_s
 
 
 @dataclass(frozen=True)

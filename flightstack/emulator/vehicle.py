@@ -736,7 +736,7 @@ class EmulatedVehicle:
             for name, due in link.next_due_s.items():
                 if now_s + 1e-9 >= due:
                     interval = link.intervals_s[name]
-                    link.next_due_s[name] = max(due + interval, now_s) if math.isfinite(interval) else math.inf
+                    link.next_due_s[name] = telemetry.next_due_s(due, interval, now_s)
                     if name not in built:
                         view = view or telemetry.px4_view(state)
                         built[name] = self._build(name, view)
