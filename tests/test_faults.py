@@ -230,16 +230,21 @@ def test_emulator_ground_truth_is_on_disk_while_it_runs(mission, tmp_path):
 
 
 class _Sqp:
-    def _solve_qp(self, *args):
-        return "solved"
+    def __init__(self):
+        self.qp_solver = None
 
 
 class _Solver:
+    """A controller whose step reports whether its SQP's QP solver solves a small QP."""
+
     def __init__(self):
         self.sqp = _Sqp()
 
     def step(self):
-        return self.sqp._solve_qp()
+        H, f = np.eye(2), np.array([1.0, -1.0])
+        z, _, exitflag, _ = self.sqp.qp_solver(H, f, np.zeros((0, 2)), np.full(2, 10.0), np.full(2, -10.0),
+                                               np.zeros(2, dtype=np.int32))
+        return "solved" if exitflag >= 1 and np.all(np.isfinite(z)) else None
 
 
 def _estimate():

@@ -240,7 +240,7 @@ def test_qp_failure_replays_the_plan_then_brakes(monkeypatch: pytest.MonkeyPatch
     state = hover_state([0, 0, 1.5])
     first = ctrl.step(0.0, state, ref)
     assert first.status == "ok"
-    monkeypatch.setattr(ctrl.sqp, "_solve_qp", lambda *args, **kwargs: None)
+    monkeypatch.setattr(ctrl.sqp, "qp_solver", lambda H, f, *args, **kwargs: (np.zeros(len(f)), 0.0, -4, {}))
     assert ctrl.step(0.01, state, ref).status == "reused"
     assert ctrl.step(0.02 + PLAN_REUSE_S, state, ref).status == "braking"
 

@@ -16,8 +16,9 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import daqp
 import numpy as np
@@ -47,6 +48,7 @@ ECBF_TOLERANCE = 1e-4
 SLACK_TOLERANCE = 1e-6
 #: DAQP exit flag of an infeasible problem, and iteration cap.
 DAQP_EXIT_INFEASIBLE = -1
+DAQP_EXIT_ITERATION_LIMIT = -4
 QP_ITERATION_LIMIT = 1000
 
 #: Hard rows screened out of the QP: body rates below this fraction of the limit, arena walls farther than this.
@@ -134,10 +136,17 @@ class TrustRegionSqp:
         Speed limit, iterations and the trust region's floor.
     events : EventLog
         Where the solver's warnings go.
+
+    Attributes
+    ----------
+    qp_solver : callable
+        The QP solver, ``daqp.solve``'s signature and results ``(z, objective, exit flag, info)``: the seam for
+        fault injection and tests (a solver that returns an exit flag below 1 fails every QP of the step).
     """
 
     def __init__(self, ocp: CondensedOcp, vehicle: VehicleConfig, controller: ControllerConfig,
                  events: EventLog) -> None:
+        self.qp_solver: Callable[..., tuple[Any, Any, int, Any]] = daqp.solve
         self.ocp = ocp
         self.vehicle = vehicle
         self.config = controller
@@ -341,7 +350,7 @@ class TrustRegionSqp:
             lam = prev[keep]
             sense[lam != 0.0] = DAQP_ACTIVE
             sense[lam < 0.0] |= DAQP_LOWER
-        z, _, exitflag, info = daqp.solve(H, f, A_k, bu_k, bl_k, sense, iter_limit=QP_ITERATION_LIMIT)
+        z, _, exitflag, info = self.qp_solver(H, f, A_k, bu_k, bl_k, sense, iter_limit=QP_ITERATION_LIMIT)
         if exitflag == DAQP_EXIT_INFEASIBLE:
             nu = self.nu
             bu_d, bl_d = (self._umax - U).reshape(-1), (self._umin - U).reshape(-1)
@@ -351,8 +360,8 @@ class TrustRegionSqp:
             bu_k[:nu], bl_k[:nu] = bu_d, bl_d
             self._log(logging.INFO, "trust", "hard constraints unreachable within the trust region: solving over the "
                       "whole thrust range")
-            z, _, exitflag, info = daqp.solve(H, f, A_k, bu_k, bl_k, np.zeros(len(keep), dtype=np.int32),
-                                              iter_limit=QP_ITERATION_LIMIT)
+            z, _, exitflag, info = self.qp_solver(H, f, A_k, bu_k, bl_k, np.zeros(len(keep), dtype=np.int32),
+                                                  iter_limit=QP_ITERATION_LIMIT)
         rows_of = self.layout
         for (first, last), label in (((rows_of.tilt.start, rows_of.rates.stop), "tilt and body-rate"),
                                      ((rows_of.tilt.start, rows_of.total), "tilt, body-rate and arena")):
@@ -364,8 +373,8 @@ class TrustRegionSqp:
             sub = np.concatenate([np.arange(nb), nb + kept])
             self._log(logging.WARNING, "hard", "hard state constraints infeasible: solving this step without the %s "
                       "rows", label)
-            z, _, exitflag, info = daqp.solve(H, f, A_k[kept], bu_k[sub], bl_k[sub], np.zeros(len(sub), dtype=np.int32),
-                                              iter_limit=QP_ITERATION_LIMIT)
+            z, _, exitflag, info = self.qp_solver(H, f, A_k[kept], bu_k[sub], bl_k[sub],
+                                                  np.zeros(len(sub), dtype=np.int32), iter_limit=QP_ITERATION_LIMIT)
             keep = np.concatenate([np.arange(nb), nb + rows[kept]])
         if exitflag < 1 or not np.all(np.isfinite(z)):
             self._active_set.pop(n_active, None)  # start the next solve of this layout from scratch

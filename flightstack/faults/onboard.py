@@ -16,13 +16,16 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 from collections import Counter
 from collections.abc import Sequence
 from typing import Any
 
+import daqp
 import numpy as np
 
 from flightstack.control.nmpc import EcbfNmpc
+from flightstack.control.sqp import DAQP_EXIT_ITERATION_LIMIT
 from flightstack.estimation.ekf import Estimate
 from flightstack.faults.spec import FaultSpec, check_faults
 
@@ -31,9 +34,9 @@ __all__ = ["OnboardFaults"]
 log = logging.getLogger(__name__)
 
 
-def _failed_qp(*args: Any, **kwargs: Any) -> None:
-    """What the NMPC's QP solve returns when DAQP fails."""
-    return None
+def _failing_qp_solver(H: Any, f: Any, *args: Any, **kwargs: Any) -> tuple[Any, float, int, dict[str, Any]]:
+    """A QP solver that fails every QP as DAQP does when it runs out of iterations."""
+    return np.full(len(f), np.nan), math.nan, DAQP_EXIT_ITERATION_LIMIT, {}
 
 
 class OnboardFaults:
@@ -80,8 +83,4 @@ class OnboardFaults:
 
     def arm_controller(self, nmpc: EcbfNmpc, t_mission_s: float | None) -> None:
         """Before the control step: make every QP of this step fail during ``qp-fail`` (and work otherwise)."""
-        sqp = nmpc.sqp
-        if self._on("qp-fail", t_mission_s):
-            sqp._solve_qp = _failed_qp  # type: ignore[method-assign]
-        elif "_solve_qp" in vars(sqp):
-            del sqp._solve_qp
+        nmpc.sqp.qp_solver = _failing_qp_solver if self._on("qp-fail", t_mission_s) else daqp.solve
