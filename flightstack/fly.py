@@ -601,6 +601,7 @@ def summarize_run(run_dir: str | os.PathLike[str], mission: MissionConfig, *, ch
             "exit_reason": o.get("exit_reason"),
             "achieved_rate_hz": o.get("achieved_rate_hz"),
             "cpu_share": o.get("cpu_share"),
+            "cpu_share_by_part": o.get("cpu_share_by_part"),
             "loop_dt_ms": o.get("loop_dt_ms"),
             "latency_ms": o.get("latency_ms"),
             "solve_ms": o.get("solve_ms"),

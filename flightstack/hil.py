@@ -69,7 +69,8 @@ def bench_hil(mission_path: Path = DEFAULT_HIL_MISSION, *, background: int = 0, 
     -------
     dict
         ``{"mission", "background_load", "processes": {"emulator": {"cpu_share", "exit"}, "v<id>": {"cpu_share",
-        "loop_hz", "latency_p50_ms", "latency_p99_ms", "exit", "exit_reason"}}, "total_cpu_share",
+        "cpu_share_by_part", "loop_hz", "latency_p50_ms", "latency_p99_ms", "exit", "exit_reason"}},
+        "total_cpu_share",
         "real_time_factor", "slipped_s", "violations", "collisions", "all_legs_completed", "legs_completed",
         "all_exit_zero", "run_dir"}``.
     """
@@ -83,9 +84,10 @@ def bench_hil(mission_path: Path = DEFAULT_HIL_MISSION, *, background: int = 0, 
                                                          "exit": exits.get("emulator")}}
     for name, o in (summary.get("onboard") or {}).items():
         latency = o.get("latency_ms") or {}
-        processes[name] = {"cpu_share": o.get("cpu_share"), "loop_hz": o.get("achieved_rate_hz"),
-                           "latency_p50_ms": latency.get("median"), "latency_p99_ms": latency.get("p99"),
-                           "exit": exits.get(name), "exit_reason": o.get("exit_reason")}
+        processes[name] = {"cpu_share": o.get("cpu_share"), "cpu_share_by_part": o.get("cpu_share_by_part"),
+                           "loop_hz": o.get("achieved_rate_hz"), "latency_p50_ms": latency.get("median"),
+                           "latency_p99_ms": latency.get("p99"), "exit": exits.get(name),
+                           "exit_reason": o.get("exit_reason")}
     shares = [p["cpu_share"] for p in processes.values()]
     return {
         "mission": summary.get("mission"),
@@ -116,6 +118,12 @@ def format_hil_report(report: dict[str, Any]) -> str:
                      f"{num(p.get('latency_p50_ms'), '.1f'):>10} {num(p.get('latency_p99_ms'), '.1f'):>10} "
                      f"{num(p.get('exit'), 'd'):>5}")
     lines.append(f"{'total':<10} {num(report['total_cpu_share'], '.3f'):>9}")
+    parts = [p["cpu_share_by_part"] for p in report["processes"].values() if p.get("cpu_share_by_part")]
+    if parts:
+        spans = {part: (min(p.get(part, 0.0) for p in parts), max(p.get(part, 0.0) for p in parts))
+                 for part in parts[0]}
+        lines.append("onboard CPU share by part of the tick (min-max over the vehicles): " + "  ".join(
+            f"{part} {low:.3f}-{high:.3f}" for part, (low, high) in spans.items()))
     lines.append(f"real-time factor {num(report['real_time_factor'], '.4f')}, slipped {num(report['slipped_s'], '.3f')}"
                  f" s; violations {report['violations']}, collisions {report['collisions']}, legs "
                  f"{report['legs_completed']}, all processes exit 0: {report['all_exit_zero']}")

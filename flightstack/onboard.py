@@ -82,7 +82,7 @@ from flightstack.estimation.ekf import Estimate, Estimator, EstimatorConfig
 from flightstack.estimation.mocap import MocapSourceError, open_mocap_source
 from flightstack.mission import GOAL_HOLD_S, make_controller, mission_reference
 from flightstack.records import VEHICLE_COLUMNS, format_line, format_row
-from flightstack.stats import sample_stats
+from flightstack.stats import CpuByPart, sample_stats
 
 __all__ = ["Onboard", "OnboardConfig", "OnboardError", "default_links"]
 
@@ -94,6 +94,10 @@ Array = NDArray[np.float64]
 NEIGHBOUR_MCAST = f"mcast:239.255.145.51:{PORT_NEIGHBOURS}"
 
 _LOG_FLUSH_S = 1.0
+#: The parts of a tick whose CPU time the summary reports (``cpu_share_by_part``), in tick order: reading the inputs
+#: (MAVLink, mocap and neighbour packets, the estimator's fusion of them), the estimate and the flight logic, the
+#: controller, the setpoint to PX4, the team broadcast, the table row.
+TICK_PARTS = ("inputs", "estimate", "control", "setpoint", "broadcast", "log")
 _PHASES_FLYING = frozenset({Phase.TAKEOFF, Phase.READY, Phase.MISSION, Phase.DESCEND})
 _LAND_TOLERANCE_M = 0.15  # how close to its handover point a descent must come before PX4 lands the vehicle
 _LAND_CLEARANCE_M = 0.2  # a moved handover point keeps this much beyond every hazard's required distance
@@ -392,6 +396,7 @@ class Onboard:
         self._install_signals()
         self._wall0_s = time.time()
         self._cpu0_s = time.process_time()
+        self.cpu_by_part = CpuByPart(TICK_PARTS)
         self._start_clock(self._wall0_s)
         self._last_capture_s = -math.inf
         self._last_vision_s = -math.inf
@@ -504,8 +509,11 @@ class Onboard:
 
     def _tick(self, now: float, loop_dt_ms: float) -> None:
         self._now_s = now
+        cpu = self.cpu_by_part
+        cpu.start()
         self._read_inputs(now)
         self.px4.tick(now)
+        cpu.mark("inputs")
         est = self.estimator.estimate(now)
         if self.faults is not None:
             est = self.faults.estimate(self._mission_time(now), est)
@@ -516,6 +524,7 @@ class Onboard:
         ready = est.health in healthy and self.converter is not None and not self._stop_requests
         self.offboard.update(now, ready=ready)
         self._advance_phase(now, est)
+        cpu.mark("estimate")
         out: ControlOutput | None = None
         ref_pos = ref_vel = np.full(3, math.nan)
         rates = np.full(3, math.nan)
@@ -531,14 +540,18 @@ class Onboard:
             else:  # idle stream before OFFBOARD and arming: zero rates, zero thrust
                 thrusts = np.zeros(4)
                 rates = np.zeros(3)
+            cpu.mark("control")
             collective, motors = self._send_setpoint(now, thrusts, rates, attitude)
+            cpu.mark("setpoint")
         done = now if self.config.lockstep else time.time()  # when the setpoint went out, on the loop's clock
         latency_ms = (done - self._last_capture_s) * 1e3 if out is not None else math.nan
         self.latency_ms.add(latency_ms)
         if out is not None:
             self.solve_ms.add(out.solve_ms)
         self._broadcast(now, est)
+        cpu.mark("broadcast")
         self._log_row(now, est, ref_pos, ref_vel, out, rates, collective, motors, loop_dt_ms, latency_ms)
+        cpu.mark("log")
 
     def _preflight_requests(self, now: float) -> None:
         st = self.px4.status
@@ -815,6 +828,8 @@ class Onboard:
             "achieved_rate_hz": (ticks + 1) / wall if wall > 0 and ticks else None,
             "cpu_share": (time.process_time() - self._cpu0_s) / wall if wall > 0 and hasattr(self, "_cpu0_s")
             else None,
+            "cpu_share_by_part": {part: seconds / wall for part, seconds in self.cpu_by_part.seconds.items()}
+            if wall > 0 and hasattr(self, "cpu_by_part") else None,
             "loop_dt_ms": self.loop_dt_ms.summary() if hasattr(self, "loop_dt_ms") else None,
             "latency_ms": self.latency_ms.summary() if hasattr(self, "latency_ms") else None,
             "solve_ms": self.solve_ms.summary() if hasattr(self, "solve_ms") else None,

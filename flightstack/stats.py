@@ -1,13 +1,15 @@
-"""Summary statistics of the logs' samples (solve times, loop intervals, latencies)."""
+"""Summary statistics of the logs' samples (solve times, loop intervals, latencies), and the CPU time a loop's
+parts take."""
 
 from __future__ import annotations
 
+import time
 from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-__all__ = ["sample_stats"]
+__all__ = ["CpuByPart", "sample_stats"]
 
 
 def sample_stats(values: ArrayLike, percentiles: Sequence[int] = (95,)) -> dict[str, float | None]:
@@ -34,3 +36,39 @@ def sample_stats(values: ArrayLike, percentiles: Sequence[int] = (95,)) -> dict[
     stats.update({f"p{p}": float(np.percentile(a, p)) for p in percentiles})
     stats["max"] = float(np.max(a))
     return stats
+
+
+class CpuByPart:
+    """The process CPU time each part of a loop takes: :meth:`start` at the top of a pass, :meth:`mark` at the end
+    of each part (a part's time runs from the previous mark).
+
+    Parameters
+    ----------
+    parts : sequence of str
+        The parts' names, in loop order.
+
+    Attributes
+    ----------
+    seconds : dict of str to float
+        CPU seconds per part so far.
+    """
+
+    def __init__(self, parts: Sequence[str]) -> None:
+        self.seconds: dict[str, float] = dict.fromkeys(parts, 0.0)
+        self._last_s = time.process_time()
+
+    def start(self) -> None:
+        """A pass of the loop begins (what ran before it belongs to no part)."""
+        self._last_s = time.process_time()
+
+    def mark(self, part: str) -> None:
+        """Part ``part`` ends now.
+
+        Raises
+        ------
+        KeyError
+            If ``part`` is not one of the parts.
+        """
+        now = time.process_time()
+        self.seconds[part] += now - self._last_s
+        self._last_s = now

@@ -68,6 +68,11 @@ def test_bench_hil_reports_every_process_with_a_busy_process_beside_the_flight(t
     for name, process in report["processes"].items():
         assert 0.0 < process["cpu_share"] < 2.0 and process["exit"] == 0, (name, process)
     assert report["processes"]["v0"]["loop_hz"] > 50.0 and report["processes"]["v0"]["latency_p99_ms"] > 0.0
+    # The tick's parts: each took some CPU, and together no more than the whole process.
+    parts = report["processes"]["v0"]["cpu_share_by_part"]
+    assert list(parts) == ["inputs", "estimate", "control", "setpoint", "broadcast", "log"]
+    assert all(share > 0.0 for share in parts.values()), parts
+    assert sum(parts.values()) <= report["processes"]["v0"]["cpu_share"] + 1e-9
     assert report["total_cpu_share"] == pytest.approx(sum(p["cpu_share"] for p in report["processes"].values()))
     assert report["violations"] == 0 and report["all_legs_completed"] and report["all_exit_zero"]
     assert 0.9 < report["real_time_factor"] < 1.1

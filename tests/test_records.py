@@ -70,3 +70,25 @@ def test_a_row_of_the_wrong_length_is_refused() -> None:
     assert format_line(_row()[:-1]) is None
     with pytest.raises(ValueError):
         format_row(_row()[:-1])
+
+
+def test_cpu_by_part_charges_each_part_the_process_time_since_the_previous_mark() -> None:
+    import time
+
+    from flightstack.stats import CpuByPart
+
+    def spin(seconds: float) -> None:
+        end = time.process_time() + seconds
+        while time.process_time() < end:
+            pass
+
+    cpu = CpuByPart(["a", "b"])
+    spin(0.02)  # before start: nobody's
+    cpu.start()
+    spin(0.03)
+    cpu.mark("a")
+    time.sleep(0.05)  # asleep: no CPU
+    cpu.mark("b")
+    assert 0.03 <= cpu.seconds["a"] < 0.045 and cpu.seconds["b"] < 0.01
+    with pytest.raises(KeyError):
+        cpu.mark("c")
