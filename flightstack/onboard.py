@@ -94,10 +94,11 @@ Array = NDArray[np.float64]
 NEIGHBOUR_MCAST = f"mcast:239.255.145.51:{PORT_NEIGHBOURS}"
 
 _LOG_FLUSH_S = 1.0
-#: The parts of a tick whose CPU time the summary reports (``cpu_share_by_part``), in tick order: reading the inputs
-#: (MAVLink, mocap and neighbour packets, the estimator's fusion of them), the estimate and the flight logic, the
-#: controller, the setpoint to PX4, the team broadcast, the table row.
-TICK_PARTS = ("inputs", "estimate", "control", "setpoint", "broadcast", "log")
+#: The parts of a tick whose CPU time the summary reports (``cpu_share_by_part``), in tick order: the autopilot link
+#: (its messages, the IMU samples into the estimator), the mocap frames (decoded, fused by the estimator, forwarded
+#: to PX4), the neighbour channel (packets verified, the table, team commands), the estimate and the flight logic,
+#: the controller, the setpoint to PX4, the team broadcast, the table row.
+TICK_PARTS = ("autopilot", "mocap", "neighbours", "estimate", "control", "setpoint", "broadcast", "log")
 _PHASES_FLYING = frozenset({Phase.TAKEOFF, Phase.READY, Phase.MISSION, Phase.DESCEND})
 _LAND_TOLERANCE_M = 0.15  # how close to its handover point a descent must come before PX4 lands the vehicle
 _LAND_CLEARANCE_M = 0.2  # a moved handover point keeps this much beyond every hazard's required distance
@@ -359,7 +360,11 @@ class Onboard:
         self.estimator.on_imu(t_s, accel_frd_m_s2, gyro_frd_rad_s)
 
     def _read_inputs(self, now: float) -> None:
+        """Everything that arrived since the last tick: the autopilot link (kept alive), mocap, the neighbours."""
+        cpu = self.cpu_by_part
         self.px4.poll(now)
+        self.px4.tick(now)
+        cpu.mark("autopilot")
         for sample in self.mocap.poll():
             verdict = self.estimator.on_mocap(sample.t_capture_s, sample.pos_enu_m, sample.q_enu_flu_wxyz,
                                               t_arrival_s=now)
@@ -367,6 +372,7 @@ class Onboard:
             if verdict.accepted:
                 self._last_capture_s = max(self._last_capture_s, sample.t_capture_s)
                 self._forward_vision(now, sample)
+        cpu.mark("mocap")
         if self.channel is not None and self.table is not None:
             states = self.channel.poll(now_s=now)
             if self.config.lockstep:  # a neighbour that already computed this tick: its state counts from the next
@@ -378,6 +384,7 @@ class Onboard:
                 answer = self.starts.handle(msg, now, self.phase, self._mission_t0)
                 if answer is not None:
                     self.channel.send_message(answer.message(self.channel.codec, msg), sender, now)
+        cpu.mark("neighbours")
 
     def _forward_vision(self, now: float, sample: Any) -> None:
         if self.px4.status.system_id is None or now - self._last_vision_s < 1.0 / self.config.vision_rate_hz:
@@ -512,8 +519,6 @@ class Onboard:
         cpu = self.cpu_by_part
         cpu.start()
         self._read_inputs(now)
-        self.px4.tick(now)
-        cpu.mark("inputs")
         est = self.estimator.estimate(now)
         if self.faults is not None:
             est = self.faults.estimate(self._mission_time(now), est)

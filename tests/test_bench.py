@@ -70,7 +70,7 @@ def test_bench_hil_reports_every_process_with_a_busy_process_beside_the_flight(t
     assert report["processes"]["v0"]["loop_hz"] > 50.0 and report["processes"]["v0"]["latency_p99_ms"] > 0.0
     # The tick's parts: each took some CPU, and together no more than the whole process.
     parts = report["processes"]["v0"]["cpu_share_by_part"]
-    assert list(parts) == ["inputs", "estimate", "control", "setpoint", "broadcast", "log"]
+    assert list(parts) == ["autopilot", "mocap", "neighbours", "estimate", "control", "setpoint", "broadcast", "log"]
     assert all(share > 0.0 for share in parts.values()), parts
     assert sum(parts.values()) <= report["processes"]["v0"]["cpu_share"] + 1e-9
     assert report["total_cpu_share"] == pytest.approx(sum(p["cpu_share"] for p in report["processes"].values()))
