@@ -68,9 +68,9 @@ def bench_hil(mission_path: Path = DEFAULT_HIL_MISSION, *, background: int = 0, 
     Returns
     -------
     dict
-        ``{"mission", "background_load", "processes": {"emulator": {"cpu_share", "exit"}, "v<id>": {"cpu_share",
-        "cpu_share_by_part", "loop_hz", "latency_p50_ms", "latency_p99_ms", "exit", "exit_reason"}},
-        "total_cpu_share",
+        ``{"mission", "background_load", "processes": {"emulator": {"cpu_share", "cpu_share_by_part", "exit"},
+        "v<id>": {"cpu_share", "cpu_share_by_part", "loop_hz", "latency_p50_ms", "latency_p99_ms", "exit",
+        "exit_reason"}}, "total_cpu_share",
         "real_time_factor", "slipped_s", "violations", "collisions", "all_legs_completed", "legs_completed",
         "all_exit_zero", "run_dir"}``.
     """
@@ -81,6 +81,7 @@ def bench_hil(mission_path: Path = DEFAULT_HIL_MISSION, *, background: int = 0, 
     loop = summary.get("emulator_loop") or {}
     exits = summary.get("processes") or {}
     processes: dict[str, dict[str, Any]] = {"emulator": {"cpu_share": loop.get("cpu_share"),
+                                                         "cpu_share_by_part": loop.get("cpu_share_by_part"),
                                                          "exit": exits.get("emulator")}}
     for name, o in (summary.get("onboard") or {}).items():
         latency = o.get("latency_ms") or {}
@@ -118,7 +119,12 @@ def format_hil_report(report: dict[str, Any]) -> str:
                      f"{num(p.get('latency_p50_ms'), '.1f'):>10} {num(p.get('latency_p99_ms'), '.1f'):>10} "
                      f"{num(p.get('exit'), 'd'):>5}")
     lines.append(f"{'total':<10} {num(report['total_cpu_share'], '.3f'):>9}")
-    parts = [p["cpu_share_by_part"] for p in report["processes"].values() if p.get("cpu_share_by_part")]
+    emulator_parts = report["processes"].get("emulator", {}).get("cpu_share_by_part")
+    if emulator_parts:
+        lines.append("emulator CPU share by part of the loop: " + "  ".join(
+            f"{part} {share:.3f}" for part, share in emulator_parts.items()))
+    parts = [p["cpu_share_by_part"] for name, p in report["processes"].items()
+             if name != "emulator" and p.get("cpu_share_by_part")]
     if parts:
         spans = {part: (min(p.get(part, 0.0) for p in parts), max(p.get(part, 0.0) for p in parts))
                  for part in parts[0]}

@@ -82,6 +82,7 @@ from flightstack.faults.spec import FaultSpec, check_faults
 from flightstack.sim import run as sim_run
 from flightstack.sim.metrics import SafetyMonitor
 from flightstack.sim.world import PairSet
+from flightstack.stats import CpuByPart
 
 __all__ = ["COUNT_SPACING_M", "LOCKSTEP_EPOCH_US", "Emulator", "EmulatorConfig", "EmulatorError", "line_mission"]
 
@@ -94,6 +95,10 @@ COUNT_SPACING_M = 1.5
 #: Lockstep: the stamp clock at world time 0 (2026-01-01 00:00 UTC), Unix us.
 LOCKSTEP_EPOCH_US = 1_767_225_600_000_000
 _REPORT_EVERY_S = 10.0
+#: The parts of the loop whose CPU time the summary reports (``loop.cpu_share_by_part``): the datagrams received
+#: (decoded and handled), the autopilots' flight logic and outer loops, the physics, the safety monitor and the ground
+#: truth, the telemetry and mocap frames sent.
+LOOP_PARTS = ("receive", "autopilots", "physics", "safety", "telemetry")
 #: Batches due at once from which the world catches up in one longer batch (CATCH_UP_STEPS plant steps).
 _CATCH_UP_BATCHES = CATCH_UP_STEPS // BATCH_STEPS
 _TICK_RESEND_S = 0.2  # lockstep: a tick request not answered yet is sent again after this much wall time
@@ -307,6 +312,7 @@ class Emulator:
                         for k, specs in sorted(faults_by_vehicle(cfg.faults, ids).items())]
         #: ``stall`` faults not fired yet (world time, wall seconds), soonest first.
         self._next_catch_up_report = -math.inf  # wall clock (perf_counter), s
+        self.cpu_by_part = CpuByPart(LOOP_PARTS)
         self._stalls = sorted((float(f.at_s), float(f.for_s), str(f)) for f in cfg.faults if f.kind == "stall")
         self._stall_events: list[dict[str, Any]] = []
         for faults in self._faults:
@@ -563,6 +569,8 @@ class Emulator:
         self.stats["real_time_factor"] = self.stats["world_s"] / wall if wall > 0 else 0.0
         self.stats["cpu_s"] = time.process_time() - self._cpu0_s
         self.stats["cpu_share"] = self.stats["cpu_s"] / wall if wall > 0 else 0.0
+        self.stats["cpu_share_by_part"] = {part: seconds / wall if wall > 0 else 0.0
+                                           for part, seconds in self.cpu_by_part.seconds.items()}
         log.info("emulator stopped: %d steps in %.2f s wall, physics %.0f Hz, real-time factor %.3f, slipped %.3f s, "
                  "CPU %.3f of a core", self.stats["steps"], wall, self.stats["achieved_rate_hz"],
                  self.stats["real_time_factor"], self.stats["slipped_s"], self.stats["cpu_share"])
@@ -571,18 +579,22 @@ class Emulator:
         """One batch of ``steps`` plant steps: flight logic, physics, safety, ground truth, then the telemetry due."""
         t = self.time_s
         physics = self.physics
+        cpu = self.cpu_by_part
         if self._stalls and t >= self._stalls[0][0]:
             _, wall_s, spec = self._stalls.pop(0)
             log.warning("fault injection: the emulator loop stalls for %.3f s at world time %.3f s", wall_s, t)
             self._stall_events.append({"fault": spec, "event": "fired", "t_world_s": t,
                                        "t_unix_s": self._stamp_unix_s(t), "stall_s": wall_s})
             time.sleep(wall_s)
+        cpu.start()
         for faults in self._faults:
             faults.update(t)
         autopilots = [v.autopilot for v in self.vehicles]
         for i, ap in enumerate(autopilots):
             ap.update(t, physics.states[i], bool(physics.on_ground[i]))
+        cpu.mark("autopilots")
         trajectory = physics.advance(autopilots, t, steps)
+        cpu.mark("physics")
         self.stats["steps"] += steps
         step_numbers = physics.step_count - steps + 1 + np.arange(steps)
         times = step_numbers * self.plant_dt_s
@@ -592,7 +604,9 @@ class Emulator:
         for k in np.flatnonzero(step_numbers % self._truth_every == 0):
             self._record_truth(float(times[k]), trajectory[k], obstacles[k] if obstacles.ndim == 3 else obstacles,
                                distances[k])
+        cpu.mark("safety")
         self._tick_vehicles()
+        cpu.mark("telemetry")
 
     def _obstacle_positions(self, times_s: Array) -> Array:
         """Obstacle positions (ENU, m): shape (m, 3) if none moves, else (K, m, 3) at ``times_s`` (K,)."""
@@ -614,6 +628,7 @@ class Emulator:
             events = self.selector.select(timeout_s)
         except (OSError, ValueError):  # closed during shutdown
             return
+        self.cpu_by_part.start()
         t = self.time_s
         for key, _ in events:
             owner = key.data
@@ -628,6 +643,7 @@ class Emulator:
             vehicle, link = owner
             for data, addr in link.endpoint.receive():
                 vehicle.handle_datagram(link, data, addr, t)
+        self.cpu_by_part.mark("receive")
 
     # ------------------------------------------------------------------ ground truth
     def _record_truth_now(self) -> None:
