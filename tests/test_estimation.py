@@ -145,6 +145,24 @@ def test_a_jump_the_imu_did_not_feel_is_refused_and_the_estimate_ages_until_the_
     assert est.estimate(T0 + 1.8).health == "ok"
 
 
+def test_an_estimate_the_imu_drags_away_from_a_steady_mocap_track_reinitializes(
+        hovering: Estimator, caplog: pytest.LogCaptureFixture) -> None:
+    """The IMU claims 20 m/s^2 the vehicle does not have (a tumble, a saturated accelerometer): the estimate leaves
+    mocap, which stays where the vehicle is. Mocap did not jump, so however far the estimate went (about 1 m here)
+    the filter re-initializes on mocap rather than take mocap for a wrong body."""
+    est = hovering
+    events = [(t, kind, (args[0], args[1] + np.array([20.0, 0.0, 0.0]), args[2]) if kind == "imu" else args)
+              for t, kind, args in hover_events(T0 + 1.0, T0 + 1.5, POS, seed=4)]
+    with caplog.at_level(logging.WARNING, logger="flightstack.estimation.ekf"):
+        verdicts = feed(est, events)
+    first_reinit = verdicts.index(MocapVerdict.REINITIALIZED)
+    assert MocapVerdict.GATED in verdicts[:first_reinit]
+    assert est.counters["reinit_refused"] == 0
+    assert not any("mocap is wrong" in r.getMessage() for r in caplog.records)
+    gated_for = [r.getMessage() for r in caplog.records if "RE-INITIALIZING" in r.getMessage()]
+    assert gated_for and float(gated_for[0].split("last innovation ")[1].split(" m")[0]) >= 0.3
+
+
 def test_a_small_persistent_disagreement_is_the_filters_drift_and_reinitializes(hovering: Estimator) -> None:
     """20 cm is no other vehicle (those are a safety distance away): the filter drifted, it re-initializes."""
     est = hovering

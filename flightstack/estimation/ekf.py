@@ -29,12 +29,13 @@ Measurements: mocap position (``H`` = identity on ``dp``) and attitude, whose re
 ``log(q^* ⊗ q_mocap)`` (identity on ``dtheta``). Each of the two innovations must pass a chi-square gate
 (``gate_probability``, 3 degrees of freedom each, on ``H P H^T + R``); a rejected sample is counted ``gated``. If
 every sample is gated for ``reinit_after_s``, two cases differ. When mocap was being fused up to the first gated
-sample (within ``dropout_after_s``), the IMU drives the filter and the position jumped by ``wrong_pose_jump_m`` or
-more, the jump is one the IMU did not feel: mocap is wrong (a mislabelled or swapped rigid body), the
-re-initialization is refused (counted ``reinit_refused``, logged as an error) and the estimate ages into
-``"dropout"`` and ``"lost"`` while the samples stay gated; the true pose, when it comes back, passes the gate again.
-Otherwise (after a dropout, without IMU, or a small persistent disagreement: the filter's own drift at a touchdown
-or in a hard manoeuvre) the filter re-initializes from mocap (velocity from the last two gated samples) and logs a
+sample (within ``dropout_after_s``), the IMU drives the filter and mocap itself jumped: the first gated sample lies
+``wrong_pose_jump_m`` or more from the last fused one (a body does not move that far in a frame or two), mocap is
+wrong (a mislabelled or swapped rigid body), the re-initialization is refused (counted ``reinit_refused``, logged as
+an error) and the estimate ages into ``"dropout"`` and ``"lost"`` while the samples stay gated; the true pose, when
+it comes back, passes the gate again. Otherwise (after a dropout, without IMU, or a mocap track that runs on from
+the last fused sample while the estimate left it: the filter's own drift at a touchdown or in a hard manoeuvre,
+however far it went) the filter re-initializes from mocap (velocity from the last two gated samples) and logs a
 warning.
 
 Latency: the filter keeps ``history_s`` of events (IMU samples and fused mocap samples), each with the filter state
@@ -118,9 +119,9 @@ class EstimatorConfig:
         Re-initialize from mocap when every sample is gated for this long, s (refused when the jump follows fused
         samples and the IMU did not feel it: see the module notes).
     wrong_pose_jump_m : float
-        Smallest position innovation that counts as a jump the IMU did not feel, m: a mislabelled body is another
-        vehicle, at least a safety distance away; a smaller persistent disagreement is the filter's own drift (a
-        touchdown, a hard manoeuvre) and re-initializes.
+        Smallest jump of mocap's own position, from the last fused sample to the first gated one, that makes mocap
+        wrong, m: a mislabelled body is another vehicle, at least a safety distance away; a gated track that runs on
+        from the last fused sample is the filter's own drift (a touchdown, a hard manoeuvre) and re-initializes.
     init_samples : int
         Fused samples after a (re-)initialization before the health is ``"ok"``.
     max_prediction_s : float
@@ -314,6 +315,7 @@ class Estimator:
         self._imu_t_s = -math.inf  # newest IMU sample (also before initialization)
         self._imu_u: Array | None = None
         self._last_capture_s = -math.inf  # newest fused capture time
+        self._last_fused_pos = np.full(3, math.nan)  # the position mocap reported then
         self._last_arrival_s = -math.inf  # when the newest fused sample arrived
         self._fused_since_init = 0
         self._gated: list[tuple[float, Array]] = []  # the current streak of gated samples (capture time, position)
@@ -427,7 +429,8 @@ class Estimator:
         if t < self._last_capture_s:
             self.counters["out_of_order"] += 1
         self._insert(i, _Event(t, "mocap", corrected, pos=pos, q=q))
-        self._last_capture_s = max(self._last_capture_s, t)
+        if t >= self._last_capture_s:
+            self._last_capture_s, self._last_fused_pos = t, pos
         self._fused_since_init += 1
         return MocapVerdict.ACCEPTED
 
@@ -553,7 +556,7 @@ class Estimator:
                      self._imu_t_s, None, None)
         self._events = [_Event(t_s, "init", node)]
         self._times = [t_s]
-        self._last_capture_s = t_s
+        self._last_capture_s, self._last_fused_pos = t_s, pos
         self._fused_since_init = 1
         self._gated.clear()
         self._refused_streak = False
@@ -569,14 +572,16 @@ class Estimator:
         cfg = self.config
         imu_driven = self._events[-1].node.mode == MODE_IMU and self._imu_u is not None \
             and abs(t_s - self._imu_t_s) <= cfg.imu_timeout_s
-        if imu_driven and first - self._last_capture_s <= cfg.dropout_after_s \
-                and float(np.linalg.norm(residual[0:3])) >= cfg.wrong_pose_jump_m:
+        first_pos = next(p for t, p in self._gated if t == first)
+        mocap_jump_m = float(np.linalg.norm(first_pos - self._last_fused_pos))
+        if imu_driven and first - self._last_capture_s <= cfg.dropout_after_s and mocap_jump_m >= cfg.wrong_pose_jump_m:
             self._refused_streak = True
             self.counters["reinit_refused"] += 1
-            log.error("every mocap sample gated for %.2f s right after fused ones (last innovation %.3f m, %.3f rad), "
-                      "and the IMU felt no such jump: mocap is wrong (a mislabelled or swapped rigid body?); NOT "
-                      "re-initializing, the estimate ages until the true pose is back", t_s - first,
-                      float(np.linalg.norm(residual[0:3])), float(np.linalg.norm(residual[3:6])))
+            log.error("every mocap sample gated for %.2f s, and mocap itself jumped %.3f m from its last fused sample "
+                      "%.3f s before (last innovation %.3f m, %.3f rad): mocap is wrong (a mislabelled or swapped "
+                      "rigid body?); NOT re-initializing, the estimate ages until the true pose is back", t_s - first,
+                      mocap_jump_m, first - self._last_capture_s, float(np.linalg.norm(residual[0:3])),
+                      float(np.linalg.norm(residual[3:6])))
             return MocapVerdict.GATED
         (t0, p0), (t1, p1) = sorted(self._gated[-2:], key=lambda s: s[0])
         vel = (p1 - p0) / (t1 - t0) if 0.0 < t1 - t0 <= self.config.dropout_after_s else np.zeros(3)
