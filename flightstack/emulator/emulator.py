@@ -310,9 +310,9 @@ class Emulator:
         self._faults = [VehicleFaults(self.vehicles[k], specs, lambda vid: self.physics.states[ids.index(vid)],
                                       self._stamp_unix_s)
                         for k, specs in sorted(faults_by_vehicle(cfg.faults, ids).items())]
-        #: ``stall`` faults not fired yet (world time, wall seconds), soonest first.
         self._next_catch_up_report = -math.inf  # wall clock (perf_counter), s
         self.cpu_by_part = CpuByPart(LOOP_PARTS)
+        #: ``stall`` faults not fired yet (world time, wall seconds), soonest first.
         self._stalls = sorted((float(f.at_s), float(f.for_s), str(f)) for f in cfg.faults if f.kind == "stall")
         self._stall_events: list[dict[str, Any]] = []
         for faults in self._faults:
