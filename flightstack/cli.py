@@ -208,7 +208,8 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
     from flightstack.sim.campaign_runs import GRIDS, parse_overrides
 
     overrides = parse_overrides(args.set)
-    out = args.out or default_campaign_dir(args.grid, overrides)
+    out = args.out or default_campaign_dir(args.grid, overrides, through=args.through)
+    workers = args.workers if args.workers is not None else (1 if args.through == "fly" else 2)
     try:
         if args.report_only:
             report = write_report(out)
@@ -223,10 +224,10 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
                           f"{grid.name} grid ({', '.join(grid.detections)})", file=sys.stderr)
                     return 2
                 grid = dataclasses.replace(grid, detections=tuple(d for d in grid.detections if d in args.detection))
-            report = run_campaign(grid, out, workers=args.workers, executor=args.executor,
+            report = run_campaign(grid, out, workers=workers, executor=args.executor,
                                   scheduler=args.scheduler, resume=args.resume, overrides=overrides,
                                   keep_runs=args.keep_runs, progress=not args.no_progress,
-                                  log_level=_worker_log_level(args.verbose))
+                                  log_level=_worker_log_level(args.verbose), through=args.through)
     except KeyboardInterrupt:
         print(f"flightstack campaign: interrupted; finished runs are in {out}/runs.jsonl, continue with --resume",
               file=sys.stderr)
@@ -632,7 +633,12 @@ def build_parser() -> argparse.ArgumentParser:
                                         "detection ranges, in parallel, resumable")
     p.add_argument("--grid", choices=("paper", "smoke"), default="paper",
                    help="paper: 3 x 4 setups x 4 detection settings x 10 seeds (480 runs); smoke: 4 short runs")
-    p.add_argument("--workers", type=int, default=2, help="parallel workers")
+    p.add_argument("--workers", type=int, default=None,
+                   help="parallel workers (default 2; 1 with --through fly, whose every run is several processes)")
+    p.add_argument("--through", choices=("sim", "fly"), default="sim",
+                   help="sim: the in-process simulator; fly: every run through flightstack fly --lockstep (the "
+                        "emulator and one onboard process per vehicle over MAVLink), to compare the two paths on "
+                        "the same scenes with campaign-compare")
     p.add_argument("--executor", choices=("local", "dask"), default="local",
                    help="local worker processes, or a Dask distributed cluster")
     p.add_argument("--scheduler", default=None, metavar="ADDR",

@@ -14,7 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from flightstack.cli import main
-from flightstack.config import ConfigError
+from flightstack.config import ConfigError, load_mission
 from flightstack.sim import campaign as cmp
 from flightstack.sim import campaign_report, campaign_runs, executors, scenes
 from flightstack.sim.compare import compare_campaigns
@@ -388,3 +388,44 @@ def test_comparison_needs_common_runs(tmp_path):
     b = _campaign_folder(tmp_path / "b", [_row(3, 0, "bounds", 1, 0)], {})
     with pytest.raises(campaign_runs.CampaignError, match="share no finished run"):
         compare_campaigns(a, b)
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Through the HIL path
+
+#: One scene of two vehicles and an obstacle in a 4 m box, for the runs through ``fly --lockstep``.
+HIL = campaign_runs.CampaignGrid(
+    name="hil", vehicle_counts=(2,), obstacle_counts=(1,), detections=("bounds",), seeds=(0,),
+    scene=scenes.SceneSpec(box_min_m=(-2.0, -2.0, 1.0), box_max_m=(2.0, 2.0, 1.5), obstacle_radius_range_m=(0.1, 0.2)),
+    extra_time_s=2.0)
+
+
+def test_a_campaign_run_flies_through_the_hil_path_and_compares_with_the_simulator(tmp_path):
+    sim_dir, fly_dir = tmp_path / "sim", tmp_path / "fly"
+    cmp.run_campaign(HIL, sim_dir, progress=False)
+    report = cmp.run_campaign(HIL, fly_dir, progress=False, through="fly", keep_runs=True)
+    assert report["ok"] == 1, report
+    [simulated] = campaign_runs.read_rows(sim_dir / "runs.jsonl")
+    [flown] = campaign_runs.read_rows(fly_dir / "runs.jsonl")
+    assert (simulated["through"], flown["through"]) == ("sim", "fly") and flown["key"] == simulated["key"]
+    for key in ("detection_range_quad_m", "detection_range_obstacle_m"):  # the same scene and controller
+        assert flown[key] == simulated[key]
+    assert flown["violations"] == flown["collisions"] == 0 and flown["min_margin_m"] > 0.0
+    assert flown["legs_completed"] == {"v0": 1, "v1": 1} and flown["goals_reached"] == 2
+    assert flown["processes"] == {"v0": 0, "v1": 0, "emulator": 0}
+    assert flown["control_steps"] > 0 and flown["solve_ms"]["median"] > 0.0
+    run = fly_dir / "runs" / flown["key"]
+    written = campaign_runs.build_run_mission(HIL.runs(through="fly")[0])
+    assert load_mission(run / "mission.yaml").vehicles[0].start_m == written.vehicles[0].start_m
+    assert (run / "fly" / "emulator" / "ground_truth.csv").exists()
+    assert "through `flightstack fly --lockstep`" in (fly_dir / "report.md").read_text()
+
+    comparison = compare_campaigns(sim_dir, fly_dir, tmp_path / "paths.md")
+    assert comparison["matched_runs"] == 1 and comparison["checks"] == [] and comparison["bench"] is None
+    text = (tmp_path / "paths.md").read_text()
+    assert "vs profile default (no overrides), through fly" in text and "no feature checks" in text
+    assert "| 2 | 1 | bounds | 1 | 0 -> 0 |" in text
+
+    with pytest.raises(campaign_runs.CampaignError, match="through"):  # one folder, one path
+        cmp.run_campaign(HIL, fly_dir, progress=False, resume=True)
+    assert cmp.default_campaign_dir("smoke", through="fly") == Path("runs") / "campaign-smoke-fly"

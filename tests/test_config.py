@@ -28,6 +28,7 @@ from flightstack.config import (
     load_vehicle,
     mission_from_dict,
     vehicle_from_dict,
+    write_mission,
 )
 
 REPO = Path(__file__).resolve().parents[1]
@@ -652,3 +653,41 @@ def test_waypoint_errors() -> None:
         ObstacleConfig("o", (1.0, 0.0, 0.0), 0.2, ObstacleMotion("waypoints", waypoints=((0.0, (0, 0, 0)),)))
     with pytest.raises(ConfigError, match="position_m: missing required key"):
         ObstacleConfig("o", None, 0.2)  # type: ignore[arg-type]
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Writing mission files
+
+
+def _without_sources(mission: MissionConfig) -> MissionConfig:
+    """The mission minus what records where it was read from (file paths and how each range was written)."""
+    vehicles = tuple(dataclasses.replace(e, vehicle=dataclasses.replace(e.vehicle, source=None))
+                     for e in mission.vehicles)
+    controller = dataclasses.replace(mission.controller, detection_range_quad_spec="",
+                                     detection_range_obstacle_spec="")
+    return dataclasses.replace(mission, source=None, vehicles=vehicles, controller=controller)
+
+
+@pytest.mark.parametrize("name", sorted(SHIPPED_MISSIONS))
+def test_a_written_mission_file_reads_back_as_the_same_mission(name, tmp_path):
+    mission = load_mission(MISSIONS / f"{name}.yaml")
+    path = write_mission(mission, tmp_path / "written.yaml")
+    again = load_mission(path)
+    assert _without_sources(again) == _without_sources(mission)
+    assert again.source == path and again.vehicles[0].vehicle.source == tmp_path / "written.vehicle0.yaml"
+
+
+def test_a_written_mission_keeps_moving_obstacles_unlimited_ranges_and_two_airframes(tmp_path):
+    light = dataclasses.replace(load_vehicle(DEFAULT_VEHICLE), name="light", mass_kg=0.5, source=None)
+    mission = load_mission(MISSIONS / "two_swap.yaml")
+    mission = dataclasses.replace(
+        mission, vehicles=(mission.vehicles[0], dataclasses.replace(mission.vehicles[1], vehicle=light)),
+        controller=dataclasses.replace(mission.controller, detection_range_quad_m=math.inf, profile="paper"),
+        obstacles=(ObstacleConfig("w", None, 0.2, ObstacleMotion("waypoints", waypoints=(
+            (1.0, (0.0, -2.0, 1.0)), (3.0, (2.0, -2.0, 1.0))))),))
+    text = write_mission(mission, tmp_path / "m.yaml").read_text()
+    assert "detection_range_quad_m: inf" in text and "profile: paper" in text
+    again = load_mission(tmp_path / "m.yaml")
+    assert _without_sources(again) == _without_sources(mission)
+    assert [e.vehicle.name for e in again.vehicles] == [mission.vehicles[0].vehicle.name, "light"]
+    assert again.obstacles[0].position_at(2.0) == pytest.approx([1.0, -2.0, 1.0])

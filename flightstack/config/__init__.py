@@ -41,6 +41,7 @@ from flightstack.config.files import (
     load_vehicle,
     mission_from_dict,
     vehicle_from_dict,
+    write_mission,
 )
 from flightstack.config.rules import (
     ConfigError,
@@ -93,4 +94,5 @@ __all__ = [
     "require_positive",
     "vehicle_from_dict",
     "vehicle_name",
+    "write_mission",
 ]

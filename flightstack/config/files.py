@@ -4,6 +4,8 @@ with their line, vehicle files relative to the mission file.
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import os
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -11,7 +13,15 @@ from typing import Any
 
 import yaml
 
-from flightstack.config.rules import _TEXT, ConfigError, _construct, _join, _read_section, _sequence
+from flightstack.config.rules import (
+    _TEXT,
+    ConfigError,
+    _construct,
+    _join,
+    _read_section,
+    _sequence,
+    _yaml_fields,
+)
 from flightstack.config.schema import (
     _TEAM,
     DETECTION_RANGE_KEYS,
@@ -264,3 +274,54 @@ def load_mission(path: str | os.PathLike[str]) -> MissionConfig:
     """
     path = Path(path)
     return mission_from_dict(_read_yaml(path), source=path, base_dir=path.parent)
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Writing
+
+
+def _file_data(value: Any) -> Any:
+    """A configuration value as the plain YAML data a file would hold: a section as the mapping of its file keys,
+    a tuple as a list, an unlimited range as ``inf``."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {name: _file_data(getattr(value, name)) for name in _yaml_fields(type(value))}
+    if isinstance(value, tuple):
+        return [_file_data(item) for item in value]
+    if isinstance(value, float) and math.isinf(value):
+        return "inf" if value > 0 else "-inf"
+    return value
+
+
+def write_mission(mission: MissionConfig, path: str | os.PathLike[str]) -> Path:
+    """Write ``mission`` as a mission file that :func:`load_mission` reads back into the same mission.
+
+    Each distinct airframe goes to a vehicle file beside it (``<stem>.vehicle<k>.yaml``), named by the entries
+    that fly it. Every controller setting is written out (the profile's choices as the values they resolved to),
+    and detection ranges as the numbers they resolved to, so the file does not depend on the defaults of the
+    version that reads it.
+
+    Parameters
+    ----------
+    mission : MissionConfig
+    path : str or Path
+        The mission file to write (its folder must exist).
+
+    Returns
+    -------
+    Path
+        ``path``.
+    """
+    path = Path(path)
+    airframes: list[VehicleConfig] = []
+    entries = []
+    for entry in mission.vehicles:
+        if entry.vehicle not in airframes:
+            airframes.append(entry.vehicle)
+        k = airframes.index(entry.vehicle)
+        entries.append({**_file_data(entry), "vehicle_file": f"{path.stem}.vehicle{k}.yaml"})
+    for k, vehicle in enumerate(airframes):
+        (path.parent / f"{path.stem}.vehicle{k}.yaml").write_text(
+            yaml.safe_dump(_file_data(vehicle), sort_keys=False, default_flow_style=None), encoding="utf-8")
+    data = {**_file_data(mission), "vehicles": entries}
+    path.write_text(yaml.safe_dump(data, sort_keys=False, default_flow_style=None, width=120), encoding="utf-8")
+    return path

@@ -1,7 +1,8 @@
 """Simulation campaigns: the paper's grid of random scenes (section V, Fig. 3), run in parallel, resumable, reported.
 
 A campaign is a grid of runs: for every setup (``N`` quadrotors, ``N_o`` static obstacles), every detection setting
-and every seed one random scene, simulated by :func:`flightstack.sim.run.run_simulation`. Each finished run is
+and every seed one random scene, simulated by :func:`flightstack.sim.run.run_simulation` or, with
+``through="fly"``, flown through the full MAVLink path in lockstep (:func:`flightstack.fly.fly`). Each finished run is
 appended as one JSON object per line to ``runs.jsonl`` (flushed line by line), so an interrupted campaign resumes
 where it stopped (:func:`run_campaign` with ``resume=True``); the report turns ``runs.jsonl`` into
 ``summary.csv``, ``summary.md``, ``violations.png`` and ``report.md`` and can be rerun on its own.
@@ -64,8 +65,9 @@ Array = NDArray[np.float64]
 
 
 def default_campaign_dir(grid: str, overrides: Mapping[str, Any] | None = None, *,
-                         root: str | os.PathLike[str] = "runs") -> Path:
-    """``runs/campaign-<grid>[-<overrides>]`` (relative to the working directory; the same folder for a resume).
+                         root: str | os.PathLike[str] = "runs", through: str = "sim") -> Path:
+    """``runs/campaign-<grid>[-<overrides>][-fly]`` (relative to the working directory; the same folder for a
+    resume).
 
     Parameters
     ----------
@@ -75,26 +77,30 @@ def default_campaign_dir(grid: str, overrides: Mapping[str, Any] | None = None, 
         Controller overrides, put into the name (see :func:`override_tag`).
     root : str or Path
         Parent folder.
+    through : str
+        The runs' path (:data:`~flightstack.sim.campaign_runs.THROUGH`); ``fly`` adds ``-fly``.
 
     Returns
     -------
     Path
     """
     tag = override_tag(overrides or {})
-    name = f"campaign-{grid}" + (f"-{tag}" if tag else "")
+    name = f"campaign-{grid}" + (f"-{tag}" if tag else "") + ("-fly" if through == "fly" else "")
     return Path(root) / re.sub(r"[^A-Za-z0-9._=,+-]", "_", name)
 
 
-def _manifest(grid: CampaignGrid, overrides: Mapping[str, Any]) -> dict[str, Any]:
+def _manifest(grid: CampaignGrid, overrides: Mapping[str, Any], through: str) -> dict[str, Any]:
     from flightstack import __version__
 
-    return {"grid": grid.as_dict(), "overrides": dict(overrides), "controller": dict(PAPER_CONTROLLER),
-            "flightstack_version": __version__, "python": platform.python_version()}
+    return {"grid": grid.as_dict(), "overrides": dict(overrides), "through": through,
+            "controller": dict(PAPER_CONTROLLER), "flightstack_version": __version__,
+            "python": platform.python_version()}
 
 
 def run_campaign(grid: CampaignGrid, out_dir: str | os.PathLike[str], *, workers: int = 1, executor: str = "local",
                  scheduler: str | None = None, resume: bool = False, overrides: Mapping[str, Any] | None = None,
-                 keep_runs: bool = False, progress: bool = True, log_level: int = logging.ERROR) -> dict[str, Any]:
+                 keep_runs: bool = False, progress: bool = True, log_level: int = logging.ERROR,
+                 through: str = "sim") -> dict[str, Any]:
     """Run (or resume) a campaign and write its report.
 
     Parameters
@@ -120,6 +126,9 @@ def run_campaign(grid: CampaignGrid, out_dir: str | os.PathLike[str], *, workers
         Show a progress bar with an ETA.
     log_level : int
         Level of the ``flightstack`` loggers in the workers.
+    through : str
+        ``sim`` (the in-process simulator) or ``fly`` (``flightstack fly --lockstep``: the emulator and one onboard
+        process per vehicle; each worker runs one flight at a time).
 
     Returns
     -------
@@ -129,8 +138,8 @@ def run_campaign(grid: CampaignGrid, out_dir: str | os.PathLike[str], *, workers
     Raises
     ------
     CampaignError
-        If ``out_dir`` has rows and ``resume`` is false, or its ``campaign.json`` is for another grid or other
-        overrides, or on an unknown executor.
+        If ``out_dir`` has rows and ``resume`` is false, or its ``campaign.json`` is for another grid, other
+        overrides or the other path, or on an unknown executor or path.
     ConfigError
         On invalid overrides.
     """
@@ -138,18 +147,18 @@ def run_campaign(grid: CampaignGrid, out_dir: str | os.PathLike[str], *, workers
     overrides = dict(overrides or {})
     out = Path(out_dir)
     runs_path = out / RUNS_FILE
-    manifest = _manifest(grid, overrides)
+    manifest = _manifest(grid, overrides, through)
     manifest_path = out / MANIFEST_FILE
     if runs_path.exists() and runs_path.stat().st_size > 0 and not resume:
         raise CampaignError(f"{runs_path} already has runs: pass --resume to continue that campaign, or choose "
                             "another --out")
     if resume and manifest_path.exists():
-        old = json.loads(manifest_path.read_text(encoding="utf-8"))
-        for key in ("grid", "overrides"):
+        old = {"through": "sim", **json.loads(manifest_path.read_text(encoding="utf-8"))}
+        for key in ("grid", "overrides", "through"):
             if old.get(key) != json.loads(json.dumps(manifest[key])):
                 raise CampaignError(f"{manifest_path}: the campaign there has another {key} ({old.get(key)!r}); "
                                     "resume it with the same settings, or choose another --out")
-    specs = grid.runs(overrides)
+    specs = grid.runs(overrides, through=through)
     build_run_mission(specs[0])  # invalid overrides fail here, not in every worker
     out.mkdir(parents=True, exist_ok=True)
     manifest_path.write_text(json.dumps(manifest, indent=2) + "\n", encoding="utf-8")
@@ -170,8 +179,8 @@ def run_campaign(grid: CampaignGrid, out_dir: str | os.PathLike[str], *, workers
     if keep_runs:
         pending = [dataclasses.replace(spec, run_dir=str(out / "runs" / spec.key.replace("/", "_")))
                    for spec in pending]
-    log.info("campaign %s: %d runs, %d done, %d to run with %d %s worker(s)", grid.name, len(specs),
-             len(specs) - len(pending), len(pending), workers, executor)
+    log.info("campaign %s through %s: %d runs, %d done, %d to run with %d %s worker(s)", grid.name, through,
+             len(specs), len(specs) - len(pending), len(pending), workers, executor)
     from tqdm.auto import tqdm
 
     ran = 0

@@ -295,7 +295,8 @@ def write_report(out_dir: str | os.PathLike[str]) -> dict[str, Any]:
     overrides = manifest.get("overrides") or (rows[0].get("overrides") or {})
     tag = override_tag(overrides)
     name = grid.get("name") or rows[0].get("grid", "campaign")
-    title = f"Campaign {name}" + (f" ({tag})" if tag else "")
+    through = manifest.get("through", "sim")
+    title = f"Campaign {name}" + (f" ({tag})" if tag else "") + (" through fly" if through == "fly" else "")
     totals = {"rows": len(rows), "ok": len(ok), "errors": len(errors),
               "violations": sum(r["violations"] for r in ok), "collisions": sum(r["collisions"] for r in ok),
               "sim_s": sum(r["sim_s"] for r in ok), "wall_s": sum(r["wall_s"] or 0.0 for r in rows)}
@@ -318,6 +319,10 @@ def write_report(out_dir: str | os.PathLike[str]) -> dict[str, Any]:
         cap = f", capped at {grid['max_time_s']:g} s" if grid.get("max_time_s") else ""
         lines += [
             "## Grid", "",
+            "- Path: " + ("every run flown through `flightstack fly --lockstep` (the emulator and one onboard process "
+                          "per vehicle over MAVLink; takeoff from below the start and landing included in the "
+                          "simulated time)." if through == "fly" else "the in-process simulator "
+                                                                         "(`flightstack sim`)."),
             f"- Setups: N in {grid['vehicle_counts']}, N_o in {grid['obstacle_counts']}; detection settings "
             f"{', '.join(grid['detections'])}; seeds {grid['seeds'][0]}..{grid['seeds'][-1]} "
             f"({len(grid['seeds'])} per setting): {expected} runs.",

@@ -14,6 +14,14 @@ vehicle is at its goal. Detection settings:
   obstacles), the same for every scene;
 * ``Q/O``: ``Q`` m between quadrotors, ``O`` m to obstacles (the paper's ``2.0/2.0`` and ``1.0/1.5``).
 
+A run goes through one of two paths (:data:`THROUGH`): ``sim``, the in-process simulator
+(:func:`flightstack.sim.run.run_simulation`), or ``fly``, the full MAVLink path in lockstep
+(:func:`flightstack.fly.fly` with ``lockstep=True``: the emulator and one onboard process per vehicle, which take
+off from the ground below their starts, fly start -> goal and land; the mission is written to the run folder as
+``mission.yaml``). A ``fly`` row is judged on the emulator's ground truth and has the same metrics except the
+simulator's own (``left_arena``, ``detour_steps``), plus the legs flown and the process exit codes, so the two
+paths' numbers compare on the same scenes (``flightstack campaign-compare``).
+
 A run that raises is recorded as an error row (and retried by a resumed campaign); it does not stop the campaign.
 Each finished run is one JSON object per line of ``runs.jsonl`` (:func:`read_rows`).
 """
@@ -69,6 +77,7 @@ __all__ = [
     "RUNS_FILE",
     "STATUS_ERROR",
     "STATUS_OK",
+    "THROUGH",
     "CampaignError",
     "CampaignGrid",
     "RunSpec",
@@ -103,6 +112,8 @@ MANIFEST_FILE = "campaign.json"
 #: ``status`` of a row whose run finished.
 STATUS_OK = "ok"
 STATUS_ERROR = "error"
+#: The paths a campaign run can take: the in-process simulator, or ``flightstack fly --lockstep``.
+THROUGH = ("sim", "fly")
 _TRACEBACK_LINES = 12
 
 
@@ -208,7 +219,8 @@ class CampaignGrid:
         """All (N, N_o) pairs, N outer."""
         return [(n, n_o) for n in self.vehicle_counts for n_o in self.obstacle_counts]
 
-    def runs(self, overrides: Mapping[str, Any] | None = None, vehicle: VehicleConfig | None = None) -> list[RunSpec]:
+    def runs(self, overrides: Mapping[str, Any] | None = None, vehicle: VehicleConfig | None = None,
+             through: str = "sim") -> list[RunSpec]:
         """Every run of the grid: setups (N outer, N_o inner), then seeds, then detection settings.
 
         Parameters
@@ -217,6 +229,8 @@ class CampaignGrid:
             Controller overrides of every run (see :func:`flightstack.sim.run.apply_controller_overrides`).
         vehicle : VehicleConfig, optional
             Airframe of every vehicle; default :data:`DEFAULT_VEHICLE_FILE`.
+        through : str
+            The path of every run (:data:`THROUGH`).
 
         Returns
         -------
@@ -225,7 +239,7 @@ class CampaignGrid:
         vehicle = vehicle or load_vehicle(DEFAULT_VEHICLE_FILE)
         overrides = dict(overrides or {})
         return [RunSpec(grid=self, n_vehicles=n, n_obstacles=n_o, detection=d, seed=s, overrides=overrides,
-                        vehicle=vehicle)
+                        vehicle=vehicle, through=through)
                 for n, n_o in self.setups for s in self.seeds for d in self.detections]
 
     def as_dict(self) -> dict[str, Any]:
@@ -263,6 +277,8 @@ class RunSpec:
         Airframe of every vehicle.
     run_dir : str or None
         Folder to keep the run's files in (``None``: a temporary folder, deleted).
+    through : str
+        ``sim`` or ``fly`` (:data:`THROUGH`).
     """
 
     grid: CampaignGrid
@@ -273,6 +289,11 @@ class RunSpec:
     overrides: Mapping[str, Any]
     vehicle: VehicleConfig
     run_dir: str | None = None
+    through: str = "sim"
+
+    def __post_init__(self) -> None:
+        if self.through not in THROUGH:
+            raise CampaignError(f"unknown path {self.through!r} of a campaign run; use one of {', '.join(THROUGH)}")
 
     @property
     def key(self) -> str:
@@ -283,7 +304,7 @@ class RunSpec:
         """The fields that identify the run in its row."""
         return {"key": self.key, "grid": self.grid.name, "n_vehicles": self.n_vehicles,
                 "n_obstacles": self.n_obstacles, "detection": self.detection, "seed": self.seed,
-                "overrides": dict(self.overrides)}
+                "overrides": dict(self.overrides), "through": self.through}
 
 
 def run_key(n_vehicles: int, n_obstacles: int, detection: str, seed: int) -> str:
@@ -344,7 +365,7 @@ def _json_float(value: float) -> float | None:
 
 
 def _metrics(summary: Mapping[str, Any]) -> dict[str, Any]:
-    """The row fields taken from a run summary of :func:`~flightstack.sim.run.run_simulation`."""
+    """The row fields taken from a run summary (:class:`flightstack.summary.RunSummary`) of either path."""
     by_kind: dict[str, Counter[str]] = defaultdict(Counter)
     for pair in summary["pairs"].values():
         by_kind[pair["kind"]]["violations"] += pair["violations"]
@@ -360,21 +381,43 @@ def _metrics(summary: Mapping[str, Any]) -> dict[str, Any]:
         "violation_t_s": [event["t_s"] for event in summary["events"] if event["kind"] == EVENT_VIOLATION],
         "goals_reached": summary["goals_reached"],
         "time_to_goal_s": summary["time_to_goal_s"],
-        "left_arena": len(summary["left_arena"]),
         "infeasible_steps": summary["infeasible_steps"],
-        "detour_steps": summary["detour_steps"],
         "control_steps": summary["control_steps"],
         "status_counts": summary["status_counts"],
         "solve_ms": summary["solve_ms"],
         "sim_s": summary["duration_s"],
-        "time_limit_s": summary["duration_limit_s"],
         "stop_reason": summary["stop_reason"],
         "sim_wall_s": summary["wall_s"],
     }
 
 
+def _simulated_row(summary: Mapping[str, Any]) -> dict[str, Any]:
+    """The row fields of a ``sim`` run: the common metrics and the simulator's own."""
+    return {**_metrics(summary), "left_arena": len(summary["left_arena"]), "detour_steps": summary["detour_steps"],
+            "time_limit_s": summary["duration_limit_s"]}
+
+
+def _flown_row(summary: Mapping[str, Any], mission: MissionConfig) -> dict[str, Any]:
+    """The row fields of a ``fly`` run: the common metrics, the legs flown and how every process ended."""
+    return {**_metrics(summary), "time_limit_s": mission.duration_s, "legs_completed": summary["legs_completed"],
+            "all_legs_completed": summary["all_legs_completed"], "processes": summary["processes"],
+            "exit_reasons": {name: o.get("exit_reason") for name, o in summary["onboard"].items()},
+            "hard_landings": len(summary["hard_landings"])}
+
+
+def _fly_run(spec: RunSpec, mission: MissionConfig, run_dir: Path) -> dict[str, Any]:
+    """Fly one campaign run through ``flightstack fly --lockstep`` in ``run_dir`` and return its row fields."""
+    from flightstack.config import write_mission
+    from flightstack.fly import FlyConfig, fly
+
+    path = write_mission(mission, run_dir / "mission.yaml")
+    summary = fly(FlyConfig(mission_path=path, out_dir=run_dir / "fly", seed=spec.seed, lockstep=True))
+    return _flown_row(summary, mission)
+
+
 def execute_run(spec: RunSpec, log_level: int = logging.ERROR) -> dict[str, Any]:
-    """Simulate one campaign run and return its row; never raises for a failing run (an error row instead).
+    """Simulate or fly one campaign run (``spec.through``) and return its row; never raises for a failing run (an
+    error row instead).
 
     Parameters
     ----------
@@ -389,7 +432,8 @@ def execute_run(spec: RunSpec, log_level: int = logging.ERROR) -> dict[str, Any]
         ``spec.identity()`` plus ``status`` (``ok`` or ``error``), the detection ranges (``None`` = unlimited), the
         metrics (``violations``, ``violation_t_s`` (times of the first 100 safety events that were violations),
         ``collisions``, ``goals_reached``, ``time_to_goal_s``, ``infeasible_steps``, ``solve_ms``, ``sim_s``,
-        ``time_limit_s``, ``stop_reason``, ...), ``wall_s`` (whole run), ``finished_at``
+        ``time_limit_s``, ``stop_reason``, ...; a ``fly`` row also ``legs_completed``, ``processes`` (exit codes)
+        and ``exit_reasons``), ``wall_s`` (whole run), ``finished_at``
         and ``worker`` (host, pid, OpenMP threads); an error row has ``error`` and ``traceback`` instead of the
         metrics.
     """
@@ -405,11 +449,15 @@ def execute_run(spec: RunSpec, log_level: int = logging.ERROR) -> dict[str, Any]
         row["detection_range_quad_m"] = _json_float(mission.controller.detection_range_quad_m)
         row["detection_range_obstacle_m"] = _json_float(mission.controller.detection_range_obstacle_m)
         with contextlib.ExitStack() as stack:
-            run_dir = spec.run_dir or stack.enter_context(tempfile.TemporaryDirectory(prefix="flightstack-run-"))
-            summary = run_simulation(mission, out_dir=run_dir, seed=spec.seed, progress=False, plots=False,
-                                     stop_at_goal=spec.grid.stop_at_goal)
+            run_dir = Path(spec.run_dir or stack.enter_context(tempfile.TemporaryDirectory(prefix="flightstack-run-")))
+            run_dir.mkdir(parents=True, exist_ok=True)
+            if spec.through == "fly":
+                metrics = _fly_run(spec, mission, run_dir)
+            else:
+                metrics = _simulated_row(run_simulation(mission, out_dir=run_dir, seed=spec.seed, progress=False,
+                                                        plots=False, stop_at_goal=spec.grid.stop_at_goal))
         row["status"] = STATUS_OK
-        row.update(_metrics(summary))
+        row.update(metrics)
     except Exception as exc:  # a failing run becomes an error row; the campaign goes on
         row["status"] = STATUS_ERROR
         row["error"] = f"{type(exc).__name__}: {exc}"

@@ -10,6 +10,9 @@ Markdown report with
   within the time limit over the whole grid at the bounds; at least ten times fewer infeasible steps;
 - optionally the solve-time cost of the feature, from :func:`flightstack.control.bench.run_nmpc_benchmark` with
   both campaigns' controller overrides timed side by side in the same run.
+
+Two campaigns with the same controller that took different paths (``campaign --through sim`` and
+``--through fly``) compare the simulator with the HIL path instead: the per-setup tables only.
 """
 
 from __future__ import annotations
@@ -126,6 +129,12 @@ def _table(base: Sequence[Group], feature: Sequence[Group]) -> list[str]:
     return lines
 
 
+def _tag(overrides: Mapping[str, Any], through: str) -> str:
+    """A campaign's label: its controller overrides, and the path if it flew through ``fly``."""
+    tag = override_tag(overrides) or "profile default (no overrides)"
+    return f"{tag}, through fly" if through == "fly" else tag
+
+
 def compare_campaigns(baseline_dir: str | os.PathLike[str], feature_dir: str | os.PathLike[str],
                       out_path: str | os.PathLike[str] | None = None, *, bench_steps: int = 0) -> dict[str, Any]:
     """Compare two campaign folders run on the same grid and write the Markdown report.
@@ -152,17 +161,21 @@ def compare_campaigns(baseline_dir: str | os.PathLike[str], feature_dir: str | o
         If a folder has no runs or the two share no finished run.
     """
     base_dir, feat_dir = Path(baseline_dir), Path(feature_dir)
-    base_rows, base_over, manifest = _load(base_dir)
-    feat_rows, feat_over, _ = _load(feat_dir)
+    base_rows, base_over, base_manifest = _load(base_dir)
+    feat_rows, feat_over, feat_manifest = _load(feat_dir)
     common = sorted(base_rows.keys() & feat_rows.keys())
     if not common:
         raise CampaignError(f"{base_dir} and {feat_dir} share no finished run (not the same grid?)")
     base_groups = summarise(base_rows[k] for k in common)
     feat_groups = summarise(feat_rows[k] for k in common)
-    checks = comparison_checks(base_groups, feat_groups)
-    base_tag = override_tag(base_over) or "profile default (no overrides)"
-    feat_tag = override_tag(feat_over) or "profile default (no overrides)"
-    bench = _bench(base_over, feat_over, bench_steps) if bench_steps > 0 else None
+    paths = (base_manifest.get("through", "sim"), feat_manifest.get("through", "sim"))
+    same_controller = base_over == feat_over
+    # Two paths with one controller: the feature checks would judge the path, not a feature; the tables say it all.
+    checks = [] if same_controller and paths[0] != paths[1] else comparison_checks(base_groups, feat_groups)
+    base_tag = _tag(base_over, paths[0])
+    feat_tag = _tag(feat_over, paths[1])
+    bench = _bench(base_over, feat_over, bench_steps) if bench_steps > 0 and not same_controller else None
+    manifest = base_manifest
     grid = manifest.get("grid", {})
     lines = [
         f"# Campaign comparison: {base_tag} vs {feat_tag}", "",
@@ -179,8 +192,12 @@ def compare_campaigns(baseline_dir: str | os.PathLike[str], feature_dir: str | o
         lines.append(f"- Time limit per run: the end of the slowest minimum-jerk reference + "
                      f"{grid['extra_time_s']:g} s" + (f", capped at {grid['max_time_s']:g} s" if grid.get("max_time_s")
                                                      else "") + ".")
-    lines += ["", "## Checks", "", "| claim | check | verdict | numbers |", "|---|---|---|---|",
-              *[f"| {c['claim']} | {c['rule']} | **{c['verdict']}** | {c['detail']} |" for c in checks], ""]
+    if checks:
+        lines += ["", "## Checks", "", "| claim | check | verdict | numbers |", "|---|---|---|---|",
+                  *[f"| {c['claim']} | {c['rule']} | **{c['verdict']}** | {c['detail']} |" for c in checks], ""]
+    else:
+        lines += [f"- The same controller through two paths ({paths[0]} -> {paths[1]}): the tables below compare "
+                  "the paths on the same scenes; no feature checks.", ""]
     if bench is not None:
         from flightstack.control.bench import format_report
 
