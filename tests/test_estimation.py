@@ -350,6 +350,45 @@ def test_latency_is_compensated() -> None:
     np.testing.assert_allclose(e.state[3:6], vel, atol=0.01)
 
 
+def touchdown_events(t_touch_s: float, mocap_phase_s: float, *, descent_m_s: float = 0.6) -> list[
+        tuple[float, str, tuple]]:
+    """A level vehicle descending at ``descent_m_s`` that stops dead at ``t_touch_s`` (s after T0), by arrival: IMU at
+    50 Hz, each sample the mean acceleration over the interval it ends (as the emulator's HIGHRES_IMU), mocap at
+    100 Hz ``mocap_phase_s`` after the IMU grid, each sample arriving at its own time."""
+    q = np.array([1.0, 0.0, 0.0, 0.0])
+    events = []
+    dt_imu_s = 0.02
+    for k in range(1, 100):
+        t = k * dt_imu_s
+        accel_up = descent_m_s / dt_imu_s if t - dt_imu_s < t_touch_s <= t else 0.0
+        events.append((t, "imu", (T0 + t, np.array([0.0, 0.0, -(9.80665 + accel_up)]), np.zeros(3))))
+    for k in range(200):
+        t = k * 0.01 + mocap_phase_s
+        events.append((t, "mocap", (T0 + t, np.array([0.0, 0.0, 1.5 - descent_m_s * min(t, t_touch_s)]), q)))
+    return sorted(events, key=lambda e: (e[0], e[1] == "mocap"))
+
+
+@pytest.mark.parametrize("mocap_phase_s", [0.001, 0.0089])
+@pytest.mark.parametrize("t_touch_s", [1.0055, 1.0111])
+def test_a_touchdown_between_imu_samples_leaves_no_velocity_error(mocap_phase_s: float, t_touch_s: float) -> None:
+    """The IMU sample that carries a touchdown's velocity change arrives after the mocap samples of its interval,
+    which were fused with the input held: they are predicted again on the known input, so the whole change is
+    integrated and the estimate stops with the vehicle instead of sinking into the floor (and being gated)."""
+    est = Estimator()
+    ticks = np.arange(0.005, 2.0, 0.01)
+    events = touchdown_events(t_touch_s, mocap_phase_s)
+    j = 0
+    worst_m_s = 0.0
+    for tick in ticks:
+        while j < len(events) and events[j][0] <= tick:
+            feed(est, [events[j]])
+            j += 1
+        if tick > t_touch_s + 0.05:
+            worst_m_s = max(worst_m_s, abs(float(est.estimate(T0 + tick).state[5])))
+    assert est.counters["gated"] == 0 and est.counters["reinitialized"] == 0
+    assert worst_m_s < 0.05
+
+
 # --------------------------------------------------------------------------------------------------------------------
 # Bad inputs, estimate() robustness, configuration
 

@@ -40,7 +40,9 @@ warning.
 
 Latency: the filter keeps ``history_s`` of events (IMU samples and fused mocap samples), each with the filter state
 after it. A mocap sample is fused at its capture time: the state of the last event before the capture is restored,
-predicted to the capture time, updated, and every later event is re-applied. A sample older than the history is
+predicted to the capture time, updated, and every later event is re-applied. Mocap samples fused after the newest
+IMU sample were predicted with its input held; the next IMU sample re-applies them on the piecewise-linear input
+(otherwise a short pulse, such as a touchdown's, would be integrated only in part). A sample older than the history is
 ``stale``; one older than an already fused one is fused the same way and counted ``out_of_order``.
 :meth:`Estimator.estimate` predicts the newest state to the control tick without changing the filter, at most
 ``max_prediction_s`` ahead. Over an interval of up to ``_COVARIANCE_FREE_PREDICTION_S`` (the few milliseconds
@@ -365,8 +367,13 @@ class Estimator:
         if i == 0:
             self.counters["imu_stale"] += 1
             return False
-        node = self._imu_node(self._events[i - 1].node, t, u)
-        self._insert(i, _Event(t, "imu", node, u=u))
+        # The mocap samples fused since the previous IMU sample were predicted with its input held; now that the
+        # input at ``t`` is known, they are predicted again on the piecewise-linear input.
+        j = i
+        while j > 1 and self._events[j - 1].kind == "mocap":
+            j -= 1
+        # The event's node is computed by the re-application, which starts at or before it.
+        self._insert(i, _Event(t, "imu", self._events[i - 1].node, u=u), reapply_from=j)
         return True
 
     def on_mocap(self, t_capture_s: float, pos_enu_m: ArrayLike, q_enu_flu_wxyz: ArrayLike,
@@ -504,11 +511,12 @@ class Estimator:
     # ------------------------------------------------------------------------------------------------------------
     # History
 
-    def _insert(self, i: int, event: _Event) -> None:
-        """Insert ``event`` (its node already computed) at index ``i``, re-apply the later events, trim."""
+    def _insert(self, i: int, event: _Event, *, reapply_from: int | None = None) -> None:
+        """Insert ``event`` at index ``i`` and re-apply every event from index ``reapply_from`` (default: the ones
+        after it, ``event``'s node being already computed) to the newest, then trim the history."""
         self._events.insert(i, event)
         self._times.insert(i, event.t_s)
-        for k in range(i + 1, len(self._events)):
+        for k in range(i + 1 if reapply_from is None else max(reapply_from, 1), len(self._events)):
             ev = self._events[k]
             prev = self._events[k - 1].node
             if ev.kind == "imu":
