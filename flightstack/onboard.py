@@ -81,7 +81,7 @@ from flightstack.errors import FlightstackError
 from flightstack.estimation.ekf import Estimate, Estimator, EstimatorConfig
 from flightstack.estimation.mocap import MocapSourceError, open_mocap_source
 from flightstack.mission import GOAL_HOLD_S, make_controller, mission_reference
-from flightstack.records import VEHICLE_COLUMNS, format_line, format_row
+from flightstack.records import VEHICLE_COLUMNS, format_row
 from flightstack.stats import CpuByPart, sample_stats
 
 __all__ = ["Onboard", "OnboardConfig", "OnboardError", "default_links"]
@@ -359,12 +359,8 @@ class Onboard:
     def _on_imu(self, t_s: float, accel_frd_m_s2: Array, gyro_frd_rad_s: Array) -> None:
         self.estimator.on_imu(t_s, accel_frd_m_s2, gyro_frd_rad_s)
 
-    def _read_inputs(self, now: float) -> None:
-        """Everything that arrived since the last tick: the autopilot link (kept alive), mocap, the neighbours."""
-        cpu = self.cpu_by_part
-        self.px4.poll(now)
-        self.px4.tick(now)
-        cpu.mark("autopilot")
+    def _read_mocap(self, now: float) -> None:
+        """Fuse the mocap samples that arrived since the last tick (and forward them to PX4 as vision)."""
         for sample in self.mocap.poll():
             verdict = self.estimator.on_mocap(sample.t_capture_s, sample.pos_enu_m, sample.q_enu_flu_wxyz,
                                               t_arrival_s=now)
@@ -372,7 +368,9 @@ class Onboard:
             if verdict.accepted:
                 self._last_capture_s = max(self._last_capture_s, sample.t_capture_s)
                 self._forward_vision(now, sample)
-        cpu.mark("mocap")
+
+    def _read_neighbours(self, now: float) -> None:
+        """Take the neighbour states and team commands that arrived since the last tick."""
         if self.channel is not None and self.table is not None:
             states = self.channel.poll(now_s=now)
             if self.config.lockstep:  # a neighbour that already computed this tick: its state counts from the next
@@ -384,7 +382,6 @@ class Onboard:
                 answer = self.starts.handle(msg, now, self.phase, self._mission_t0)
                 if answer is not None:
                     self.channel.send_message(answer.message(self.channel.codec, msg), sender, now)
-        cpu.mark("neighbours")
 
     def _forward_vision(self, now: float, sample: Any) -> None:
         if self.px4.status.system_id is None or now - self._last_vision_s < 1.0 / self.config.vision_rate_hz:
@@ -518,7 +515,13 @@ class Onboard:
         self._now_s = now
         cpu = self.cpu_by_part
         cpu.start()
-        self._read_inputs(now)
+        self.px4.poll(now)  # the autopilot's messages (IMU to the estimator), then keep the link alive
+        self.px4.tick(now)
+        cpu.mark("autopilot")
+        self._read_mocap(now)
+        cpu.mark("mocap")
+        self._read_neighbours(now)
+        cpu.mark("neighbours")
         est = self.estimator.estimate(now)
         if self.faults is not None:
             est = self.faults.estimate(self._mission_time(now), est)
@@ -792,11 +795,7 @@ class Onboard:
         else:
             row += [math.nan, "", 0, 0, math.nan, math.nan, math.nan, ""]
         row += [silent, hazards, loop_dt_ms, latency_ms]
-        line = format_line(row)  # VEHICLE_COLUMNS order
-        if line is None:
-            self._table.writerow(format_row(row))
-        else:
-            self._table_file.write(line + "\r\n")  # the csv writer's line end
+        self._table.writerow(format_row(row))  # VEHICLE_COLUMNS order
         if now >= self._next_flush_s:
             self._next_flush_s = now + _LOG_FLUSH_S
             self._table_file.flush()

@@ -13,8 +13,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["INTEGER_COLUMNS", "STATE_COLUMNS", "TEXT_COLUMNS", "VEHICLE_COLUMNS", "format_cell", "format_line",
-           "format_row", "vehicle_row"]
+__all__ = ["INTEGER_COLUMNS", "STATE_COLUMNS", "TEXT_COLUMNS", "VEHICLE_COLUMNS", "format_cell", "format_row",
+           "vehicle_row"]
 
 _AXES = ("x", "y", "z")
 
@@ -41,10 +41,6 @@ TEXT_COLUMNS = frozenset({"unix_s", "phase", "offboard", "health", "status", "ne
 
 _INDEX = {name: i for i, name in enumerate(VEHICLE_COLUMNS)}
 _IS_INTEGER = tuple(name in INTEGER_COLUMNS for name in VEHICLE_COLUMNS)
-_LINE_FORMAT = ",".join("%s" if name in TEXT_COLUMNS else "%d" if name in INTEGER_COLUMNS else "%.9g"
-                        for name in VEHICLE_COLUMNS)
-_NON_FINITE = frozenset({"nan", "-nan", "inf", "-inf"})
-_NUMBER_POSITIONS = tuple(i for i, name in enumerate(VEHICLE_COLUMNS) if name not in TEXT_COLUMNS)
 
 
 def format_cell(value: Any, integer: bool = False) -> str:
@@ -68,26 +64,6 @@ def format_row(values: Sequence[Any]) -> list[str]:
         If there are not as many values as columns.
     """
     return [format_cell(value, integer) for value, integer in zip(values, _IS_INTEGER, strict=True)]
-
-
-def format_line(values: Sequence[Any]) -> str | None:
-    """A whole table row from ``values`` in :data:`VEHICLE_COLUMNS` order as one CSV line (no line end), formatted
-    as :func:`format_row` formats it but in one pass; ``None`` where that pass cannot write the row as it is (a
-    value of another type than its column's, a non-finite whole number, text that needs CSV quoting), so the caller
-    writes :func:`format_row` instead."""
-    try:
-        line = _LINE_FORMAT % tuple(values)
-    except (TypeError, ValueError, OverflowError):
-        return None
-    if line.count(",") != len(VEHICLE_COLUMNS) - 1 or '"' in line or "\n" in line or "\r" in line:
-        return None
-    if "nan" in line or "inf" in line:
-        cells = line.split(",")
-        for i in _NUMBER_POSITIONS:
-            if cells[i] in _NON_FINITE:
-                cells[i] = ""
-        line = ",".join(cells)
-    return line
 
 
 def vehicle_row(values: Mapping[str, Any]) -> list[str]:

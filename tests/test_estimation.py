@@ -172,6 +172,18 @@ def test_a_small_persistent_disagreement_is_the_filters_drift_and_reinitializes(
     assert est.estimate(T0 + 1.6).health == "ok"
 
 
+def test_a_disagreement_of_centimetres_is_fused_not_gated(hovering: Estimator) -> None:
+    """3 cm is far outside the chi-square gate of a filter this sure of itself, but within the gate's floor: the
+    filter's own error, not an outlier. Every sample is fused and the estimate follows mocap, no re-initialization."""
+    est = hovering
+    shifted = POS + np.array([0.0, 0.03, -0.01])
+    verdicts = feed(est, hover_events(T0 + 1.0, T0 + 2.0, shifted, seed=4))
+    assert set(verdicts) == {MocapVerdict.ACCEPTED}
+    e = est.estimate(T0 + 2.0)
+    assert e.health == "ok" and est.counters["reinitialized"] == 0
+    np.testing.assert_allclose(e.state[0:3], shifted, atol=0.003)
+
+
 @pytest.mark.parametrize("imu", [True, False])
 def test_a_jump_after_a_dropout_or_without_imu_reinitializes_from_mocap(imu: bool,
                                                                          caplog: pytest.LogCaptureFixture) -> None:

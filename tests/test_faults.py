@@ -229,9 +229,16 @@ def test_emulator_ground_truth_is_on_disk_while_it_runs(mission, tmp_path):
 # --------------------------------------------------------------------------------------------------------- onboard
 
 
+def _own_qp_solver(*args):
+    """The controller's own QP solver (DAQP behind a function of its own, so that it is told apart from DAQP's)."""
+    import daqp
+
+    return daqp.solve(*args)
+
+
 class _Sqp:
     def __init__(self):
-        self.qp_solver = None
+        self.qp_solver = _own_qp_solver
 
 
 class _Solver:
@@ -266,6 +273,7 @@ def test_onboard_faults_act_in_their_window_on_the_mission_clock():
         faults.arm_controller(solver, t)
         results.append(solver.step())
     assert results == ["solved", None, "solved", "solved"]
+    assert solver.sqp.qp_solver is _own_qp_solver  # what the fault replaced, put back
     assert faults.counters == {"fault_nan-estimate_steps": 2, "fault_qp-fail_steps": 1}
 
 

@@ -1,4 +1,4 @@
-"""The per-vehicle table's row formatting: the one-pass line and the cell-by-cell row agree, cell for cell."""
+"""The per-vehicle table's row formatting, and the CPU accounting by part."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import math
 import numpy as np
 import pytest
 
-from flightstack.records import INTEGER_COLUMNS, TEXT_COLUMNS, VEHICLE_COLUMNS, format_line, format_row
+from flightstack.records import INTEGER_COLUMNS, TEXT_COLUMNS, VEHICLE_COLUMNS, format_row
 
 
 class _Phase(enum.Enum):
@@ -34,40 +34,21 @@ def _row(**overrides: object) -> list[object]:
     return values
 
 
-def _csv_line(cells: list[str]) -> str:
+def test_a_row_writes_numbers_to_nine_digits_whole_numbers_whole_and_non_finite_values_empty() -> None:
+    row = format_row(_row(pos_x_m=math.nan, vel_y_m_s=math.inf, min_h_m2=-math.inf, solve_ms=np.float64("nan"),
+                          collective=0, t_s=-12345.678901234, status="a, b"))
+    cells = dict(zip(VEHICLE_COLUMNS, row, strict=True))
+    assert cells["pos_x_m"] == cells["vel_y_m_s"] == cells["min_h_m2"] == cells["solve_ms"] == ""
+    assert cells["t_s"] == "-12345.6789" and cells["collective"] == "0"
+    assert cells["phase"] == "cruise" and cells["status"] == "a, b"
+    for name in INTEGER_COLUMNS:
+        assert cells[name] == str(VEHICLE_COLUMNS.index(name))
     out = io.StringIO()
-    csv.writer(out).writerow(cells)
-    return out.getvalue().rstrip("\r\n")
-
-
-@pytest.mark.parametrize("overrides", [
-    {},
-    {"pos_x_m": math.nan, "vel_y_m_s": math.inf, "min_h_m2": -math.inf, "solve_ms": np.float64("nan")},
-    {"status": "infeasible", "neighbours": "v1;v2", "health": "ok"},
-    {"collective": 0, "t_s": -12345.678901234},
-])
-def test_the_line_is_the_row_as_csv(overrides: dict[str, object]) -> None:
-    row = _row(**overrides)
-    line = format_line(row)
-    assert line is not None
-    assert line == _csv_line(format_row(row))
-    assert next(csv.reader([line])) == format_row(row)
-
-
-@pytest.mark.parametrize("overrides", [
-    {"status": "a, b"},            # needs quoting
-    {"neighbours": 'say "hi"'},    # needs quoting
-    {"sqp_iterations": math.nan},  # a whole number that is not finite
-    {"pos_x_m": "not a number"},   # text in a number column
-])
-def test_rows_the_line_cannot_write_are_left_to_the_csv_writer(overrides: dict[str, object]) -> None:
-    row = _row(**overrides)
-    assert format_line(row) is None
-    format_row(row)  # the fallback writes it
+    csv.writer(out).writerow(row)
+    assert next(csv.reader([out.getvalue()])) == row  # text that needs quoting survives the CSV writer
 
 
 def test_a_row_of_the_wrong_length_is_refused() -> None:
-    assert format_line(_row()[:-1]) is None
     with pytest.raises(ValueError):
         format_row(_row()[:-1])
 

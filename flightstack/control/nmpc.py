@@ -332,23 +332,22 @@ class EcbfNmpc:
             return self._fallback_output(t_s, x0, start, f"exception: {exc}")
         if result is None:
             return self._fallback_output(t_s, x0, start, "QP failed")
-        plan, iterations, relaxed = result
-        self._u_plan, self._t_plan, self._t_last_good = plan.U, t_s, t_s
+        self._u_plan, self._t_plan, self._t_last_good = result.U, t_s, t_s
         min_h = math.inf
         if chosen:
             p_rel = slots[0:3, : len(chosen)].T - x0[0:3]
             min_h = float(np.min(np.sum(p_rel * p_rel, axis=1) - slots[6, : len(chosen)] ** 2))
-        max_violation = max(0.0, float(np.max(-plan.G, initial=0.0)))
-        status = "relaxed" if (relaxed or max_violation > ECBF_TOLERANCE) else "ok"
+        max_violation = max(0.0, float(np.max(-result.G, initial=0.0)))
+        status = "relaxed" if (result.relaxed or max_violation > ECBF_TOLERANCE) else "ok"
         return ControlOutput(
-            thrusts_n=np.clip(plan.U[0], self._umin, self._umax),
-            predicted_states=np.vstack([x0, plan.X]),
+            thrusts_n=np.clip(result.U[0], self._umin, self._umax),
+            predicted_states=np.vstack([x0, result.X]),
             status=status,
             solve_ms=(time.perf_counter() - start) * 1e3,
-            sqp_iterations=iterations,
+            sqp_iterations=result.iterations,
             n_constraints=len(chosen),
             min_h_m2=min_h,
-            min_g=float(np.min(plan.G, initial=math.inf)),
+            min_g=float(np.min(result.G, initial=math.inf)),
             max_violation=max_violation,
             neighbours=tuple(o.ident for o in chosen),
             detour=detour,

@@ -13,7 +13,6 @@ acceleration limit) an iteration is a plain real-time iteration: one QP, one ful
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
 from collections.abc import Callable
@@ -115,6 +114,32 @@ class _QpBuffers:
         return cls(H=H, f=f, A=A, bu=bu, bl=bl)
 
 
+@dataclass(frozen=True)
+class SqpStep:
+    """What one control step's SQP applies.
+
+    Attributes
+    ----------
+    U : ndarray, shape (N, 4)
+        Motor thrusts of each interval, N.
+    X : ndarray, shape (N, 13)
+        States at nodes 1..N: the rollout of ``U``, or the linearization's prediction after a plain real-time
+        iteration.
+    G : ndarray, shape (K, n_active)
+        Exact ``G / alpha1`` (m^2) of the occupied slots at the ECBF nodes, along ``X``.
+    iterations : int
+        SQP iterations used.
+    relaxed : bool
+        Whether the last accepted QP needed an ECBF slack.
+    """
+
+    U: Array
+    X: Array
+    G: Array
+    iterations: int
+    relaxed: bool
+
+
 def _merit_ratio(plan: Plan, trial: Plan, predicted: float) -> float:
     """The merit decrease from ``plan`` to ``trial`` over the QP's predicted decrease (+-1 when none was
     predicted)."""
@@ -165,7 +190,7 @@ class TrustRegionSqp:
         self._qp_buffers: dict[int, _QpBuffers] = {}
 
     def solve(self, x0: Array, U: Array, ref: Array, yaw_half: Array, arena: Array, slots: Array,
-              n_active: int) -> tuple[Plan, int, bool] | None:
+              n_active: int) -> SqpStep | None:
         """One control step's SQP from the warm start ``U``; ``None`` when the very first QP fails.
 
         Parameters
@@ -186,8 +211,7 @@ class TrustRegionSqp:
 
         Returns
         -------
-        tuple of (Plan, int, bool) or None
-            The applied plan, the iterations used and whether the last accepted QP needed an ECBF slack.
+        SqpStep or None
         """
         n, nu = self.n, self.nu
         plan, lin, ctx = self._linearize(x0, U, ref, yaw_half, arena, slots, n_active)
@@ -203,7 +227,7 @@ class TrustRegionSqp:
             d = z[:nu]
             U_new = np.clip(U + d.reshape(n, 4), self._umin, self._umax)
             X_new = plan.X + (lin.S @ d).reshape(n, 13)
-            return dataclasses.replace(plan, U=U_new, X=X_new), 1, False
+            return SqpStep(U_new, X_new, plan.G, 1, False)
         iterations = 0
         relaxed = False
         # The trust radius carries over from the previous control step: it is the last one the model earned.
@@ -241,7 +265,7 @@ class TrustRegionSqp:
             # when the barriers are feasible): the linearization held. Otherwise iterate from the new plan.
             if plan.ecbf_violation <= float(np.sum(slack)) * (1.0 + PROMISE_SLACK) + ECBF_TOLERANCE:
                 break
-        return plan, iterations, relaxed
+        return SqpStep(plan.U, plan.X, plan.G, iterations, relaxed)
 
     def _corrected_step(self, plan: Plan, lin: Linearization, ctx: _Context,
                         qp: tuple[Array, Array, Array, Array, Array], z: Array,

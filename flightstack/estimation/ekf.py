@@ -27,16 +27,17 @@ Two process models, switched automatically (and logged):
 
 Measurements: mocap position (``H`` = identity on ``dp``) and attitude, whose residual is the rotation vector
 ``log(q^* ⊗ q_mocap)`` (identity on ``dtheta``). Each of the two innovations must pass a chi-square gate
-(``gate_probability``, 3 degrees of freedom each, on ``H P H^T + R``); a rejected sample is counted ``gated``. If
-every sample is gated for ``reinit_after_s``, two cases differ. When mocap was being fused up to the first gated
-sample (within ``dropout_after_s``), the IMU drives the filter and mocap itself jumped: the first gated sample lies
-``wrong_pose_jump_m`` or more from the last fused one (a body does not move that far in a frame or two), mocap is
-wrong (a mislabelled or swapped rigid body), the re-initialization is refused (counted ``reinit_refused``, logged as
-an error) and the estimate ages into ``"dropout"`` and ``"lost"`` while the samples stay gated; the true pose, when
-it comes back, passes the gate again. Otherwise (after a dropout, without IMU, or a mocap track that runs on from
-the last fused sample while the estimate left it: the filter's own drift at a touchdown or in a hard manoeuvre,
-however far it went) the filter re-initializes from mocap (velocity from the last two gated samples) and logs a
-warning.
+(``gate_probability``, 3 degrees of freedom each, on ``H P H^T + R``), unless it is within ``gate_floor_m`` /
+``gate_floor_rad`` (centimetres are the filter's own model error, not an outlier); a rejected sample is counted
+``gated``. If every sample is gated for ``reinit_after_s``, two cases differ. When mocap was being fused up to the
+first gated sample (within ``dropout_after_s``), the IMU drives the filter and mocap itself jumped: the first gated
+sample lies ``wrong_pose_jump_m`` or more from the last fused one (a body does not move that far in a frame or two),
+mocap is wrong (a mislabelled or swapped rigid body), the re-initialization is refused (counted ``reinit_refused``,
+logged as an error) and the estimate ages into ``"dropout"`` and ``"lost"`` while the samples stay gated; the true
+pose, when it comes back, passes the gate again. Otherwise (after a dropout, without IMU, or a mocap track that runs
+on from the last fused sample while the estimate left it: the filter's own drift at a touchdown or in a hard
+manoeuvre, however far it went) the filter re-initializes from mocap (velocity from the last two gated samples) and
+logs a warning.
 
 Latency: the filter keeps ``history_s`` of events (IMU samples and fused mocap samples), each with the filter state
 after it. A mocap sample is fused at its capture time: the state of the last event before the capture is restored,
@@ -117,6 +118,11 @@ class EstimatorConfig:
         Measurement noise (1-sigma per axis) of mocap position (m) and attitude (rad).
     gate_probability : float
         Chi-square gate probability of each 3-DOF innovation, in (0, 1).
+    gate_floor_m, gate_floor_rad : float
+        Position (m) and attitude (rad) innovations no larger than these pass the gate whatever its chi-square
+        value: a mocap error that small cannot be told from the filter's own model error (a 50 Hz IMU sample spreads
+        a touchdown's velocity change over its neighbours, leaving centimetres the covariance does not admit), and
+        gating it would leave the filter disagreeing with mocap until it re-initializes.
     reinit_after_s : float
         Re-initialize from mocap when every sample is gated for this long, s (refused when the jump follows fused
         samples and the IMU did not feel it: see the module notes).
@@ -154,6 +160,8 @@ class EstimatorConfig:
     mocap_pos_std_m: float = 0.002
     mocap_att_std_rad: float = 0.006
     gate_probability: float = 0.999999
+    gate_floor_m: float = 0.05
+    gate_floor_rad: float = 0.05
     reinit_after_s: float = 0.3
     wrong_pose_jump_m: float = 0.3
     init_samples: int = 5
@@ -705,4 +713,7 @@ class Estimator:
         """The mocap update of ``node`` (generated C, :func:`flightstack.estimation.ekf_steps.mocap_update`): the
         corrected node, the innovation (6,) and whether it passes the chi-square gate on position and attitude."""
         x, cov, residual, d2_pos, d2_att = mocap_update(node.x, node.cov, pos, q, self._r_diag)
-        return node.replace(x=x, cov=cov), residual, d2_pos <= self._gate and d2_att <= self._gate
+        cfg = self.config
+        pos_passes = d2_pos <= self._gate or float(np.linalg.norm(residual[0:3])) <= cfg.gate_floor_m
+        att_passes = d2_att <= self._gate or float(np.linalg.norm(residual[3:6])) <= cfg.gate_floor_rad
+        return node.replace(x=x, cov=cov), residual, pos_passes and att_passes

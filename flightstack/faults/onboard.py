@@ -21,7 +21,6 @@ from collections import Counter
 from collections.abc import Sequence
 from typing import Any
 
-import daqp
 import numpy as np
 
 from flightstack.control.nmpc import EcbfNmpc
@@ -60,6 +59,7 @@ class OnboardFaults:
         #: Injected control steps, ``fault_<kind>_steps`` (the onboard process reports them with its own).
         self.counters: Counter[str] = Counter()
         self._steps: list[int] = [0] * len(self.faults)
+        self._working_qp_solver: Any = None  # the solver a qp-fail step replaced, put back after it
 
     def _on(self, kind: str, t_mission_s: float | None) -> bool:
         """Whether a fault of ``kind`` acts in this control step (counts and logs it)."""
@@ -82,5 +82,11 @@ class OnboardFaults:
         return dataclasses.replace(estimate, state=np.full_like(estimate.state, np.nan))
 
     def arm_controller(self, nmpc: EcbfNmpc, t_mission_s: float | None) -> None:
-        """Before the control step: make every QP of this step fail during ``qp-fail`` (and work otherwise)."""
-        nmpc.sqp.qp_solver = _failing_qp_solver if self._on("qp-fail", t_mission_s) else daqp.solve
+        """Before the control step: make every QP of this step fail during ``qp-fail``, and put the controller's own
+        QP solver back after it."""
+        failing = self._on("qp-fail", t_mission_s)
+        if failing and nmpc.sqp.qp_solver is not _failing_qp_solver:
+            self._working_qp_solver = nmpc.sqp.qp_solver
+            nmpc.sqp.qp_solver = _failing_qp_solver
+        elif not failing and self._working_qp_solver is not None:
+            nmpc.sqp.qp_solver, self._working_qp_solver = self._working_qp_solver, None
