@@ -74,7 +74,8 @@ def summarise(rows: Iterable[Mapping[str, Any]]) -> list[dict[str, Any]]:
         Sorted by N, N_o and detection setting (paper order). Keys: ``n_vehicles``, ``n_obstacles``,
         ``detection``, ``detection_range_quad_m``, ``detection_range_obstacle_m`` (``None``: unlimited), ``runs``
         (ok rows), ``errors``, ``violations``, ``violations_quad``, ``violations_obstacle``, ``collisions``,
-        ``runs_with_violations``, ``goal_reach_pct`` (vehicles at their goal, % of all vehicles of the ok runs),
+        ``runs_with_violations``, ``min_margin_m`` (the smallest distance minus required distance of any pair in
+        any ok run, m), ``goal_reach_pct`` (vehicles at their goal, % of all vehicles of the ok runs),
         ``median_time_to_goal_s`` (over the vehicles that reached their goal), ``infeasible_steps``,
         ``infeasible_pct`` (of all control steps), ``solve_ms_median`` and ``solve_ms_p95`` (medians over the runs
         of each run's median and 95th percentile), ``solve_ms_max``, ``sim_s`` and ``wall_s`` (sums).
@@ -102,6 +103,7 @@ def summarise(rows: Iterable[Mapping[str, Any]]) -> list[dict[str, Any]]:
             "violations_obstacle": sum(r["violations_obstacle"] for r in ok),
             "collisions": sum(r["collisions"] for r in ok),
             "runs_with_violations": sum(r["violations"] > 0 for r in ok),
+            "min_margin_m": min((r["min_margin_m"] for r in ok if r.get("min_margin_m") is not None), default=None),
             "goal_reach_pct": (100.0 * sum(r["goals_reached"] for r in ok) / (n * len(ok))) if ok else None,
             "median_time_to_goal_s": _median(times),
             "infeasible_steps": infeasible,
@@ -117,8 +119,9 @@ def summarise(rows: Iterable[Mapping[str, Any]]) -> list[dict[str, Any]]:
 
 _SUMMARY_COLUMNS = ("n_vehicles", "n_obstacles", "detection", "detection_range_quad_m", "detection_range_obstacle_m",
                     "runs", "errors", "violations", "violations_quad", "violations_obstacle", "collisions",
-                    "runs_with_violations", "goal_reach_pct", "median_time_to_goal_s", "infeasible_steps",
-                    "infeasible_pct", "solve_ms_median", "solve_ms_p95", "solve_ms_max", "sim_s", "wall_s")
+                    "runs_with_violations", "min_margin_m", "goal_reach_pct", "median_time_to_goal_s",
+                    "infeasible_steps", "infeasible_pct", "solve_ms_median", "solve_ms_p95", "solve_ms_max", "sim_s",
+                    "wall_s")
 
 
 def _cell(value: Any, digits: int = 3) -> str:

@@ -108,16 +108,20 @@ def comparison_checks(base: Sequence[Group], feature: Sequence[Group]) -> list[d
     return checks
 
 
+def _fmt(value: float | None, digits: int = 3) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
+
+
 def _fmt_pct(value: float | None) -> str:
-    return "-" if value is None else f"{value:.1f} %"
+    return "-" if value is None else f"{_fmt(value, 1)} %"
 
 
 def _table(base: Sequence[Group], feature: Sequence[Group]) -> list[str]:
     key = lambda g: (g["n_vehicles"], g["n_obstacles"], g["detection"])  # noqa: E731
     f_by = {key(g): g for g in feature}
     order = {d: i for i, d in enumerate(detection_order(g["detection"] for g in base))}
-    lines = ["| N | N_o | detection | runs | violations | collisions | goal reach | infeasible steps |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = ["| N | N_o | detection | runs | violations | collisions | goal reach | infeasible steps | closest margin "
+             "(m) |", "|---|---|---|---|---|---|---|---|---|"]
     for b in sorted(base, key=lambda g: (g["n_vehicles"], g["n_obstacles"], order[g["detection"]])):
         f = f_by.get(key(b))
         if f is None:
@@ -125,7 +129,8 @@ def _table(base: Sequence[Group], feature: Sequence[Group]) -> list[str]:
         lines.append(f"| {b['n_vehicles']} | {b['n_obstacles']} | {b['detection']} | {b['runs']} | "
                      f"{b['violations']} -> {f['violations']} | {b['collisions']} -> {f['collisions']} | "
                      f"{_fmt_pct(b['goal_reach_pct'])} -> {_fmt_pct(f['goal_reach_pct'])} | "
-                     f"{b['infeasible_steps']} -> {f['infeasible_steps']} |")
+                     f"{b['infeasible_steps']} -> {f['infeasible_steps']} | "
+                     f"{_fmt(b.get('min_margin_m'))} -> {_fmt(f.get('min_margin_m'))} |")
     return lines
 
 
