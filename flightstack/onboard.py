@@ -160,7 +160,7 @@ class OnboardConfig:
         Body-rate setpoint taken this far ahead on the NMPC's plan, s. PX4's rate loop lags the plan, and the
         measurement is 10-20 ms old: taken at the plan's start (0 s) the setpoint never tilts the vehicle, at
         10 ms the loop oscillates, from 30 ms on it tracks within 2 cm even with 20 ms of state delay (measured
-        in ``tests/test_bridge.py::test_rate_setpoints_fly_the_nmpc_plan_through_the_emulated_rate_loop``).
+        in ``tests/bridge/test_bridge.py::test_rate_setpoints_fly_the_nmpc_plan_through_the_emulated_rate_loop``).
     vision_rate_hz : float
         Largest rate at which mocap poses are forwarded to PX4, Hz.
     imu_rate_hz : float

@@ -23,9 +23,9 @@ set -euo pipefail
 ROOT=${1:-/tmp/arm64root}
 OUT=${2:-${ROOT%/}-check-$(date +%Y%m%d-%H%M%S)}
 STAGES=${STAGES:-host root install bench sim test}
-TESTS=${TESTS:-tests/test_config.py tests/test_frames.py tests/test_model.py tests/test_reference.py \
-tests/test_bounds.py tests/test_nmpc.py tests/test_estimation.py tests/test_signing.py tests/test_neighbours.py \
-tests/test_sim.py}
+TESTS=${TESTS:-tests/config/test_config.py tests/test_frames.py tests/model/test_model.py \
+tests/control/test_reference.py tests/test_bounds.py tests/control/test_nmpc.py tests/estimation/test_estimation.py \
+tests/comms/test_signing.py tests/comms/test_neighbours.py tests/sim/test_sim.py}
 BENCH_STEPS=${BENCH_STEPS:-200}
 SIM_MISSION=${SIM_MISSION:-missions/two_swap.yaml}
 REF=${REF:-HEAD}

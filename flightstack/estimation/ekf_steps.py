@@ -14,7 +14,7 @@ operations. Here each is one CasADi expression, compiled once and cached like th
 
 The conventions are the estimator's: nominal state ``[p, v, q, aux1, aux2]`` (16), error state ``[dp, dv, dtheta,
 daux1, daux2]`` (15) with the attitude error a body-frame rotation, IMU input FLU ``[specific force, rates]``.
-``tests/test_estimation.py`` holds both against filterpy's ``predict`` and ``update`` on the same matrices.
+``tests/estimation/test_estimation.py`` holds both against filterpy's ``predict`` and ``update`` on the same matrices.
 """
 
 from __future__ import annotations

@@ -36,7 +36,7 @@ from flightstack.emulator.testing import free_udp_port, running_emulator
 from flightstack.lab.preflight import CHECKS, PreflightReport, cpu_check, cpu_headroom, format_report, run_preflight
 from flightstack.lab.site import SiteConfig, neighbour_spec, site_from_dict
 
-MISSIONS = Path(__file__).resolve().parents[1] / "missions"
+MISSIONS = Path(__file__).resolve().parents[2] / "missions"
 KEY = bytes(range(1, 33))
 OTHER_KEY = bytes(range(2, 34))
 WINDOW_S = 1.5

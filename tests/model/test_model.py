@@ -14,7 +14,7 @@ from flightstack.model import quadrotor
 from flightstack.model.flatness import attitude_and_thrust
 from flightstack.model.quadrotor import GRAVITY_M_S2, QuadrotorPlant, allocation_matrix, hover_state, numpy_xdot
 
-VEHICLE = load_vehicle(Path(__file__).resolve().parents[1] / "vehicles" / "voxl2_quad.yaml")
+VEHICLE = load_vehicle(Path(__file__).resolve().parents[2] / "vehicles" / "voxl2_quad.yaml")
 
 
 def test_hover_thrust_balances_gravity() -> None:

@@ -31,7 +31,7 @@ from flightstack.emulator.params import ParameterStore, default_param_specs
 from flightstack.emulator.testing import running_emulator
 from flightstack.model.quadrotor import hover_state
 
-VEHICLE_FILE = Path(__file__).resolve().parents[1] / "vehicles" / "voxl2_quad.yaml"
+VEHICLE_FILE = Path(__file__).resolve().parents[2] / "vehicles" / "voxl2_quad.yaml"
 T_MAX = 6.13
 
 

@@ -29,7 +29,7 @@ from flightstack.emulator.emulator import line_mission  # noqa: E402
 from flightstack.model.quadrotor import MOTOR_XY_UNIT, MOTOR_YAW_SIGN, allocation_matrix, hover_thrust_n  # noqa: E402
 from flightstack.sim.world import World  # noqa: E402
 
-VEHICLE = load_vehicle(Path(__file__).resolve().parents[1] / "vehicles" / "voxl2_quad.yaml")
+VEHICLE = load_vehicle(Path(__file__).resolve().parents[2] / "vehicles" / "voxl2_quad.yaml")
 K_ETA = 1.0e-5  # rotorpy thrust coefficient, N/(rad/s)^2 (any value: thrusts are what we command)
 OURS_TO_ROTORPY = np.array([1, 3, 0, 2])  # rotorpy index of our motor k
 ROTORPY_DIRECTIONS = np.array([1.0, -1.0, 1.0, -1.0])

@@ -35,7 +35,7 @@ from flightstack.emulator.physics import (
 from flightstack.model.motors import output_from_rel_thrust, rel_thrust_from_output
 from flightstack.model.quadrotor import QuadrotorPlant, hover_state
 
-VEHICLE = load_vehicle(Path(__file__).resolve().parents[1] / "vehicles" / "voxl2_quad.yaml")
+VEHICLE = load_vehicle(Path(__file__).resolve().parents[2] / "vehicles" / "voxl2_quad.yaml")
 
 
 class Rig:

@@ -25,7 +25,7 @@ from flightstack.emulator.emulator import EmulatorConfig, line_mission
 from flightstack.emulator.mocap import MocapConfig
 from flightstack.emulator.testing import running_emulator
 
-VEHICLE_FILE = Path(__file__).resolve().parents[1] / "vehicles" / "voxl2_quad.yaml"
+VEHICLE_FILE = Path(__file__).resolve().parents[2] / "vehicles" / "voxl2_quad.yaml"
 MAV = mavutil.mavlink
 HOLD_MODE = px4_custom_mode(4, 3)
 OFFBOARD_MODE = px4_custom_mode(6)

@@ -40,7 +40,7 @@ from flightstack.lab.site import onboard_argv, site_from_dict
 from flightstack.mission import make_controller
 from flightstack.onboard import OnboardConfig
 
-VEHICLE = load_vehicle(Path(__file__).resolve().parents[1] / "vehicles" / "voxl2_quad.yaml")
+VEHICLE = load_vehicle(Path(__file__).resolve().parents[2] / "vehicles" / "voxl2_quad.yaml")
 N = 3
 HOVER_M = 1.0
 # Short climbs; no auto-disarm of the vehicle armed on the ground while the test looks at it.
@@ -48,7 +48,7 @@ EMULATOR = EmulatorConfig(param_overrides={"MIS_TAKEOFF_ALT": HOVER_M, "COM_DISA
 WAIT_S = 30.0
 KEY = bytes(range(32))
 OTHER_KEY = bytes(range(1, 33))
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _until(what: str, condition: Callable[[], bool], poll: Callable[[], None], timeout_s: float = WAIT_S) -> None:

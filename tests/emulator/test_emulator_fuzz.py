@@ -19,7 +19,7 @@ from hypothesis import strategies as st
 from flightstack.comms.mavlink import MavlinkCodec, mav
 from flightstack.emulator.testing import free_udp_port
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
+REPO_ROOT = Path(__file__).resolve().parents[2]
 CLIENT = MavlinkCodec(245, 190)
 FLOATS = st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=32), st.sampled_from([0.0, 1.0, 21196.0]))
 

@@ -31,7 +31,7 @@ from flightstack.config import (
     write_mission,
 )
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 MISSIONS = REPO / "missions"
 DEFAULT_VEHICLE = REPO / "vehicles" / "voxl2_quad.yaml"
 #: name -> number of vehicles

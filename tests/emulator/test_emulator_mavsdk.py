@@ -30,7 +30,7 @@ from flightstack.emulator.autopilot import MODE_HOLD, MODE_OFFBOARD  # noqa: E40
 from flightstack.emulator.emulator import line_mission  # noqa: E402
 from flightstack.emulator.testing import running_emulator  # noqa: E402
 
-VEHICLE_FILE = Path(__file__).resolve().parents[1] / "vehicles" / "voxl2_quad.yaml"
+VEHICLE_FILE = Path(__file__).resolve().parents[2] / "vehicles" / "voxl2_quad.yaml"
 HOVER_PLUS_THRUST = 0.6  # collective above the vehicle's hover value (0.40): it climbs at about 4.9 m/s^2
 
 

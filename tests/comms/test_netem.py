@@ -25,7 +25,7 @@ from flightstack.comms.netem import (
 from flightstack.config import ConfigError
 from flightstack.emulator.testing import free_udp_port
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
+REPO_ROOT = Path(__file__).resolve().parents[2]
 HOST = "127.0.0.1"
 GUARD_S = 10.0  # how long to wait for datagrams that must arrive (a guard against a hang, not a timing check)
 

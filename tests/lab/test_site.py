@@ -20,7 +20,7 @@ from flightstack.lab.site import (
 )
 from flightstack.onboard import OnboardConfig
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 EXAMPLE = ROOT / "sites" / "example_lab.yaml"
 
 BASE = {

@@ -16,7 +16,7 @@ from flightstack.control.reference import MinimumJerkReference
 from flightstack.model import quadrotor
 from flightstack.model.quadrotor import QuadrotorPlant, hover_state, numpy_xdot
 
-VEHICLE = load_vehicle(Path(__file__).resolve().parents[1] / "vehicles" / "voxl2_quad.yaml")
+VEHICLE = load_vehicle(Path(__file__).resolve().parents[2] / "vehicles" / "voxl2_quad.yaml")
 CONTROLLER = ControllerConfig(detection_range_quad_m=4.0, detection_range_obstacle_m=2.5)
 
 

@@ -30,7 +30,7 @@ from flightstack.faults.scenarios import SCENARIOS, run_scenario, select, write_
 from flightstack.faults.spec import KINDS, FaultSpec, check_faults, parse_faults
 from flightstack.fly import FlyConfig, fly
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 PASS_MISSION = ROOT / "missions" / "faults_pass.yaml"
 HOST = "127.0.0.1"
 

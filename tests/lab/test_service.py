@@ -18,7 +18,7 @@ from flightstack.config import ConfigError, load_mission
 from flightstack.lab.service import install_commands, onboard_unit, unit_name
 from flightstack.lab.site import load_site
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SITE = ROOT / "sites" / "example_lab.yaml"
 
 

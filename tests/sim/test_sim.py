@@ -18,7 +18,7 @@ from flightstack.records import VEHICLE_COLUMNS
 from flightstack.sim.metrics import EVENT_COLLISION, EVENT_VIOLATION, GoalMonitor, SafetyMonitor
 from flightstack.sim.world import PAIR_KIND_OBSTACLE, PAIR_KIND_QUAD, World
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 TWO_SWAP = REPO / "missions" / "two_swap.yaml"
 RUN_FILES = ("summary.json", "vehicle_0.csv", "vehicle_1.csv", "ground_truth.csv", "distances.csv",
              "distances.png", "paths.png")

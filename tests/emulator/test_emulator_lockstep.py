@@ -15,7 +15,7 @@ from flightstack.emulator.testing import free_udp_port
 from flightstack.emulator.vehicle import API_LINK_RATES_HZ
 
 HOST = "127.0.0.1"
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _mission(path: Path, rate_hz: float = 100.0) -> Path:

@@ -17,7 +17,7 @@ from flightstack.config import load_mission, mission_from_dict
 from flightstack.sim.replay import ReplayError, load_run, write_replay
 from flightstack.sim.run import run_simulation
 
-MISSIONS = Path(__file__).resolve().parents[1] / "missions"
+MISSIONS = Path(__file__).resolve().parents[2] / "missions"
 
 
 def red_pixels(path: Path) -> list[int]:

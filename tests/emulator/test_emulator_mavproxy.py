@@ -18,7 +18,7 @@ from flightstack.emulator.testing import free_udp_port
 pytest.importorskip("MAVProxy")
 
 HOST = "127.0.0.1"
-VEHICLE = load_vehicle(Path(__file__).resolve().parents[1] / "vehicles" / "voxl2_quad.yaml")
+VEHICLE = load_vehicle(Path(__file__).resolve().parents[2] / "vehicles" / "voxl2_quad.yaml")
 
 
 def _mavproxy() -> list[str]:
