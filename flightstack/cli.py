@@ -634,7 +634,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--grid", choices=("paper", "smoke"), default="paper",
                    help="paper: 3 x 4 setups x 4 detection settings x 10 seeds (480 runs); smoke: 4 short runs")
     p.add_argument("--workers", type=int, default=None,
-                   help="parallel workers (default 2; 1 with --through fly, whose every run is several processes)")
+                   help="parallel workers (default 2; --through fly flies one run at a time)")
     p.add_argument("--through", choices=("sim", "fly"), default="sim",
                    help="sim: the in-process simulator; fly: every run through flightstack fly --lockstep (the "
                         "emulator and one onboard process per vehicle over MAVLink), to compare the two paths on "

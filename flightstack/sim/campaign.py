@@ -128,7 +128,7 @@ def run_campaign(grid: CampaignGrid, out_dir: str | os.PathLike[str], *, workers
         Level of the ``flightstack`` loggers in the workers.
     through : str
         ``sim`` (the in-process simulator) or ``fly`` (``flightstack fly --lockstep``: the emulator and one onboard
-        process per vehicle; each worker runs one flight at a time).
+        process per vehicle, one flight at a time: local executor, one worker).
 
     Returns
     -------
@@ -139,11 +139,16 @@ def run_campaign(grid: CampaignGrid, out_dir: str | os.PathLike[str], *, workers
     ------
     CampaignError
         If ``out_dir`` has rows and ``resume`` is false, or its ``campaign.json`` is for another grid, other
-        overrides or the other path, or on an unknown executor or path.
+        overrides or the other path, on an unknown executor or path, or for parallel runs through ``fly``.
     ConfigError
         On invalid overrides.
     """
     check_executor(executor, workers, scheduler)
+    if through == "fly" and (workers > 1 or executor != "local"):
+        # Each flight's orchestrator takes the first free block of UDP ports when it starts; flights started side
+        # by side on one machine would take the same block.
+        raise CampaignError("--through fly flies one run at a time on this machine: use the local executor with "
+                            f"--workers 1 (got {executor} with {workers})")
     overrides = dict(overrides or {})
     out = Path(out_dir)
     runs_path = out / RUNS_FILE

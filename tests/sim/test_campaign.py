@@ -428,4 +428,7 @@ def test_a_campaign_run_flies_through_the_hil_path_and_compares_with_the_simulat
 
     with pytest.raises(campaign_runs.CampaignError, match="through"):  # one folder, one path
         cmp.run_campaign(HIL, fly_dir, progress=False, resume=True)
+    with pytest.raises(campaign_runs.CampaignError, match="one run at a time"):  # flights would share UDP ports
+        cmp.run_campaign(HIL, tmp_path / "parallel", workers=2, progress=False, through="fly")
+    assert not (tmp_path / "parallel").exists()
     assert cmp.default_campaign_dir("smoke", through="fly") == Path("runs") / "campaign-smoke-fly"
