@@ -217,13 +217,18 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
             grid = GRIDS[args.grid]
             if args.max_time is not None:
                 grid = dataclasses.replace(grid, max_time_s=args.max_time)
-            if args.detection:
-                unknown = sorted(set(args.detection) - set(grid.detections))
+            for flag, name in (("--vehicles", "vehicle_counts"), ("--obstacles", "obstacle_counts"),
+                               ("--detection", "detections")):
+                chosen = getattr(args, name)
+                if not chosen:
+                    continue
+                values = getattr(grid, name)
+                unknown = sorted({str(value) for value in chosen} - {str(value) for value in values})
                 if unknown:
-                    print(f"flightstack campaign: --detection {', '.join(unknown)} is not a setting of the "
-                          f"{grid.name} grid ({', '.join(grid.detections)})", file=sys.stderr)
+                    print(f"flightstack campaign: {flag} {', '.join(unknown)} is not in the {grid.name} grid "
+                          f"({', '.join(str(value) for value in values)})", file=sys.stderr)
                     return 2
-                grid = dataclasses.replace(grid, detections=tuple(d for d in grid.detections if d in args.detection))
+                grid = dataclasses.replace(grid, **{name: tuple(value for value in values if value in chosen)})
             report = run_campaign(grid, out, workers=workers, executor=args.executor,
                                   scheduler=args.scheduler, resume=args.resume, overrides=overrides,
                                   keep_runs=args.keep_runs, progress=not args.no_progress,
@@ -480,14 +485,8 @@ def _cmd_faults(args: argparse.Namespace) -> int:
     return 0 if all(r["passed"] for r in results) else 1
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The ``flightstack`` argument parser with all subcommands."""
-    from flightstack.comms import mavlink as ports
-
-    parser = argparse.ArgumentParser(prog="flightstack", description=__doc__.splitlines()[0])
-    parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-v info, -vv debug)")
-    sub = parser.add_subparsers(dest="command", required=True)
-
+def _add_bounds(sub: argparse._SubParsersAction) -> None:
+    """The ``bounds`` subcommand's arguments."""
     p = sub.add_parser("bounds", help="minimum detection ranges of the paper's Propositions 1 and 2")
     p.add_argument("--alpha1", type=float, default=36.0, help="ECBF gain alpha1 (1/s^2)")
     p.add_argument("--alpha2", type=float, default=22.0, help="ECBF gain alpha2 (1/s)")
@@ -502,6 +501,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd_bounds)
 
+
+def _add_sim(sub: argparse._SubParsersAction) -> None:
+    """The ``sim`` subcommand's arguments."""
     p = sub.add_parser("sim", help="in-process team simulation of a mission on simulated time")
     p.add_argument("mission", type=Path, help="mission YAML file")
     p.add_argument("--out", type=Path, default=None, help="run folder (default runs/sim-<mission>-<time>)")
@@ -510,6 +512,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_sim)
 
+
+def _add_bench(sub: argparse._SubParsersAction) -> None:
+    """The ``bench`` subcommand's arguments."""
     p = sub.add_parser("bench", help="benchmarks")
     bench_sub = p.add_subparsers(dest="bench", required=True)
     b = bench_sub.add_parser("nmpc", help="closed-loop NMPC step time with 0, 3, 10 and 30 active constraints")
@@ -542,6 +547,11 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--seed", type=int, default=0, help="emulator noise seed")
     b.add_argument("--json", action="store_true", help="print one JSON object")
     b.set_defaults(func=_cmd_bench_hil)
+
+
+def _add_emulate(sub: argparse._SubParsersAction) -> None:
+    """The ``emulate`` subcommand's arguments."""
+    from flightstack.comms import mavlink as ports
 
     p = sub.add_parser("emulate", help="PX4-like MAVLink emulator hosting every vehicle of a mission in real time")
     p.add_argument("mission", type=Path, nargs="?", default=None, help="mission YAML file (or use --count)")
@@ -577,6 +587,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=None, help="run folder (default runs/emulate-<mission>-<time>)")
     p.set_defaults(func=_cmd_emulate)
 
+
+def _add_onboard(sub: argparse._SubParsersAction) -> None:
+    """The ``onboard`` subcommand's arguments."""
     p = sub.add_parser("onboard", help="one vehicle's flight stack: EKF, neighbour sharing, ECBF-NMPC, PX4 bridge")
     p.add_argument("--mission", type=Path, required=True, help="mission YAML file")
     p.add_argument("--vehicle", type=int, required=True, help="this vehicle's id in the mission")
@@ -610,6 +623,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=None, help="run folder (default runs/onboard-<mission>-vehicle<id>)")
     p.set_defaults(func=_cmd_onboard)
 
+
+def _add_fly(sub: argparse._SubParsersAction) -> None:
+    """The ``fly`` subcommand's arguments."""
     p = sub.add_parser("fly", help="emulator + one onboard process per vehicle, end to end over real sockets")
     p.add_argument("mission", type=Path, help="mission YAML file")
     p.add_argument("--out", type=Path, default=None, help="run folder (default runs/fly-<mission>-<time>)")
@@ -629,6 +645,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--onboard-arg", action="append", default=[], help="extra argument for every onboard process")
     p.set_defaults(func=_cmd_fly)
 
+
+def _add_campaign(sub: argparse._SubParsersAction) -> None:
+    """The ``campaign`` subcommand's arguments."""
     p = sub.add_parser("campaign", help="the paper's simulation campaign (Fig. 3): random scenes over N, N_o and "
                                         "detection ranges, in parallel, resumable")
     p.add_argument("--grid", choices=("paper", "smoke"), default="paper",
@@ -649,12 +668,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="controller override of every run, e.g. deadlock=right_hand (repeatable)")
     p.add_argument("--max-time", type=float, default=None, help="cap each run's simulated time (s)")
-    p.add_argument("--detection", action="append", default=[], metavar="SETTING",
+    p.add_argument("--vehicles", dest="vehicle_counts", type=int, action="append", default=[], metavar="N",
+                   help="run only the setups with N quadrotors (repeatable; default all)")
+    p.add_argument("--obstacles", dest="obstacle_counts", type=int, action="append", default=[], metavar="N_O",
+                   help="run only the setups with N_O obstacles (repeatable; default all)")
+    p.add_argument("--detection", dest="detections", action="append", default=[], metavar="SETTING",
                    help="run only this detection setting of the grid, e.g. bounds (repeatable; default all)")
     p.add_argument("--keep-runs", action="store_true", help="keep each run's folder (CSV files) under --out/runs/")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_campaign)
 
+
+def _add_campaign_compare(sub: argparse._SubParsersAction) -> None:
+    """The ``campaign-compare`` subcommand's arguments."""
     p = sub.add_parser("campaign-compare", help="two campaigns of the same grid side by side (a controller feature "
                                                 "off and on): violations, goal reach, infeasible steps, solve time")
     p.add_argument("baseline", type=Path, help="campaign folder of the baseline (e.g. the paper's controller)")
@@ -664,6 +690,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="steps per constraint count of the side-by-side solve-time benchmark (0: none)")
     p.set_defaults(func=_cmd_campaign_compare)
 
+
+def _add_experiment(sub: argparse._SubParsersAction) -> None:
+    """The ``experiment`` subcommand's arguments."""
     p = sub.add_parser("experiment", help="the paper's experiments")
     experiment_sub = p.add_subparsers(dest="experiment", required=True)
     e = experiment_sub.add_parser("detection-range", help="Fig. 2: smallest violation-free detection range of a "
@@ -682,7 +711,10 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--seed", type=int, default=0, help="the emulator's noise seed")
     e.add_argument("--out", type=Path, default=None, help="output folder (default runs/lab-experiment)")
     e.set_defaults(func=_cmd_experiment_lab)
-    # ------------------------------------------------------------ lab tools (site, relay, preflight, service, replay)
+
+
+def _add_mocap_relay(sub: argparse._SubParsersAction) -> None:
+    """The ``mocap-relay`` subcommand's arguments."""
     p = sub.add_parser("mocap-relay", help="ground PC: read the site's mocap system and send each vehicle its pose "
                                            "(ATT_POS_MOCAP over UDP)")
     p.add_argument("--site", type=Path, required=True, help="site YAML file (sites/*.yaml)")
@@ -693,6 +725,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="JSON summary file (default runs/mocap-relay-<site>-<time>.json)")
     p.set_defaults(func=_cmd_mocap_relay)
 
+
+def _add_preflight(sub: argparse._SubParsersAction) -> None:
+    """The ``preflight`` subcommand's arguments."""
     p = sub.add_parser("preflight", help="check a vehicle's PX4, mocap, vision fusion, neighbour channel, clock and "
                                          "CPU headroom before flying in a site")
     p.add_argument("--site", type=Path, required=True, help="site YAML file")
@@ -704,6 +739,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.set_defaults(func=_cmd_preflight)
 
+
+def _add_install_service(sub: argparse._SubParsersAction) -> None:
+    """The ``install-service`` subcommand's arguments."""
     p = sub.add_parser("install-service", help="write a systemd unit for a vehicle's onboard process (not installed)")
     p.add_argument("--site", type=Path, required=True, help="site YAML file")
     p.add_argument("--vehicle", type=int, required=True, help="the vehicle's id")
@@ -719,6 +757,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-realtime", action="store_true", help="no real-time scheduling (containers)")
     p.set_defaults(func=_cmd_install_service)
 
+
+def _add_replay(sub: argparse._SubParsersAction) -> None:
+    """The ``replay`` subcommand's arguments."""
     p = sub.add_parser("replay", help="animation of a sim or fly run folder (GIF, or MP4 with ffmpeg)")
     p.add_argument("run_dir", type=Path, help="run folder of flightstack sim or flightstack fly")
     p.add_argument("--out", type=Path, default=None, help="FILE.gif or FILE.mp4 (default RUN_DIR/replay.gif)")
@@ -726,6 +767,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--speed", type=float, default=1.0, help="run seconds per animation second")
     p.add_argument("--mission", type=Path, default=None, help="the run's mission file (exact sizes and ranges)")
     p.set_defaults(func=_cmd_replay)
+
+
+def _add_fleet(sub: argparse._SubParsersAction) -> None:
+    """The ``fleet`` subcommand's arguments."""
+    from flightstack.comms import mavlink as ports
 
     p = sub.add_parser("fleet", help="ground PC: live status of every vehicle over its ground-station MAVLink link, "
                                      "start/hold/land/disarm all (q or Ctrl-C lands every vehicle)")
@@ -740,8 +786,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--listen", default=None, help="local address to bind (default: the site's ground address)")
     p.add_argument("--wait", type=float, default=5.0, help="seconds to wait for every vehicle's heartbeat")
     p.set_defaults(func=_cmd_fleet)
-    # ------------------------------------------------------------ end of lab tools
-    # ------------------------------------------------------------ fault injection and fuzzing (netem, fuzz)
+
+
+def _add_netem(sub: argparse._SubParsersAction) -> None:
+    """The ``netem`` subcommand's arguments."""
     p = sub.add_parser("netem", help="UDP relay that loses, delays, duplicates, reorders and corrupts datagrams in "
                                      "both directions (a portable stand-in for the kernel's netem)")
     p.add_argument("--listen", required=True, metavar="HOST:PORT", help="address the clients send to")
@@ -759,6 +807,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stats-every", type=float, default=10.0, metavar="S", help="seconds between counter lines")
     p.set_defaults(func=_cmd_netem)
 
+
+def _add_fuzz(sub: argparse._SubParsersAction) -> None:
+    """The ``fuzz`` subcommand's arguments."""
     p = sub.add_parser("fuzz", help="fuzz every parser of network input (emulator, PX4 link, neighbour channel, "
                                     "mocap) with hypothesis; prints examples and findings per target")
     p.add_argument("--target", default="all", metavar="NAME|all",
@@ -767,7 +818,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="total fuzzing time, shared equally by the targets")
     p.add_argument("--seed", type=int, default=0, help="first hypothesis seed (each run of 50 examples takes the next)")
     p.set_defaults(func=_cmd_fuzz)
-    # ------------------------------------------------------------ end of fault injection and fuzzing
+
+
+def _add_faults(sub: argparse._SubParsersAction) -> None:
+    """The ``faults`` subcommand's arguments."""
     p = sub.add_parser("faults", help="the fault scenarios of docs/reliability.md: one real fly run each, judged on "
                                       "its run folder")
     p.add_argument("--out", type=Path, default=Path("runs") / "faults", help="run folders (default runs/faults)")
@@ -781,6 +835,23 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fly nothing: judge the runs already in --out again with the current checks")
     p.add_argument("--list", action="store_true", help="list the scenarios and exit")
     p.set_defaults(func=_cmd_faults)
+
+
+#: Every subcommand's argument builder, in the order of ``flightstack --help``.
+_SUBCOMMANDS = (
+    _add_bounds, _add_sim, _add_bench, _add_emulate, _add_onboard, _add_fly, _add_campaign, _add_campaign_compare,
+    _add_experiment, _add_mocap_relay, _add_preflight, _add_install_service, _add_replay, _add_fleet, _add_netem,
+    _add_fuzz, _add_faults,
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``flightstack`` argument parser with all subcommands."""
+    parser = argparse.ArgumentParser(prog="flightstack", description=__doc__.splitlines()[0])
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-v info, -vv debug)")
+    sub = parser.add_subparsers(dest="command", required=True)
+    for add in _SUBCOMMANDS:
+        add(sub)
     return parser
 
 

@@ -83,6 +83,37 @@ def _word(text: str, *, specifiers: bool = False) -> str:
     return '"' + text.replace("\\", "\\\\").replace('"', '\\"') + '"'
 
 
+def _exec_command(site: SiteConfig, vehicle_id: int, mission: MissionConfig | None, script: Path,
+                  missions_dir: str | os.PathLike[str] | None) -> tuple[str, str, str]:
+    """The unit's ``flightstack onboard`` command line, its run-folder label and what it flies.
+
+    With a mission the command names its file; without one it names ``MISSIONS/%i.yaml``, the mission of the
+    template's instance. Raises :class:`ConfigError` on a mission without a file or a missing missions folder.
+    """
+    if mission is not None:
+        if mission.source is None:
+            raise ConfigError("the mission must come from a file", key_path="mission")
+        args = onboard_arguments(site, mission, vehicle_id)
+        mission_word = _word(str(Path(mission.source).resolve()))
+        label = _label(mission)
+        what = f"mission {mission.name}"
+    else:
+        folder = Path(missions_dir) if missions_dir is not None else Path(__file__).resolve().parents[2] / "missions"
+        if not folder.is_dir():
+            raise ConfigError("a template unit needs the missions folder", key_path="missions_dir",
+                              value=str(folder), allowed="an existing folder of mission files (--missions-dir)")
+        args = onboard_argv(site, vehicle_id, mission_path="", team_ids=[v.id for v in site.vehicles])
+        mission_word = _word(str(folder.resolve()).replace("%", "%%") + "/%i.yaml", specifiers=True)
+        label = "%i"
+        what = f"the mission named by the instance (flightstack-onboard-v{vehicle_id}@MISSION)"
+    if "--key-file" in args:
+        index = args.index("--key-file") + 1
+        args[index] = str(Path(args[index]).resolve())
+    words = [_word(a) for a in [str(script), *args]]
+    words[1 + args.index("--mission") + 1] = mission_word
+    return " ".join(words), label, what
+
+
 def onboard_unit(site: SiteConfig, vehicle_id: int, mission: MissionConfig | None = None, *,
                  user: str | None = None, flightstack: str | os.PathLike[str] | None = None,
                  runs_dir: str | os.PathLike[str] | None = None, missions_dir: str | os.PathLike[str] | None = None,
@@ -135,28 +166,7 @@ def onboard_unit(site: SiteConfig, vehicle_id: int, mission: MissionConfig | Non
     if runs_dir is not None and not _PLAIN_PATH.fullmatch(runs):
         raise ConfigError("the runs folder must be a plain path (it goes into a shell command)", key_path="runs_dir",
                           value=runs, allowed="letters, digits and _ @ + = : , . / -")
-    if mission is not None:
-        if mission.source is None:
-            raise ConfigError("the mission must come from a file", key_path="mission")
-        args = onboard_arguments(site, mission, vehicle_id)
-        mission_word = _word(str(Path(mission.source).resolve()))
-        label = _label(mission)
-        what = f"mission {mission.name}"
-    else:
-        folder = Path(missions_dir) if missions_dir is not None else Path(__file__).resolve().parents[2] / "missions"
-        if not folder.is_dir():
-            raise ConfigError("a template unit needs the missions folder", key_path="missions_dir",
-                              value=str(folder), allowed="an existing folder of mission files (--missions-dir)")
-        args = onboard_argv(site, vehicle_id, mission_path="", team_ids=[v.id for v in site.vehicles])
-        mission_word = _word(str(folder.resolve()).replace("%", "%%") + "/%i.yaml", specifiers=True)
-        label = "%i"
-        what = f"the mission named by the instance (flightstack-onboard-v{vehicle_id}@MISSION)"
-    if "--key-file" in args:
-        index = args.index("--key-file") + 1
-        args[index] = str(Path(args[index]).resolve())
-    words = [_word(a) for a in [str(script), *args]]
-    words[1 + args.index("--mission") + 1] = mission_word
-    command = " ".join(words)
+    command, label, what = _exec_command(site, vehicle_id, mission, script, missions_dir)
     name = unit_name(vehicle_id, mission)
     out = f"{runs}/onboard-{label}-v{vehicle_id}-$$(date +%%Y%%m%%d-%%H%%M%%S)"
     lines = [

@@ -1,10 +1,10 @@
 """Batch team simulation of a mission on simulated time: one ECBF-NMPC per vehicle, one physics world.
 
 Loop (``flightstack sim MISSION``): at every control tick (``1 / controller.rate_hz``) each vehicle's controller
-computes its motor thrusts from its own state (true, optionally with Gaussian noise) and the true states of every
-other vehicle and obstacle (the paper's relative information through communication; the controller applies its
-detection ranges). All controllers see the same snapshot. Then the world advances one control period with the new
-commands held; a :class:`~flightstack.sim.metrics.SafetyMonitor` sees the pair distances after every physics step.
+computes its motor thrusts from the true states of itself and of every other vehicle and obstacle (the paper's
+relative information through communication; the controller applies its detection ranges). All controllers see the
+same snapshot. Then the world advances one control period with the new commands held; a
+:class:`~flightstack.sim.metrics.SafetyMonitor` sees the pair distances after every physics step.
 
 The run stops at the duration limit, or one second after every vehicle's reference has ended with every vehicle at
 its goal. The run folder gets ``summary.json``, ``vehicle_<id>.csv`` (controller internals at the control rate),
@@ -276,6 +276,57 @@ def _leg_windows(references: Sequence[MinimumJerkReference]) -> list[tuple[float
 # The run
 
 
+@dataclasses.dataclass
+class _StepTally:
+    """What the controllers' steps add up to over a run: statuses, solve times, infeasible and detour steps."""
+
+    statuses: Counter[str] = dataclasses.field(default_factory=Counter)
+    solve_ms: list[float] = dataclasses.field(default_factory=list)
+    infeasible: int = 0
+    detour_steps: int = 0
+
+    def add(self, out: ControlOutput) -> None:
+        self.statuses[out.status] += 1
+        self.solve_ms.append(out.solve_ms)
+        self.infeasible += int(out.infeasible)
+        self.detour_steps += int(out.detour)
+
+
+@dataclasses.dataclass
+class _GoalHold:
+    """Whether the whole team has stood at its goals for :data:`GOAL_HOLD_S` without a break."""
+
+    since_s: float | None = None
+
+    def held(self, t_s: float, all_at_goal: bool) -> bool:
+        """Note the team at ``t_s`` (s); true once it has been at its goals since ``GOAL_HOLD_S`` before."""
+        if not all_at_goal:
+            self.since_s = None
+            return False
+        self.since_s = t_s if self.since_s is None else self.since_s
+        return t_s - self.since_s >= GOAL_HOLD_S - 1e-9
+
+
+def _control_team(t_s: float, states: Array, world: World, controllers: Sequence[Any],
+                  references: Sequence[MinimumJerkReference], rec: _Recorder, tally: _StepTally) -> Array:
+    """Every vehicle's controller step at ``t_s`` on the same snapshot; its record and tally.
+
+    Returns
+    -------
+    ndarray, shape (N, 4)
+        The motor thrusts of every vehicle, N.
+    """
+    thrusts_n = np.empty((world.n_vehicles, 4))
+    for i, (controller, reference) in enumerate(zip(controllers, references, strict=True)):
+        out = controller.step(t_s, states[i], reference, world.others_for(i))
+        thrusts_n[i] = out.thrusts_n
+        ref_pos, ref_vel, _ = reference.sample(t_s)
+        rec.control(i, t_s, states[i], ref_pos[0], ref_vel[0], out)
+        tally.add(out)
+    rec.next_tick()
+    return thrusts_n
+
+
 def run_simulation(
     mission: MissionConfig,
     *,
@@ -285,8 +336,6 @@ def run_simulation(
     progress: bool = True,
     controller_overrides: Mapping[str, Any] | None = None,
     initial_perturbation_m: float = 1e-3,
-    position_noise_m: float = 0.0,
-    velocity_noise_m_s: float = 0.0,
     stop_at_goal: bool = True,
     plots: bool = True,
 ) -> dict[str, Any]:
@@ -299,7 +348,7 @@ def run_simulation(
     out_dir : str or Path, optional
         Run folder, created if needed; default :func:`default_run_dir` (``runs/sim-<name>-<time>``).
     seed : int
-        Seed of the initial perturbations and of the state noise.
+        Seed of the initial perturbations.
     duration_s : float, optional
         Simulated time limit, s; default ``mission.duration_s``.
     progress : bool
@@ -308,9 +357,6 @@ def run_simulation(
         Controller settings to replace, see :func:`apply_controller_overrides`.
     initial_perturbation_m : float
         Each start is moved by this distance (m) in a seeded random direction, so that seeds differ.
-    position_noise_m, velocity_noise_m_s : float
-        Standard deviation of Gaussian noise on each vehicle's own position (m) and velocity (m/s) as its
-        controller sees it (others are seen exactly). Default no noise.
     stop_at_goal : bool
         Stop :data:`GOAL_HOLD_S` after all vehicles are at their goals with their references ended.
     plots : bool
@@ -335,21 +381,20 @@ def run_simulation(
     ConfigError
         On invalid controller overrides.
     ValueError
-        On a non-positive duration or negative noise.
+        On a non-positive duration or a negative perturbation.
     """
     wall_start = time.perf_counter()
     mission = apply_controller_overrides(mission, controller_overrides)
     limit_s = float(mission.duration_s if duration_s is None else duration_s)
     if not (math.isfinite(limit_s) and limit_s > 0.0):
         raise ValueError(f"duration_s must be finite and > 0, got {duration_s!r}")
-    if min(initial_perturbation_m, position_noise_m, velocity_noise_m_s) < 0.0:
-        raise ValueError("initial_perturbation_m and the noise levels must be >= 0")
+    if initial_perturbation_m < 0.0:
+        raise ValueError(f"initial_perturbation_m must be >= 0, got {initial_perturbation_m!r}")
     run_dir = Path(out_dir) if out_dir is not None else default_run_dir(mission)
     run_dir.mkdir(parents=True, exist_ok=True)
 
     rng = np.random.default_rng(seed)
     world = World(mission, initial_states=_initial_states(mission, rng, initial_perturbation_m))
-    noise_rng = np.random.default_rng([seed, 1])
     references = build_references(mission)
     build_start = time.perf_counter()
     controllers = [make_controller(entry, mission) for entry in mission.vehicles]
@@ -367,12 +412,9 @@ def run_simulation(
     rec = _Recorder(n_ticks, world.n_vehicles, world.n_obstacles, len(pairs))
     monitor.update(world.time_s, world.pair_distances())
     world.add_step_listener(monitor.update)
-    statuses: Counter[str] = Counter()
-    solve_ms: list[float] = []
-    infeasible = 0
-    detour_steps = 0
+    tally = _StepTally()
     stop_reason = "duration"
-    all_at_goal_since: float | None = None
+    hold = _GoalHold()
     arena_min, arena_max = np.asarray(mission.arena.min_m), np.asarray(mission.arena.max_m)
     left_arena = np.zeros(world.n_vehicles, dtype=bool)
 
@@ -388,31 +430,11 @@ def run_simulation(
             rec.truth(t, states, world.obstacle_positions(), world.pair_distances())
             goals.update(t, states[:, 0:3])
             left_arena |= ~np.all((states[:, 0:3] >= arena_min) & (states[:, 0:3] <= arena_max), axis=1)
-            if stop_at_goal and goals.all_at_goal:
-                all_at_goal_since = t if all_at_goal_since is None else all_at_goal_since
-                if t - all_at_goal_since >= GOAL_HOLD_S - 1e-9:
-                    stop_reason = "goals reached"
-                    rec.k_truth -= 1  # this row is recorded again as the final state below
-                    break
-            else:
-                all_at_goal_since = None
-            thrusts = np.empty((world.n_vehicles, 4))
-            for i, (controller, reference) in enumerate(zip(controllers, references, strict=True)):
-                measured = states[i].copy()
-                if position_noise_m > 0.0:
-                    measured[0:3] += noise_rng.normal(0.0, position_noise_m, 3)
-                if velocity_noise_m_s > 0.0:
-                    measured[3:6] += noise_rng.normal(0.0, velocity_noise_m_s, 3)
-                out = controller.step(t, measured, reference, world.others_for(i))
-                thrusts[i] = out.thrusts_n
-                ref_pos, ref_vel, _ = reference.sample(t)
-                rec.control(i, t, states[i], ref_pos[0], ref_vel[0], out)
-                statuses[out.status] += 1
-                solve_ms.append(out.solve_ms)
-                infeasible += int(out.infeasible)
-                detour_steps += int(out.detour)
-            rec.next_tick()
-            world.set_commands(thrusts)
+            if stop_at_goal and hold.held(t, goals.all_at_goal):
+                stop_reason = "goals reached"
+                rec.k_truth -= 1  # this row is recorded again as the final state below
+                break
+            world.set_commands(_control_team(t, states, world, controllers, references, rec, tally))
             for _ in range(steps_per_tick):
                 world.step()
             bar.update(1)
@@ -428,8 +450,7 @@ def run_simulation(
         rec.truth(t_end, final_states, world.obstacle_positions(), world.pair_distances())
         goals.update(t_end, final_states[:, 0:3])
         run_summary = _summary(mission, seed=seed, limit_s=limit_s, t_end=t_end, stop_reason=stop_reason,
-                               monitor=monitor, goals=goals, solve_ms=solve_ms, statuses=statuses,
-                               infeasible=infeasible, detour_steps=detour_steps, build_s=build_s, wall_s=wall_s,
+                               monitor=monitor, goals=goals, tally=tally, build_s=build_s, wall_s=wall_s,
                                left_arena=left_arena)
         summary = _write_outputs(run_dir, run_summary, rec, world, pairs)
     if plots:
@@ -440,7 +461,7 @@ def run_simulation(
         "goals %d/%d, solve ms median %s p95 %s, infeasible steps %d -> %s",
         mission.name, seed, t_end, wall_s, summary["realtime_factor"] or 0.0, stop_reason, summary["violations"],
         summary["collisions"], _short(summary["min_margin_m"]), summary["goals_reached"], summary["vehicles"],
-        _short(summary["solve_ms"]["median"]), _short(summary["solve_ms"]["p95"]), infeasible, run_dir)
+        _short(summary["solve_ms"]["median"]), _short(summary["solve_ms"]["p95"]), tally.infeasible, run_dir)
     log.debug("whole run_simulation call %.2f s", time.perf_counter() - wall_start)
     return summary
 
@@ -450,12 +471,11 @@ def _short(value: float | None) -> str:
 
 
 def _summary(mission: MissionConfig, *, seed: int, limit_s: float, t_end: float, stop_reason: str,
-             monitor: SafetyMonitor, goals: GoalMonitor, solve_ms: list[float], statuses: Counter[str],
-             infeasible: int, detour_steps: int, build_s: float, wall_s: float,
+             monitor: SafetyMonitor, goals: GoalMonitor, tally: _StepTally, build_s: float, wall_s: float,
              left_arena: NDArray[np.bool_]) -> RunSummary:
     min_distance = float(np.min(monitor.min_distance_m, initial=math.inf))
     return RunSummary.of_mission(
-        "sim", mission, solve_ms=solve_ms, statuses=statuses, infeasible_steps=infeasible,
+        "sim", mission, solve_ms=tally.solve_ms, statuses=tally.statuses, infeasible_steps=tally.infeasible,
         controller=controller_summary(mission.controller),
         duration_s=round(float(t_end), 9), stop_reason=stop_reason,
         violations=monitor.violations, collisions=monitor.collisions, min_margin_m=_json_number(monitor.min_margin_m),
@@ -467,7 +487,7 @@ def _summary(mission: MissionConfig, *, seed: int, limit_s: float, t_end: float,
         # a simulation's own keys
         seed=int(seed), duration_limit_s=float(limit_s), min_distance_m=_json_number(min_distance),
         left_arena=[entry.id for entry, left in zip(mission.vehicles, left_arena, strict=True) if left],
-        detour_steps=int(detour_steps), events_total=len(monitor.events), build_s=float(build_s),
+        detour_steps=int(tally.detour_steps), events_total=len(monitor.events), build_s=float(build_s),
         realtime_factor=_json_number(t_end / wall_s) if wall_s > 0 else None,
     )
 

@@ -246,13 +246,17 @@ def test_smoke_campaign_with_two_local_workers(smoke_dir):
     assert "### N = 3, N_o = 5" in (smoke_dir / "summary.md").read_text()
 
 
-def test_detection_option_runs_only_those_settings_of_the_grid(tmp_path, capsys):
-    out = tmp_path / "bounds"
-    assert main(["campaign", "--grid", "smoke", "--detection", "bounds", "--out", str(out), "--no-progress"]) == 0
+def test_setup_and_detection_options_run_only_that_cell_of_the_grid(tmp_path, capsys):
+    out = tmp_path / "cell"
+    assert main(["campaign", "--grid", "smoke", "--obstacles", "5", "--detection", "bounds", "--out", str(out),
+                 "--no-progress"]) == 0
     rows = campaign_runs.read_rows(out / "runs.jsonl")
-    assert sorted(r["key"] for r in rows) == sorted(s.key for s in SMOKE.runs() if s.detection == "bounds")
+    assert [r["key"] for r in rows] == [s.key for s in SMOKE.runs() if s.detection == "bounds" and s.n_obstacles == 5]
     assert main(["campaign", "--grid", "smoke", "--detection", "2.0/2.0", "--out", str(tmp_path / "x")]) == 2
-    assert "not a setting of the smoke grid" in capsys.readouterr().err
+    assert "--detection 2.0/2.0 is not in the smoke grid" in capsys.readouterr().err
+    assert main(["campaign", "--grid", "smoke", "--vehicles", "5", "--out", str(tmp_path / "y")]) == 2
+    assert "--vehicles 5 is not in the smoke grid (3)" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
 
 
 def test_report_is_regenerated_from_runs_jsonl(smoke_dir, tmp_path):
