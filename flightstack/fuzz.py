@@ -86,7 +86,7 @@ from flightstack.emulator.testing import free_udp_port
 from flightstack.errors import FlightstackError
 from flightstack.estimation.mocap import UdpMocapSource
 
-__all__ = ["TARGETS", "FuzzReport", "format_reports", "run_target"]
+__all__ = ["TARGETS", "FuzzReport", "format_reports", "garbage_datagrams", "run_target"]
 
 log = logging.getLogger(__name__)
 
@@ -189,7 +189,20 @@ def _mutation(draw: Callable[[SearchStrategy[Any]], Any], valid: Sequence[bytes]
     return bytes(packet)  # "replay": the valid packet as it was
 
 
-def _garbage(valid: Sequence[bytes]) -> SearchStrategy[bytes]:
+def garbage_datagrams(valid: Sequence[bytes]) -> SearchStrategy[bytes]:
+    """Datagrams that must be dropped and counted: random bytes, and ``valid`` MAVLink packets mutated (bits flipped,
+    cut, extended, a wrong length, message id, CRC or magic, glued to parts of others) or replayed, alone or several
+    in one datagram.
+
+    Parameters
+    ----------
+    valid : sequence of bytes
+        Well-formed packets to start from.
+
+    Returns
+    -------
+    hypothesis SearchStrategy of bytes
+    """
     return st.one_of(st.binary(max_size=300), _mutation(valid),
                      st.lists(_mutation(valid), min_size=2, max_size=4).map(b"".join))
 
@@ -329,7 +342,7 @@ class EmulatorHarness(Harness):
             m.timesync_encode(0, 5))]
 
     def examples(self) -> SearchStrategy[list[Input]]:
-        return _examples(_garbage(self._valid), self._hostile)
+        return _examples(garbage_datagrams(self._valid), self._hostile)
 
     def _datagrams(self, item: Input) -> list[tuple[bytes, bool]]:
         """The datagrams of one input, each with whether it is a marker."""
@@ -436,7 +449,7 @@ class Px4Harness(Harness):
         _wait(self.link.fileno(), self._poll, lambda: self.link.rx_bytes >= self._sent_bytes, what)
 
     def examples(self) -> SearchStrategy[list[Input]]:
-        return _examples(_garbage(self._valid), self._hostile)
+        return _examples(garbage_datagrams(self._valid), self._hostile)
 
     def _datagram(self, item: Input) -> bytes:
         if item[0] == "garbage":
@@ -522,7 +535,7 @@ class NeighbourHarness(Harness):
                               vel_enu_m_s=(0.3, 0.0, 0.0), radius_m=0.2)
 
     def examples(self) -> SearchStrategy[list[Input]]:
-        return _examples(_garbage(self._valid), self._hostile)
+        return _examples(garbage_datagrams(self._valid), self._hostile)
 
     def _datagram(self, item: Input, now: float) -> tuple[bytes, int | None]:
         kind = item[0]
@@ -601,7 +614,7 @@ class MocapHarness(Harness):
         return encode_mocap_pose(self.codec, time_usec, (0.5, -0.25, 1.0), (0.9238795, 0.0, 0.0, 0.3826834))
 
     def examples(self) -> SearchStrategy[list[Input]]:
-        return _examples(_garbage(self._valid), self._hostile)
+        return _examples(garbage_datagrams(self._valid), self._hostile)
 
     def _datagram(self, item: Input, markers: set[int]) -> bytes:
         if item[0] == "garbage":

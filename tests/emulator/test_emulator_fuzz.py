@@ -18,6 +18,7 @@ from hypothesis import strategies as st
 
 from flightstack.comms.mavlink import MavlinkCodec, mav
 from flightstack.emulator.testing import free_udp_port
+from flightstack.fuzz import garbage_datagrams
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 CLIENT = MavlinkCodec(245, 190)
@@ -47,29 +48,6 @@ VALID = _valid_packets()
 
 
 @st.composite
-def mutated_packet(draw) -> bytes:
-    packet = bytearray(draw(st.sampled_from(VALID)))
-    kind = draw(st.sampled_from(["flip", "truncate", "extend", "length", "msgid", "concat", "crc"]))
-    if kind == "flip":
-        for _ in range(draw(st.integers(1, 4))):
-            i = draw(st.integers(0, len(packet) - 1))
-            packet[i] ^= draw(st.integers(1, 255))
-    elif kind == "truncate":
-        packet = packet[: draw(st.integers(0, len(packet) - 1))]
-    elif kind == "extend":
-        packet += draw(st.binary(min_size=1, max_size=64))
-    elif kind == "length":
-        packet[1] = draw(st.integers(0, 255))
-    elif kind == "msgid":
-        packet[7:10] = draw(st.binary(min_size=3, max_size=3))
-    elif kind == "concat":
-        packet = packet + bytearray(draw(st.sampled_from(VALID)))[: draw(st.integers(1, 40))] + packet
-    else:
-        packet[-1] ^= 0xFF
-    return bytes(packet)
-
-
-@st.composite
 def hostile_valid_packet(draw) -> bytes:
     """Well-formed packets (correct CRC) with hostile field values: NaN, inf, odd ids and names."""
     m = CLIENT.mav
@@ -92,8 +70,7 @@ def hostile_valid_packet(draw) -> bytes:
     return CLIENT.encode(msg)
 
 
-DATAGRAMS = st.one_of(st.binary(min_size=0, max_size=300), mutated_packet(), hostile_valid_packet(),
-                      st.lists(mutated_packet(), min_size=2, max_size=5).map(b"".join))
+DATAGRAMS = st.one_of(garbage_datagrams(VALID), hostile_valid_packet())
 
 
 def _first_message(sock: socket.socket, wanted, timeout_s: float):
