@@ -816,7 +816,8 @@ class Onboard:
     def summary(self) -> dict[str, Any]:
         """What ``onboard.json`` holds."""
         wall = time.time() - getattr(self, "_wall0_s", time.time())
-        ticks = self.loop_dt_ms.summary()["count"] or 0
+        # Ticks per second of the process's clock (simulated seconds in lockstep); CPU shares are per wall second.
+        intervals_s = sum(self.loop_dt_ms.values) / 1e3 if hasattr(self, "loop_dt_ms") else 0.0
         return {
             "vehicle": self.name,
             "vehicle_id": self.entry.id,
@@ -829,7 +830,7 @@ class Onboard:
             "mission_t0_unix_s": getattr(self, "_mission_t0", None),
             "setpoint_mode": self.config.setpoint_mode,
             "control_rate_hz": self.ctrl_cfg.rate_hz,
-            "achieved_rate_hz": (ticks + 1) / wall if wall > 0 and ticks else None,
+            "achieved_rate_hz": len(self.loop_dt_ms.values) / intervals_s if intervals_s > 0 else None,
             "cpu_share": (time.process_time() - self._cpu0_s) / wall if wall > 0 and hasattr(self, "_cpu0_s")
             else None,
             "cpu_share_by_part": {part: seconds / wall for part, seconds in self.cpu_by_part.seconds.items()}
