@@ -7,8 +7,8 @@ with the others over the signed neighbour channel (a fresh random key per run, i
 
 The orchestrator
 
-1. builds the NMPC once (so the processes load the compiled controller from the cache instead of compiling it
-   three times at once), writes the key, picks free UDP ports;
+1. builds the NMPC and the estimator's steps once (so the processes load the compiled code from the cache instead
+   of compiling it three times at once), writes the key, picks free UDP ports;
 2. starts the emulator, then the onboard processes, each in its own session (a Ctrl-C in the terminal reaches only
    the orchestrator, which stops the children in order) and with a parent-death signal (Linux), so nothing is
    orphaned even if the orchestrator is killed;
@@ -64,6 +64,7 @@ from flightstack.comms.mavlink import (
 )
 from flightstack.config import ConfigError, MissionConfig, load_mission, vehicle_name
 from flightstack.control.reference import MinimumJerkReference
+from flightstack.estimation import ekf_steps
 from flightstack.faults.network import FlyFaults, PortPlan, emulator_faults_args, onboard_faults_args
 from flightstack.faults.spec import LOCKSTEP_KINDS, FaultSpec, check_faults
 from flightstack.mission import make_controller, mission_reference
@@ -246,7 +247,8 @@ def fly(config: FlyConfig) -> dict[str, Any]:
     build_start = time.perf_counter()
     for entry in {e.vehicle.name: e for e in mission.vehicles}.values():
         make_controller(entry, mission)  # warms the compiled-code cache for the children
-    log.info("controller built/loaded in %.1f s", time.perf_counter() - build_start)
+    ekf_steps.load()  # and the estimator's: each child would otherwise compile it too, side by side
+    log.info("controller and estimator built/loaded in %.1f s", time.perf_counter() - build_start)
 
     limit_s = config.time_limit_s if config.time_limit_s is not None else mission.duration_s + 90.0
     wall_limit_s = limit_s * _LOCKSTEP_LIMIT_FACTOR if config.lockstep and config.time_limit_s is None else limit_s

@@ -69,7 +69,9 @@ def test_two_vehicles_pass_each_other_in_rate_mode(tmp_path):
         assert onboard["exit_reason"] == "landed"
         phases = [p["phase"] for p in onboard["phases"]]
         assert phases == ["takeoff", "ready", "mission", "descend", "landing", "landed"]
-        assert onboard["achieved_rate_hz"] > 0 and onboard["latency_ms"]["p99"] is not None and onboard["lockstep"]
+        assert onboard["latency_ms"]["p99"] is not None and onboard["lockstep"]
+        # The loop rate is on the process's clock, world time here: 100 Hz whatever the wall clock did.
+        assert onboard["achieved_rate_hz"] == pytest.approx(100.0, rel=1e-3)
         assert onboard["loop_dt_ms"]["max"] == pytest.approx(10.0, abs=1e-3)  # each tick one period of world time
         assert onboard["neighbour_counters"]["accepted"] > 0
         with (folder / f"vehicle_{k}.csv").open() as stream:

@@ -78,6 +78,7 @@ from scipy.stats import chi2
 from flightstack import frames
 from flightstack.config import ConfigError
 from flightstack.enums import TextEnum
+from flightstack.estimation import ekf_steps
 from flightstack.estimation.ekf_steps import imu_step, mocap_update
 from flightstack.model.quadrotor import GRAVITY_M_S2
 
@@ -311,6 +312,7 @@ class Estimator:
     def __init__(self, config: EstimatorConfig | None = None) -> None:
         self.config = config or EstimatorConfig()
         cfg = self.config
+        ekf_steps.load()  # compiled here, not in the first step of a control loop
         self.counters: Counter[str] = Counter()
         self._gate = float(chi2.ppf(cfg.gate_probability, 3))
         self._r_diag = np.array([cfg.mocap_pos_std_m ** 2] * 3 + [cfg.mocap_att_std_rad ** 2] * 3)

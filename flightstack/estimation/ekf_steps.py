@@ -31,7 +31,7 @@ from flightstack import frames
 from flightstack.control.codegen import build_function, source_digest
 from flightstack.model.quadrotor import GRAVITY_M_S2
 
-__all__ = ["imu_step", "mocap_update"]
+__all__ = ["imu_step", "load", "mocap_update"]
 
 Array = NDArray[np.float64]
 
@@ -138,6 +138,12 @@ def _compiled() -> tuple[Callable[..., list[Array]], Callable[..., list[Array]]]
     update, _ = build_function(_mocap_update_function, key, "fs_ekf_mocap_update",
                                [(16, 1), (_N, _N), (3, 1), (4, 1), (6, 1)], [(16, 1), (_N, _N), (6, 1), (2, 1)])
     return imu, update
+
+
+def load() -> None:
+    """Compile (first use on a machine) or load the generated steps now, so that no estimator step waits for the C
+    compiler: a process calls it before its loop (:class:`~flightstack.estimation.ekf.Estimator` does, when built)."""
+    _compiled()
 
 
 def imu_step(x: Array, cov: Array, u_start: Array, u_end: Array, dt_s: float, q_rate: Array) -> tuple[Array, Array]:

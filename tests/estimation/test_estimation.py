@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import re
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -501,3 +504,13 @@ def test_the_generated_imu_step_and_mocap_update_are_the_kalman_filters():
         s = h @ cov @ h.T + np.diag(r_diag)
         assert d2_pos == pytest.approx(residual[0:3] @ np.linalg.solve(s[0:3, 0:3], residual[0:3]), rel=1e-9)
         assert d2_att == pytest.approx(residual[3:6] @ np.linalg.solve(s[3:6, 3:6], residual[3:6]), rel=1e-9)
+
+
+def test_building_an_estimator_compiles_its_steps_before_any_sample(tmp_path) -> None:
+    """On a machine with an empty cache the generated C is compiled when the estimator is built, not in the first
+    IMU or mocap step of a control loop (there it stalled the loop for seconds)."""
+    code = "from flightstack.estimation.ekf import Estimator; Estimator()"
+    env = {**os.environ, "FLIGHTSTACK_CACHE_DIR": str(tmp_path)}
+    subprocess.run([sys.executable, "-c", code], env=env, check=True, timeout=300)
+    built = sorted(path.name.split("-")[0] for path in tmp_path.iterdir())
+    assert built == ["fs_ekf_imu_step", "fs_ekf_mocap_update"]
