@@ -782,9 +782,9 @@ class Onboard:
     def _log_row(self, now: float, est: Estimate, ref_pos: Array, ref_vel: Array, out: ControlOutput | None,
                  rates: Array, collective: float, motors: Array, loop_dt_ms: float, latency_ms: float) -> None:
         t_mission = (now - self._mission_t0) if self._mission_t0 is not None else math.nan
-        report = self.table.report(now) if self.table is not None else []
-        silent = sum(1 for r in report if r.status is NeighbourStatus.SILENT)
-        hazards = sum(1 for r in report if r.status is NeighbourStatus.HAZARD)
+        statuses = self.table.statuses(now) if self.table is not None else []
+        silent = statuses.count(NeighbourStatus.SILENT)
+        hazards = statuses.count(NeighbourStatus.HAZARD)
         nan4 = (math.nan,) * 4
         row: list[Any] = [t_mission, f"{now:.6f}", self.phase, self.offboard.state, *est.state.tolist(), est.health,
                           est.mocap_age_s, float(np.max(est.pos_std_m)), *ref_pos, *ref_vel,

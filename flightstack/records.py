@@ -63,7 +63,13 @@ def format_row(values: Sequence[Any]) -> list[str]:
     ValueError
         If there are not as many values as columns.
     """
-    return [format_cell(value, integer) for value, integer in zip(values, _IS_INTEGER, strict=True)]
+    row = []
+    for value, integer in zip(values, _IS_INTEGER, strict=True):
+        if type(value) is float and not integer:  # most cells: format_cell's first case, inline
+            row.append(format(value, ".9g") if value - value == 0.0 else "")  # inf - inf and nan - nan are nan
+        else:
+            row.append(format_cell(value, integer))
+    return row
 
 
 def vehicle_row(values: Mapping[str, Any]) -> list[str]:

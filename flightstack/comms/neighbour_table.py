@@ -307,6 +307,11 @@ class NeighbourTable:
                                  is_quadrotor=True, ident=vehicle_name(vid)))
         return out
 
+    def statuses(self, t_s: float) -> list[NeighbourStatus]:
+        """Every neighbour's status at ``t_s``, by vehicle id (the status column of :meth:`report`, without the
+        rest of each report: what the onboard process counts at every tick)."""
+        return [self._view(vid, self._entries[vid], t_s).status for vid in sorted(self._entries)]
+
     def report(self, t_s: float) -> list[NeighbourReport]:
         """Every neighbour's status at ``t_s``, by vehicle id, for logs and the run table."""
         out: list[NeighbourReport] = []

@@ -154,24 +154,27 @@ class PairSet:
         """
         vehicles = np.asarray(vehicle_pos_enu_m, dtype=float)
         obstacles = np.asarray(obstacle_pos_enu_m, dtype=float)
-        if obstacles.shape[-2]:
-            lead = np.broadcast_shapes(vehicles.shape[:-2], obstacles.shape[:-2])
-            points = np.concatenate([np.broadcast_to(vehicles, (*lead, *vehicles.shape[-2:])),
-                                     np.broadcast_to(obstacles, (*lead, *obstacles.shape[-2:]))], axis=-2)
-        else:
-            points = vehicles
-        second = self._second_rows.get(vehicles.shape[-2])
-        if second is None:
-            second = self._second_rows[vehicles.shape[-2]] = np.where(self.quad_mask, self.second,
-                                                                      self.second + vehicles.shape[-2])
-        diff = points[..., self.first, :] - points[..., second, :]
+        quad_first, quad_second, obstacle_first, obstacle_second, order = self._pair_rows
+        diff = vehicles[..., quad_first, :] - vehicles[..., quad_second, :]
+        if len(obstacle_first):
+            to_obstacles = vehicles[..., obstacle_first, :] - obstacles[..., obstacle_second, :]
+            if diff.ndim != to_obstacles.ndim:  # moving obstacles (K, m, 3) against one time's vehicles (n, 3)
+                diff = np.broadcast_to(diff, (*to_obstacles.shape[:-2], *diff.shape[-2:]))
+            diff = np.concatenate([diff, to_obstacles], axis=-2)
+        if order is not None:
+            diff = diff[..., order, :]
         return np.sqrt(np.einsum("...i,...i->...", diff, diff))
 
     @functools.cached_property
-    def _second_rows(self) -> dict[int, IntArray]:
-        """Per number of vehicle rows ``n``: each pair's second row among the vehicles' positions followed by the
-        obstacles' (an obstacle ``k`` is row ``n + k``)."""
-        return {}
+    def _pair_rows(self) -> tuple[IntArray, IntArray, IntArray, IntArray, IntArray | None]:
+        """The rows each distance subtracts: the vehicle pairs' first and second vehicles, the obstacle pairs'
+        vehicles and obstacles, and the permutation from that order (vehicle pairs, then obstacle pairs) to the
+        pairs' own (``None`` when they are already in it, as :meth:`for_mission` lists them)."""
+        quads = np.flatnonzero(self.quad_mask)
+        obstacles = np.flatnonzero(~self.quad_mask)
+        grouped = np.concatenate([quads, obstacles])
+        order = None if np.array_equal(grouped, np.arange(len(grouped))) else np.argsort(grouped)
+        return (self.first[quads], self.second[quads], self.first[obstacles], self.second[obstacles], order)
 
 
 class World:
