@@ -72,14 +72,13 @@ from flightstack.comms.mavlink import (
     MOCAP_SYSTEM_ID,
     MavlinkCodec,
     MavlinkLink,
-    SigningCodec,
     encode_mocap_pose,
     mav,
-    split_packets,
 )
 from flightstack.comms.neighbour_table import NeighbourTable
 from flightstack.comms.neighbour_wire import COMPONENT_ID, NeighbourState, encode_state
 from flightstack.comms.neighbours import NeighbourChannel, NeighbourChannelConfig
+from flightstack.comms.signing import SigningCodec, split_packets
 from flightstack.config import load_vehicle
 from flightstack.emulator.emulator import Emulator, EmulatorConfig, line_mission
 from flightstack.emulator.testing import free_udp_port

@@ -4,7 +4,7 @@ faults they are there for (a pymavlink-style signing lock-out, a handler that ra
 import pytest
 
 from flightstack.cli import main
-from flightstack.comms import mavlink
+from flightstack.comms import signing
 from flightstack.fuzz import TARGETS, format_reports, run_target
 
 EXAMPLES = 80
@@ -21,18 +21,18 @@ def test_fuzz_target_finds_nothing(name):
 def test_neighbour_checks_catch_a_verifier_that_stores_timestamps_before_the_signature(monkeypatch):
     """The pymavlink 2.4.50 order: a stream's timestamp stored before its signature is checked. The forged
     far-future packets of the fuzzer must then lock the marker stream out, and be reported."""
-    verify = mavlink.SignatureVerifier.verify
+    verify = signing.SignatureVerifier.verify
 
     def pymavlink_order(self, packet, now_s):
         verdict = verify(self, packet, now_s)
-        if verdict is mavlink.Verdict.BAD_SIGNATURE:
-            block = len(packet) - mavlink.SIGNATURE_BLOCK_LEN
+        if verdict is signing.Verdict.BAD_SIGNATURE:
+            block = len(packet) - signing.SIGNATURE_BLOCK_LEN
             stream = (packet[block], packet[5], packet[6])
             self._streams[stream] = max(self._streams.get(stream, -1),
                                         int.from_bytes(packet[block + 1:block + 7], "little"))
         return verdict
 
-    monkeypatch.setattr(mavlink.SignatureVerifier, "verify", pymavlink_order)
+    monkeypatch.setattr(signing.SignatureVerifier, "verify", pymavlink_order)
     report = run_target("neighbours", max_examples=200, shrink=False)
     assert report.findings and "marker states sent" in report.findings[0]
 

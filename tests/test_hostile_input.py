@@ -18,17 +18,11 @@ import yaml
 
 from flightstack.bridge.px4 import MAX_PARAMS, Px4Link
 from flightstack.cli import main
-from flightstack.comms.mavlink import (
-    MavlinkCodec,
-    MavlinkLink,
-    SigningCodec,
-    mav,
-    param_to_wire,
-    split_packets,
-)
+from flightstack.comms.mavlink import MavlinkCodec, MavlinkLink, mav, param_to_wire
 from flightstack.comms.neighbour_table import NeighbourTable
 from flightstack.comms.neighbour_wire import COMPONENT_ID, NeighbourState, encode_state
 from flightstack.comms.neighbours import NeighbourChannel, NeighbourChannelConfig
+from flightstack.comms.signing import SigningCodec, split_packets
 from flightstack.config import MAX_FILE_BYTES, ConfigError, load_mission, load_vehicle
 from flightstack.emulator.testing import free_udp_port
 

@@ -43,10 +43,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from flightstack import frames
-from flightstack.comms.mavlink import (
-    SigningCodec,
-    mav,
-)
+from flightstack.comms.mavlink import mav
+from flightstack.comms.signing import SigningCodec
 from flightstack.enums import TextEnum
 
 __all__ = [

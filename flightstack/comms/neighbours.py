@@ -21,7 +21,7 @@ Transports
 
 Security
 --------
-The channel runs over Wi-Fi, so a packet counts only when :class:`~flightstack.comms.mavlink.SignatureVerifier`
+The channel runs over Wi-Fi, so a packet counts only when :class:`~flightstack.comms.signing.SignatureVerifier`
 accepts it: signed, signature correct (checked before any state changes), timestamp newer than the last one of its
 stream (no replay, no reordering), not more than ``max_stream_age_s`` behind (new stream) nor ``future_tolerance_s``
 ahead of the local clock; a state must carry the time it was signed at (within ``state_sign_skew_s``), so that a key
@@ -48,19 +48,16 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from flightstack.comms.mavlink import (
+from flightstack.comms.mavlink import MavlinkError, TlogWriter, UdpEndpoint, mav
+from flightstack.comms.neighbour_wire import COMPONENT_ID, MAX_VEHICLE_ID, NeighbourState, decode_states, encode_state
+from flightstack.comms.signing import (
     SIGNING_KEY_LEN,
-    MavlinkError,
     SignatureVerifier,
     SigningCodec,
-    TlogWriter,
-    UdpEndpoint,
     Verdict,
-    mav,
     packet_signing_time_s,
     split_packets,
 )
-from flightstack.comms.neighbour_wire import COMPONENT_ID, MAX_VEHICLE_ID, NeighbourState, decode_states, encode_state
 from flightstack.config import ConfigError, check_numbers
 
 __all__ = [
@@ -374,7 +371,7 @@ class NeighbourChannel:
     counters : Counter
         Datagrams: ``rx`` received, ``oversized`` dropped unread, ``tx`` sent, ``send_errors`` (a destination
         could not be sent to). Packets: ``own`` (our system id, skipped unverified), the
-        :class:`~flightstack.comms.mavlink.Verdict` names ``accepted``, ``unsigned``, ``bad_signature``,
+        :class:`~flightstack.comms.signing.Verdict` names ``accepted``, ``unsigned``, ``bad_signature``,
         ``replayed``, ``too_old``, ``future``, ``malformed`` (also a datagram with bytes that are not a complete
         packet, e.g. truncated), ``undecodable`` (accepted but not a message of the dialect). States: ``states``,
         ``no_companion``, ``bad_state``, ``unknown_phase``, ``future_state`` (state time beyond

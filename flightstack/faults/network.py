@@ -29,9 +29,10 @@ from typing import Any
 
 import numpy as np
 
-from flightstack.comms.mavlink import MavlinkCodec, SigningCodec, UdpEndpoint
+from flightstack.comms.mavlink import MavlinkCodec, UdpEndpoint
 from flightstack.comms.neighbour_wire import COMPONENT_ID, NeighbourState, encode_state
 from flightstack.comms.netem import ImpairmentConfig, ImpairmentProxy
+from flightstack.comms.signing import SigningCodec
 from flightstack.config import MissionConfig
 from flightstack.faults.spec import FaultSpec, check_faults
 

@@ -13,10 +13,11 @@ import numpy as np
 import pytest
 
 from flightstack import frames
-from flightstack.comms.mavlink import MavlinkCodec, SigningCodec, TlogWriter, mav, read_tlog, split_packets
+from flightstack.comms.mavlink import MavlinkCodec, TlogWriter, mav, read_tlog
 from flightstack.comms.neighbour_table import NeighbourStatus, NeighbourTable
 from flightstack.comms.neighbour_wire import COMPONENT_ID, NeighbourState, Phase, decode_states, encode_state
 from flightstack.comms.neighbours import NeighbourChannel, NeighbourChannelConfig, load_signing_key
+from flightstack.comms.signing import SigningCodec, split_packets
 from flightstack.config import ConfigError
 
 KEY = bytes(range(1, 33))

@@ -11,15 +11,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from flightstack.comms.mavlink import (
+from flightstack.comms.mavlink import MavlinkCodec, MavlinkError, mav
+from flightstack.comms.signing import (
     SIGNATURE_BLOCK_LEN,
     SIGNING_EPOCH_UNIX_S,
-    MavlinkCodec,
-    MavlinkError,
     SignatureVerifier,
     SigningCodec,
     Verdict,
-    mav,
     signing_timestamp,
     split_packets,
 )
@@ -67,6 +65,20 @@ def test_signature_is_the_specified_sha256_prefix_and_pymavlink_accepts_it():
     receiver.signing.secret_key = KEY
     msg = receiver.decode(bytearray(packet))
     assert msg.get_type() == "HEARTBEAT" and msg._signed
+
+
+def test_one_signed_packet_is_decoded_without_the_byte_wise_parser(monkeypatch):
+    """A datagram of one signed packet (every neighbour packet) takes the codec's one-packet path, as an unsigned one
+    does: its length counts the 13-byte signature block."""
+    codec = MavlinkCodec(1, 0)
+
+    def byte_wise(data):
+        raise AssertionError("framed byte by byte")
+
+    monkeypatch.setattr(codec._rx, "parse_buffer", byte_wise)
+    for packet in (_heartbeat(SigningCodec(3, COMP, KEY)), _heartbeat(MavlinkCodec(3, COMP))):
+        result = codec.decode(packet)
+        assert [m.get_type() for m in result.messages] == ["HEARTBEAT"] and result.bad == 0
 
 
 def test_codec_and_verifier_reject_unusable_keys():

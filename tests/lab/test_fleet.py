@@ -20,17 +20,10 @@ import pytest
 
 from flightstack import frames
 from flightstack.bridge.px4 import CommandResult, Px4Link
-from flightstack.comms.mavlink import (
-    PX4_MAIN_OFFBOARD,
-    MavlinkCodec,
-    MavlinkLink,
-    SigningCodec,
-    UdpEndpoint,
-    mav,
-    nan_params,
-)
+from flightstack.comms.mavlink import PX4_MAIN_OFFBOARD, MavlinkCodec, MavlinkLink, UdpEndpoint, mav, nan_params
 from flightstack.comms.neighbour_wire import NeighbourState, Phase
 from flightstack.comms.neighbours import NeighbourChannel, NeighbourChannelConfig
+from flightstack.comms.signing import SigningCodec
 from flightstack.comms.team_start import STALE_AFTER_S, StartListener, decode_ack, decode_start, encode_start
 from flightstack.config import ConfigError, load_mission, load_vehicle
 from flightstack.emulator.emulator import EmulatorConfig, line_mission
