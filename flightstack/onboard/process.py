@@ -14,15 +14,11 @@ missions):
    NMPC; the thrusts become an attitude-rate or actuator setpoint (:mod:`flightstack.bridge.setpoints`);
 5. broadcast the own state to the neighbours; log one row of the vehicle table.
 
-Flight phases: ``idle`` (on the ground, until the autopilot is armed in OFFBOARD) -> ``takeoff`` (a minimum-jerk
-climb from where the vehicle stands to its mission start) -> ``ready`` (hovering at the start until the team
-starts: at ``--start-at`` if given; with ``--start operator`` at the instant of the ground console's signed team
-start (:mod:`flightstack.comms.team_start`); else, ``--start auto``, when every vehicle of the mission is ready or
-flying, or after ``ready_timeout_s``) -> ``mission`` (the mission's reference, back and forth) -> ``descend`` (down to
-``land_handover_m`` above the floor) -> ``landing`` (PX4's land mode, which lands and disarms) -> ``landed``.
-``released`` means the autopilot was taken over (pilot, ground station, failsafe) and the stack stopped
-commanding; ``failsafe`` means the stack itself handed over because its state estimate was lost (mocap dropout
-longer than the estimator's ``lost_after_s``): it asks PX4 to land (or hold) and tells its neighbours.
+Flight phases (:mod:`flightstack.onboard.phases`): ``idle`` -> ``takeoff`` -> ``ready`` (until the team starts: at
+``--start-at`` if given; with ``--start operator`` at the instant of the ground console's signed team start
+(:mod:`flightstack.comms.team_start`); else, ``--start auto``, when every vehicle of the mission is ready or
+flying, or after ``ready_timeout_s``) -> ``mission`` -> ``descend`` -> ``landing`` -> ``landed``; ``released`` and
+``failsafe`` when the stack stopped commanding.
 
 The run folder (``--out``) gets ``onboard.log``, ``px4.tlog`` (both directions of the PX4 link),
 ``neighbours.tlog`` (what was sent), ``vehicle_<id>.csv`` (one row per control tick, flushed every second so a
@@ -40,17 +36,15 @@ import selectors
 import signal
 import time
 from collections import Counter
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
-from flightstack.bridge.offboard import OffboardConfig, OffboardState, OffboardStateMachine
+from flightstack.bridge.offboard import OffboardState, OffboardStateMachine
 from flightstack.bridge.px4 import Px4Link
 from flightstack.bridge.setpoints import (
-    SETPOINT_MODES,
     SetpointConverter,
     actuator_message,
     attitude_message,
@@ -60,9 +54,6 @@ from flightstack.bridge.setpoints import (
     vision_odometry_message,
 )
 from flightstack.comms.mavlink import (
-    PORT_API_REMOTE,
-    PORT_MOCAP,
-    PORT_NEIGHBOURS,
     MavlinkCodec,
     MavlinkError,
     MavlinkLink,
@@ -72,26 +63,22 @@ from flightstack.comms.mavlink import (
 from flightstack.comms.neighbour_table import NeighbourStatus, NeighbourTable
 from flightstack.comms.neighbour_wire import NeighbourState, Phase
 from flightstack.comms.neighbours import NeighbourChannel, NeighbourChannelConfig, load_signing_key
-from flightstack.comms.team_start import START_MODES, StartListener
-from flightstack.config import ConfigError, MissionConfig, VehicleEntry, require_positive, vehicle_name
-from flightstack.control.landing import clear_land_point
+from flightstack.comms.team_start import StartListener
+from flightstack.config import vehicle_name
 from flightstack.control.nmpc import ControlOutput, EcbfNmpc, Other
-from flightstack.control.reference import MinimumJerkReference
-from flightstack.errors import FlightstackError
-from flightstack.estimation.ekf import Estimate, Estimator, EstimatorConfig
+from flightstack.estimation.ekf import Estimate, Estimator
 from flightstack.estimation.mocap import MocapSourceError, open_mocap_source
-from flightstack.mission import GOAL_HOLD_S, make_controller, mission_reference
+from flightstack.mission import make_controller
+from flightstack.onboard.config import OnboardConfig, OnboardError
+from flightstack.onboard.phases import MissionPhases
 from flightstack.records import VEHICLE_COLUMNS, format_row
 from flightstack.stats import CpuByPart, sample_stats
 
-__all__ = ["Onboard", "OnboardConfig", "OnboardError", "default_links"]
+__all__ = ["TICK_PARTS", "Onboard"]
 
 log = logging.getLogger(__name__)
 
 Array = NDArray[np.float64]
-
-#: The default neighbour channel.
-NEIGHBOUR_MCAST = f"mcast:239.255.145.51:{PORT_NEIGHBOURS}"
 
 _LOG_FLUSH_S = 1.0
 #: The parts of a tick whose CPU time the summary reports (``cpu_share_by_part``), in tick order: the autopilot link
@@ -99,153 +86,6 @@ _LOG_FLUSH_S = 1.0
 #: to PX4), the neighbour channel (packets verified, the table, team commands), the estimate and the flight logic,
 #: the controller, the setpoint to PX4, the team broadcast, the table row.
 TICK_PARTS = ("autopilot", "mocap", "neighbours", "estimate", "control", "setpoint", "broadcast", "log")
-_PHASES_FLYING = frozenset({Phase.TAKEOFF, Phase.READY, Phase.MISSION, Phase.DESCEND})
-_LAND_TOLERANCE_M = 0.15  # how close to its handover point a descent must come before PX4 lands the vehicle
-_LAND_CLEARANCE_M = 0.2  # a moved handover point keeps this much beyond every hazard's required distance
-_DESCENT_RETARGETS = 2  # moves of a blocked descent's handover point before PX4's land mode takes over
-
-
-class OnboardError(FlightstackError):
-    """The onboard process cannot start (a link cannot be opened, the run folder cannot be written)."""
-
-
-def default_links(index: int) -> tuple[str, str]:
-    """Default PX4 connection and mocap source of the vehicle at mission index ``index``."""
-    return f"udpin:0.0.0.0:{PORT_API_REMOTE + index}", f"udp:0.0.0.0:{PORT_MOCAP + index}"
-
-
-@dataclass(frozen=True)
-class OnboardConfig:
-    """Everything one onboard process needs.
-
-    Attributes
-    ----------
-    mission : MissionConfig
-    vehicle_id : int
-        The vehicle's id in the mission (its MAVLink system id is ``id + 1``).
-    px4 : str
-        pymavlink connection string of the autopilot link.
-    mocap : str
-        Mocap source (see :func:`flightstack.estimation.mocap.open_mocap_source`).
-    mocap_body : str
-        Rigid-body name of this vehicle in the mocap system.
-    neighbours : str or None
-        Neighbour channel (``mcast:GROUP:PORT`` or ``peers:...``); ``None`` for a one-vehicle mission.
-    key_file : Path or None
-        Shared 32-byte signing key of the neighbour channel (required with ``neighbours``).
-    out_dir : Path
-        Run folder.
-    setpoint_mode : str
-        ``"rate"`` (attitude rate + collective thrust) or ``"actuator"`` (per-motor commands).
-    start_at_unix_s : float or None
-        When the mission starts (Unix time); ``None``: as ``start`` says.
-    start : str
-        ``"auto"``: the mission starts when the whole team is ready; ``"operator"``: a ready vehicle hovers until
-        the ground console's team start (it needs the neighbour channel, and excludes ``start_at_unix_s``).
-    start_wait_s : float
-        With ``start="operator"``: how long a ready vehicle waits for the team start before it descends and lands,
-        s; the default time limit grows by as much.
-    ready_timeout_s : float
-        Start anyway this long after being ready if some vehicles never are, s.
-    mocap_lost_action : str
-        ``"land"`` or ``"hold"``: what PX4 is asked to do when the state estimate is lost in flight.
-    land_handover_m : float
-        Height above the floor at which PX4's land mode takes over, m.
-    takeoff_speed_m_s : float
-        Peak speed of the takeoff and descent references, m/s.
-    goal_wait_s : float
-        After the reference has ended, how long the vehicle may take to reach its final goal (it descends once it
-        has held the goal for a second, or when this time is up), s.
-    rate_lookahead_s : float
-        Body-rate setpoint taken this far ahead on the NMPC's plan, s. PX4's rate loop lags the plan, and the
-        measurement is 10-20 ms old: taken at the plan's start (0 s) the setpoint never tilts the vehicle, at
-        10 ms the loop oscillates, from 30 ms on it tracks within 2 cm even with 20 ms of state delay (measured
-        in ``tests/bridge/test_bridge.py::test_rate_setpoints_fly_the_nmpc_plan_through_the_emulated_rate_loop``).
-    vision_rate_hz : float
-        Largest rate at which mocap poses are forwarded to PX4, Hz.
-    imu_rate_hz : float
-        HIGHRES_IMU rate asked of the autopilot, Hz (50, PX4's own rate on an onboard link: the estimator takes the
-        IMU as piecewise linear between samples, and every IMU sample costs a covariance step).
-    neighbour_rate_hz : float
-        Rate of the own-state broadcasts, Hz.
-    time_limit_s : float or None
-        Wall-clock limit of the whole process, s (default: the mission's duration + 60 s).
-    estimator : EstimatorConfig
-    offboard : OffboardConfig
-    """
-
-    mission: MissionConfig
-    vehicle_id: int
-    px4: str
-    mocap: str
-    out_dir: Path
-    mocap_body: str = ""
-    neighbours: str | None = None
-    key_file: Path | None = None
-    setpoint_mode: str = "rate"
-    start_at_unix_s: float | None = None
-    start: str = "auto"
-    start_wait_s: float = 120.0
-    ready_timeout_s: float = 30.0
-    mocap_lost_action: str = "land"
-    land_handover_m: float = 0.3
-    takeoff_speed_m_s: float = 0.8
-    goal_wait_s: float = 10.0
-    rate_lookahead_s: float = 0.05
-    vision_rate_hz: float = 50.0
-    imu_rate_hz: float = 50.0
-    neighbour_rate_hz: float = 50.0
-    time_limit_s: float | None = None
-    lockstep: bool = False
-    lockstep_timeout_s: float = 10.0
-    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
-    offboard: OffboardConfig = field(default_factory=OffboardConfig)
-
-    def __post_init__(self) -> None:
-        try:
-            self.mission.vehicle_by_id(self.vehicle_id)
-        except KeyError as exc:
-            raise ConfigError("unknown vehicle", key_path="vehicle", value=self.vehicle_id,
-                              allowed=f"an id of mission {self.mission.name!r}: "
-                                      f"{[e.id for e in self.mission.vehicles]}") from exc
-        if self.setpoint_mode not in SETPOINT_MODES:
-            raise ConfigError("unknown setpoint mode", key_path="setpoint_mode", value=self.setpoint_mode,
-                              allowed=" or ".join(SETPOINT_MODES))
-        if self.mocap_lost_action not in ("land", "hold"):
-            raise ConfigError("unknown action", key_path="mocap_lost_action", value=self.mocap_lost_action,
-                              allowed="land or hold")
-        if self.neighbours is not None and self.key_file is None:
-            raise ConfigError("the neighbour channel is signed: a key file is needed", key_path="key_file",
-                              allowed="a file with the team's 32-byte key")
-        if self.start not in START_MODES:
-            raise ConfigError("unknown start mode", key_path="start", value=self.start,
-                              allowed=" or ".join(START_MODES))
-        if self.start == "operator" and (self.neighbours is None or self.start_at_unix_s is not None):
-            raise ConfigError("an operator start comes over the neighbour channel and sets the start time",
-                              key_path="start", value=self.start,
-                              allowed="--neighbours without --start-at, or --start auto")
-        if self.mission.n_vehicles > 1 and self.neighbours is None:
-            raise ConfigError("a team mission needs the neighbour channel", key_path="neighbours",
-                              allowed=f"e.g. {NEIGHBOUR_MCAST}")
-        require_positive(self, ("ready_timeout_s", "start_wait_s", "land_handover_m", "takeoff_speed_m_s",
-                                "goal_wait_s", "vision_rate_hz", "imu_rate_hz", "neighbour_rate_hz",
-                                "lockstep_timeout_s"))
-        if self.lockstep and (self.start == "operator" or self.start_at_unix_s is not None):
-            raise ConfigError("in lockstep the emulator's clock is not the wall clock: no wall-clock start",
-                              key_path="start", value=self.start, allowed="--start auto without --start-at")
-        if not 0.0 <= self.rate_lookahead_s <= self.mission.controller.dt_s:
-            raise ConfigError("out of range", key_path="rate_lookahead_s", value=self.rate_lookahead_s,
-                              allowed=f"0 .. the NMPC step {self.mission.controller.dt_s:g} s")
-
-    @property
-    def entry(self) -> VehicleEntry:
-        """The vehicle's mission entry."""
-        return self.mission.vehicle_by_id(self.vehicle_id)
-
-    @property
-    def index(self) -> int:
-        """The vehicle's position in the mission's list."""
-        return [e.id for e in self.mission.vehicles].index(self.vehicle_id)
 
 
 class _Percentiles:
@@ -309,8 +149,6 @@ class Onboard:
         self.period_s = 1.0 / self.ctrl_cfg.rate_hz
         self.counters: Counter[str] = Counter()
         self.faults = faults
-        self.phase: Phase = Phase.IDLE
-        self.phase_log: list[tuple[float, Phase]] = []
         self._stop_requests = 0
         self._closed = False
         self._opened: list[Any] = []
@@ -349,6 +187,7 @@ class Onboard:
         build_start = time.perf_counter()
         self.nmpc: EcbfNmpc = make_controller(self.entry, self.mission)
         self.build_s = time.perf_counter() - build_start
+        self.phases = MissionPhases(config, self.offboard, self.nmpc, self.table, self.starts)
         self.converter: SetpointConverter | None = None
         self._table_file = (self.out_dir / f"vehicle_{self.entry.id}.csv").open("w", newline="")
         self._opened.append(self._table_file)
@@ -379,7 +218,7 @@ class Onboard:
             for state in states:
                 self.table.update(state, now)
             for msg, sender in self.channel.take_commands():
-                answer = self.starts.handle(msg, now, self.phase, self._mission_t0)
+                answer = self.starts.handle(msg, now, self.phases.phase, self.phases.mission_t0_s)
                 if answer is not None:
                     self.channel.send_message(answer.message(self.channel.codec, msg), sender, now)
 
@@ -406,12 +245,6 @@ class Onboard:
         self._last_vision_s = -math.inf
         self._last_broadcast_s = -math.inf
         self._deferred: list[Any] = []  # lockstep: neighbour states of the current tick, for the next one
-        self._reference: MinimumJerkReference | None = None
-        self._mission_t0: float | None = None
-        self._ready_since: float | None = None
-        self._land_target: Array | None = None
-        self._descent_retargets = 0
-        self._at_goal_since: float | None = None
         # The estimator needs HIGHRES_IMU; the attitude, position and time-sync streams PX4 sends a companion by
         # default (ATTITUDE at 100 Hz, ...) are not used here, so they are switched off to save both sides' CPU.
         self._rate_requests: list[tuple[int, float]] = [
@@ -434,7 +267,7 @@ class Onboard:
 
     def _start_clock(self, now: float) -> None:
         """The process's clock starts at ``now``: the NMPC's time zero, the time limit, the log flushes."""
-        self._epoch = now
+        self.phases.start(now)
         limit = self.config.time_limit_s if self.config.time_limit_s is not None else self.mission.duration_s + 60.0 \
             + (self.config.start_wait_s if self.config.start == "operator" else 0.0)
         self._deadline = now + limit
@@ -496,12 +329,12 @@ class Onboard:
         off = self.offboard
         if off.final:
             self.exit_reason = str(off.state)
-            if off.state is OffboardState.LANDED and self.phase is not Phase.LANDED:
-                self.exit_reason = f"landed after {self.phase}"
+            if off.state is OffboardState.LANDED and self.phases.phase is not Phase.LANDED:
+                self.exit_reason = f"landed after {self.phases.phase}"
             return True
         if now >= self._deadline:
             self.exit_reason = "time limit"
-            log.error("%s: time limit reached in phase %s / %s", self.name, self.phase, off.state)
+            log.error("%s: time limit reached in phase %s / %s", self.name, self.phases.phase, off.state)
             return True
         if self._stop_requests and not (off.flying or off.state is OffboardState.LANDING):
             self.exit_reason = "stopped"
@@ -524,14 +357,14 @@ class Onboard:
         cpu.mark("neighbours")
         est = self.estimator.estimate(now)
         if self.faults is not None:
-            est = self.faults.estimate(self._mission_time(now), est)
+            est = self.faults.estimate(self.phases.mission_time(now), est)
         self._preflight_requests(now)
         # A healthy estimate is needed to start the sequence; once it runs, a short mocap dropout does not undo it.
         healthy = ("ok", "late") if self.offboard.state in (OffboardState.WAIT_AUTOPILOT, OffboardState.PREFLIGHT) \
             else ("ok", "late", "dropout")
         ready = est.health in healthy and self.converter is not None and not self._stop_requests
         self.offboard.update(now, ready=ready)
-        self._advance_phase(now, est)
+        self.phases.advance(now, est, stop_requested=self._stop_requests > 0)
         cpu.mark("estimate")
         out: ControlOutput | None = None
         ref_pos = ref_vel = np.full(3, math.nan)
@@ -577,150 +410,10 @@ class Onboard:
             message_id, rate_hz = self._rate_requests.pop(0)
             self.px4.set_message_rate(message_id, rate_hz, now)
 
-    # ------------------------------------------------------------------ phases
-    def _set_phase(self, phase: Phase, now: float, why: str = "") -> None:
-        if phase != self.phase:
-            log.info("%s: phase %s -> %s%s", self.name, self.phase, phase, f" ({why})" if why else "")
-            self.phase = phase
-            self.phase_log.append((now - self._epoch, phase))
-
-    def _clock(self, now: float) -> float:
-        """The NMPC's clock: seconds since the process started."""
-        return now - self._epoch
-
-    def _mission_time(self, now: float) -> float | None:
-        """Seconds since the vehicle's mission started (``None`` before)."""
-        return None if self._mission_t0 is None else now - self._mission_t0
-
-    def _advance_phase(self, now: float, est: Estimate) -> None:
-        off = self.offboard
-        t = self._clock(now)
-        pos = est.state[0:3]
-        ctrl = self.ctrl_cfg
-        if off.state is OffboardState.RELEASED:
-            self._set_phase(Phase.FAILSAFE if self.phase is Phase.FAILSAFE else Phase.RELEASED, now, off.reason)
-            return
-        if off.state is OffboardState.LANDED:
-            if self.phase in (Phase.LANDING, Phase.DESCEND):
-                self._set_phase(Phase.LANDED, now, "disarmed on the ground")
-            return
-        if off.state is OffboardState.LANDING:
-            if self.phase is not Phase.FAILSAFE:
-                self._set_phase(Phase.LANDING, now, off.reason)
-            return
-        if not off.flying:
-            return
-        if est.health == "lost":
-            self._set_phase(Phase.FAILSAFE, now, f"state estimate lost (mocap age {est.mocap_age_s:.2f} s)")
-            if self.config.mocap_lost_action == "hold":
-                off.request_hold(now)
-            else:
-                off.request_land(now)
-            return
-        if self._stop_requests and self.phase in _PHASES_FLYING and self.phase is not Phase.DESCEND:
-            self._start_descent(now, pos, "stop requested")
-            return
-        if self.phase is Phase.IDLE:
-            self._reference = MinimumJerkReference(pos, self.entry.start_m,
-                                                   peak_speed_m_s=self.config.takeoff_speed_m_s,
-                                                   a_max_m_s2=ctrl.a_max_m_s2, start_time_s=t + 0.2)
-            self._set_phase(Phase.TAKEOFF, now, f"climbing to the start {np.round(self.entry.start_m, 2).tolist()}")
-        elif self.phase is Phase.TAKEOFF:
-            assert self._reference is not None
-            if t >= self._reference.end_time_s and np.linalg.norm(pos - self._reference.final_goal_m) \
-                    <= self.mission.goal_tolerance_m:
-                self._ready_since = now
-                self._set_phase(Phase.READY, now, "at the start")
-        elif self.phase is Phase.READY:
-            start_at = self._team_start(now)
-            if start_at is not None and now >= start_at:
-                self._mission_t0 = start_at
-                self._reference = mission_reference(self.entry, self.mission, self._clock(start_at))
-                self._set_phase(Phase.MISSION, now, f"mission clock starts at {start_at:.3f}")
-            elif self.config.start == "operator" and start_at is None \
-                    and now - self._ready_since >= self.config.start_wait_s:
-                self._start_descent(now, pos, f"no team start within {self.config.start_wait_s:g} s")
-        elif self.phase is Phase.MISSION:
-            assert self._reference is not None and self._mission_t0 is not None
-            at_goal = np.linalg.norm(pos - self._reference.final_goal_m) <= self.mission.goal_tolerance_m
-            if t < self._reference.end_time_s or not at_goal:
-                self._at_goal_since = None
-            elif self._at_goal_since is None:
-                self._at_goal_since = now
-            if self._at_goal_since is not None and now - self._at_goal_since >= GOAL_HOLD_S:
-                self._start_descent(now, pos, "mission complete")
-            elif t >= self._reference.end_time_s + self.config.goal_wait_s:
-                self._start_descent(now, pos, f"not at the goal {self.config.goal_wait_s:g} s after the reference "
-                                              "ended")
-            elif now - self._mission_t0 >= self.mission.duration_s:
-                self._start_descent(now, pos, "mission duration limit")
-        elif self.phase is Phase.DESCEND:
-            assert self._land_target is not None and self._reference is not None
-            if t >= self._reference.end_time_s and np.linalg.norm(pos - self._land_target) <= _LAND_TOLERANCE_M:
-                self._set_phase(Phase.LANDING, now, "handing over to PX4's land mode")
-                off.request_land(now)
-            elif t >= self._reference.end_time_s + self.config.goal_wait_s:
-                self._descent_blocked(now, pos)
-
-    def _descent_blocked(self, now: float, pos: Array) -> None:
-        """The descent has not reached its handover point ``goal_wait_s`` after its reference ended (a barrier
-        holds it off): descend to the nearest point clear of every hazard instead, or, after
-        ``_DESCENT_RETARGETS`` such moves or with no clear point in the arena, hand over to PX4's land mode where
-        the vehicle is."""
-        assert self._land_target is not None
-        arena = self.mission.arena
-        margin = np.full(2, self.entry.vehicle.radius_m + 0.1)
-        point = None
-        if self._descent_retargets < _DESCENT_RETARGETS:
-            point = clear_land_point(self._land_target, pos, self.nmpc.hazards, margin_m=_LAND_CLEARANCE_M,
-                                     xy_min_m=np.asarray(arena.min_m[0:2]) + margin,
-                                     xy_max_m=np.asarray(arena.max_m[0:2]) - margin)
-        if point is None or np.linalg.norm(point - self._land_target) < _LAND_TOLERANCE_M:
-            log.warning("%s: descent blocked %.2f m from its handover point %s; no clear point to move it to: PX4's "
-                        "land mode takes over here", self.name, float(np.linalg.norm(pos - self._land_target)),
-                        np.round(self._land_target, 2).tolist())
-            self._set_phase(Phase.LANDING, now, "descent blocked: PX4's land mode where the vehicle is")
-            self.offboard.request_land(now)
-            return
-        self._descent_retargets += 1
-        log.warning("%s: descent blocked %.2f m from its handover point %s (a barrier holds it off): descending to "
-                    "%s instead, clear of every hazard", self.name, float(np.linalg.norm(pos - self._land_target)),
-                    np.round(self._land_target, 2).tolist(), np.round(point, 2).tolist())
-        self._descend_to(now, pos, point)
-
-    def _start_descent(self, now: float, pos: Array, why: str) -> None:
-        floor = float(self.mission.arena.min_m[2])
-        self._descent_retargets = 0
-        self._descend_to(now, pos, np.array([pos[0], pos[1], floor + self.config.land_handover_m]))
-        self._set_phase(Phase.DESCEND, now, why)
-
-    def _descend_to(self, now: float, pos: Array, target: Array) -> None:
-        self._land_target = target
-        self._reference = MinimumJerkReference(pos, target, peak_speed_m_s=self.config.takeoff_speed_m_s,
-                                               a_max_m_s2=self.ctrl_cfg.a_max_m_s2, start_time_s=self._clock(now))
-
-    def _team_start(self, now: float) -> float | None:
-        if self.config.start_at_unix_s is not None:
-            return self.config.start_at_unix_s
-        if self.config.start == "operator":
-            return self.starts.scheduled_unix_s
-        assert self._ready_since is not None
-        if self.table is None:
-            return now
-        phases = {r.vehicle_id: r.phase for r in self.table.report(now)}
-        others = [e.id for e in self.mission.vehicles if e.id != self.entry.id]
-        if all(phases.get(i) in (Phase.READY, Phase.MISSION) for i in others):
-            return now
-        if now - self._ready_since >= self.config.ready_timeout_s:
-            missing = [i for i in others if phases.get(i) not in (Phase.READY, Phase.MISSION)]
-            log.warning("%s: starting without vehicles %s after %.0f s", self.name, missing,
-                        self.config.ready_timeout_s)
-            return now
-        return None
-
     # ------------------------------------------------------------------ control
     def _others(self, now: float) -> list[Other]:
-        t_mission = 0.0 if self._mission_t0 is None else max(0.0, now - self._mission_t0)
+        since_start = self.phases.mission_time(now)
+        t_mission = 0.0 if since_start is None else max(0.0, since_start)
         others = list(self.table.others(now)) if self.table is not None else []
         others.extend(Other(pos_enu_m=np.asarray(obstacle.position_at(t_mission), dtype=float),
                             vel_enu_m_s=np.asarray(obstacle.velocity_at(t_mission), dtype=float),
@@ -729,19 +422,17 @@ class Onboard:
         return others
 
     def _control(self, now: float, est: Estimate) -> tuple[ControlOutput, Array, Array]:
-        t = self._clock(now)
-        reference = self._reference
-        if reference is None:  # landing requested before any phase reference: hold where we are
-            reference = MinimumJerkReference(est.state[0:3], est.state[0:3], peak_speed_m_s=1.0, a_max_m_s2=1.0)
-            self._reference = reference
-        if self.phase is Phase.TAKEOFF:  # from the ground: the floor limit follows the vehicle up
+        phases = self.phases
+        t = phases.clock(now)
+        reference = phases.hold_reference(est.state[0:3])  # landing before any phase reference: hold where it is
+        if phases.phase is Phase.TAKEOFF:  # from the ground: the floor limit follows the vehicle up
             self.nmpc.lower_floor(float(est.state[2]) - 0.05)
-        elif self.phase in (Phase.DESCEND, Phase.LANDING) and self._land_target is not None:
-            self.nmpc.lower_floor(float(self._land_target[2]) - 0.1)
+        elif phases.phase in (Phase.DESCEND, Phase.LANDING) and phases.land_target_m is not None:
+            self.nmpc.lower_floor(float(phases.land_target_m[2]) - 0.1)
         else:
             self.nmpc.lower_floor(None)
         if self.faults is not None:
-            self.faults.arm_controller(self.nmpc, self._mission_time(now))
+            self.faults.arm_controller(self.nmpc, self.phases.mission_time(now))
         out = self.nmpc.step(t, est.state, reference, self._others(now))
         self.counters[f"status_{out.status}"] += 1
         ref_pos, ref_vel, _ = reference.sample(t)
@@ -777,16 +468,17 @@ class Onboard:
         quality = {"ok": 100, "late": 75, "dropout": 50}.get(est.health, -1)
         self.channel.send(NeighbourState(vehicle_id=self.entry.id, t_s=now, pos_enu_m=est.state[0:3].copy(),
                                          vel_enu_m_s=est.state[3:6].copy(), radius_m=self.entry.vehicle.radius_m,
-                                         quality=quality, phase=self.phase), now)
+                                         quality=quality, phase=self.phases.phase), now)
 
     def _log_row(self, now: float, est: Estimate, ref_pos: Array, ref_vel: Array, out: ControlOutput | None,
                  rates: Array, collective: float, motors: Array, loop_dt_ms: float, latency_ms: float) -> None:
-        t_mission = (now - self._mission_t0) if self._mission_t0 is not None else math.nan
+        t_mission = self.phases.mission_time(now)
         statuses = self.table.statuses(now) if self.table is not None else []
         silent = statuses.count(NeighbourStatus.SILENT)
         hazards = statuses.count(NeighbourStatus.HAZARD)
         nan4 = (math.nan,) * 4
-        row: list[Any] = [t_mission, f"{now:.6f}", self.phase, self.offboard.state, *est.state.tolist(), est.health,
+        row: list[Any] = [math.nan if t_mission is None else t_mission, f"{now:.6f}", self.phases.phase,
+                          self.offboard.state, *est.state.tolist(), est.health,
                           est.mocap_age_s, float(np.max(est.pos_std_m)), *ref_pos, *ref_vel,
                           *(out.thrusts_n.tolist() if out is not None else nan4), *rates, collective, *motors]
         if out is not None:
@@ -822,12 +514,12 @@ class Onboard:
             "vehicle": self.name,
             "vehicle_id": self.entry.id,
             "exit_reason": getattr(self, "exit_reason", "not started"),
-            "phase": self.phase,
+            "phase": self.phases.phase,
             "offboard_state": self.offboard.state,
-            "phases": [{"t_s": round(t, 3), "phase": p} for t, p in self.phase_log],
-            "offboard_transitions": [{"t_s": round(t - getattr(self, "_epoch", 0.0), 3), "from": a, "to": b}
+            "phases": [{"t_s": round(t, 3), "phase": p} for t, p in self.phases.history],
+            "offboard_transitions": [{"t_s": round(self.phases.clock(t), 3), "from": a, "to": b}
                                      for t, a, b in self.offboard.transitions],
-            "mission_t0_unix_s": getattr(self, "_mission_t0", None),
+            "mission_t0_unix_s": self.phases.mission_t0_s,
             "setpoint_mode": self.config.setpoint_mode,
             "control_rate_hz": self.ctrl_cfg.rate_hz,
             "achieved_rate_hz": len(self.loop_dt_ms.values) / intervals_s if intervals_s > 0 else None,
@@ -856,7 +548,7 @@ class Onboard:
         if self._closed:
             return
         self._closed = True
-        if hasattr(self, "offboard"):
+        if hasattr(self, "phases"):
             try:
                 with (self.out_dir / "onboard.json").open("w") as stream:
                     json.dump(self.summary(), stream, indent=2, default=str)
