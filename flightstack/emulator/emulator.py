@@ -75,8 +75,9 @@ from flightstack.emulator.faults import VehicleFaults, faults_by_vehicle
 from flightstack.emulator.mocap import MocapConfig, MocapPublisher
 from flightstack.emulator.params import ParameterError, ParameterStore, default_param_specs, hover_collective
 from flightstack.emulator.physics import BATCH_STEPS, CATCH_UP_STEPS, VehiclePhysics, ground_states
+from flightstack.emulator.status import GlobalOrigin
 from flightstack.emulator.telemetry import ImuNoise
-from flightstack.emulator.vehicle import API_LINK_RATES_HZ, GCS_LINK_RATES_HZ, EmulatedVehicle, GlobalOrigin, Link
+from flightstack.emulator.vehicle import API_LINK_RATES_HZ, GCS_LINK_RATES_HZ, EmulatedVehicle, Link
 from flightstack.errors import FlightstackError
 from flightstack.faults.spec import FaultSpec, check_faults
 from flightstack.sim import run as sim_run

@@ -37,16 +37,10 @@ from flightstack.comms.mavlink import (
     param_from_wire,
     param_id_text,
     param_to_wire,
-    px4_custom_mode,
     px4_mode_parts,
 )
 from flightstack.emulator import telemetry
 from flightstack.emulator.autopilot import (
-    KIND_ACTUATOR,
-    KIND_ATTITUDE,
-    KIND_BODY_RATE,
-    KIND_POSITION,
-    KIND_VELOCITY,
     MODE_OFFBOARD,
     RESULT_ACCEPTED,
     RESULT_DENIED,
@@ -56,6 +50,19 @@ from flightstack.emulator.autopilot import (
 )
 from flightstack.emulator.mocap import MocapPublisher
 from flightstack.emulator.params import ParameterError, ParameterStore
+from flightstack.emulator.setpoints import (
+    Dropped,
+    actuator_target_setpoint,
+    attitude_target_setpoint,
+    position_target_setpoint,
+)
+from flightstack.emulator.status import (
+    GlobalOrigin,
+    autopilot_version_message,
+    heartbeat_message,
+    home_position_message,
+    sys_status_message,
+)
 from flightstack.emulator.telemetry import ImuNoise
 
 Array = NDArray[np.float64]
@@ -79,29 +86,6 @@ PEER_TIMEOUT_S = 5.0  # stop streaming to an address not heard from for this lon
 _QUAD_TYPES = frozenset({mav.MAV_TYPE_QUADROTOR, mav.MAV_TYPE_HEXAROTOR, mav.MAV_TYPE_OCTOROTOR,
                          mav.MAV_TYPE_TRICOPTER, mav.MAV_TYPE_HELICOPTER, mav.MAV_TYPE_COAXIAL})
 _INT32_NAN_BITS = 0x7FF80000
-_SENSORS_ALWAYS = (mav.MAV_SYS_STATUS_SENSOR_3D_GYRO | mav.MAV_SYS_STATUS_SENSOR_3D_ACCEL
-                   | mav.MAV_SYS_STATUS_SENSOR_3D_MAG | mav.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
-                   | mav.MAV_SYS_STATUS_AHRS | mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS)
-_CAPABILITIES = (mav.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | mav.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
-                 | mav.MAV_PROTOCOL_CAPABILITY_MISSION_INT | mav.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
-                 | mav.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
-                 | mav.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
-                 | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED | mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2)
-_FLIGHT_SW_VERSION = 1 << 24 | 15 << 16 | 0 << 8 | 255  # reports PX4 v1.15.0 (official)
-
-
-@dataclass(frozen=True)
-class GlobalOrigin:
-    """Where the local frame's origin is on Earth (for HOME_POSITION), PX4 SITL's default home.
-
-    Attributes
-    ----------
-    lat_deg, lon_deg, alt_amsl_m : float
-    """
-
-    lat_deg: float = 47.397742
-    lon_deg: float = 8.545594
-    alt_amsl_m: float = 488.0
 
 
 @dataclass
@@ -319,12 +303,12 @@ class EmulatedVehicle:
         if command == mav.MAV_CMD_REQUEST_MESSAGE:
             return self._request_message(link, addr, p[0])
         if command == mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
-            self._send_to(link, addr, self._autopilot_version())
+            self._send_to(link, addr, autopilot_version_message(self.codec, self.system_id))
             return RESULT_ACCEPTED
         if command == mav.MAV_CMD_REQUEST_PROTOCOL_VERSION:
             return RESULT_UNSUPPORTED
         if command == mav.MAV_CMD_GET_HOME_POSITION:
-            self._send_to(link, addr, self._home_position())
+            self._send_to(link, addr, home_position_message(self.codec, self.autopilot, self.origin, self.now_s))
             return RESULT_ACCEPTED
         if command == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
             return self._set_message_interval(link, p[0], p[1])
@@ -336,7 +320,7 @@ class EmulatedVehicle:
             return RESULT_DENIED
         msg_id = int(msg_id_f)
         if msg_id == mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
-            msg = self._autopilot_version()
+            msg = autopilot_version_message(self.codec, self.system_id)
         elif msg_id in STREAM_IDS and STREAM_IDS[msg_id] != "TIMESYNC":
             msg = self._build(STREAM_IDS[msg_id], telemetry.px4_view(self.state))
         else:
@@ -375,77 +359,13 @@ class EmulatedVehicle:
 
     # ------------------------------------------------------------------ setpoints
     def _on_set_attitude_target(self, link: Link, addr: tuple[str, int], msg: Any) -> None:
-        if not self._for_me(msg, allow_broadcast_system=True):
-            return
-        mask = int(msg.type_mask)
-        use_attitude = not mask & 128
-        use_rates = not mask & 1 and not mask & 2
-        if not (use_attitude or use_rates):
-            self.counters["setpoints_empty"] += 1
-            return
-        thrust = 0.0
-        if not mask & 64 and int(self.params["MAV_TYPE"]) in _QUAD_TYPES:
-            thrust = float(msg.thrust)
-        yaw_rate = 0.0 if mask & 4 else float(msg.body_yaw_rate)
-        rates = np.array([msg.body_roll_rate, msg.body_pitch_rate, yaw_rate], dtype=float)
-        if not math.isfinite(thrust):
-            self.counters["setpoints_invalid"] += 1
-            return
-        thrust = min(max(thrust, 0.0), 1.0)
-        if use_attitude:
-            q = np.array(msg.q, dtype=float)
-            norm = float(np.linalg.norm(q)) if np.all(np.isfinite(q)) else 0.0
-            if norm < 0.5 or not math.isfinite(rates[2]):
-                self.counters["setpoints_invalid"] += 1
-                return
-            sp = Setpoint(KIND_ATTITUDE, self.now_s, rates_frd=np.array([0.0, 0.0, rates[2]]), thrust=thrust,
-                          q_enu_flu=frames.quat_ned_frd_to_enu_flu(q / norm))
-        else:
-            if not np.all(np.isfinite(rates)):
-                self.counters["setpoints_invalid"] += 1
-                return
-            sp = Setpoint(KIND_BODY_RATE, self.now_s, rates_frd=rates, thrust=thrust)
-        self.counters["setpoints"] += 1
-        self.autopilot.set_setpoint(sp)
+        if self._for_me(msg, allow_broadcast_system=True):
+            self._take_setpoint(attitude_target_setpoint(msg, self.now_s,
+                                                         thrust_used=int(self.params["MAV_TYPE"]) in _QUAD_TYPES))
 
     def _on_set_position_target(self, link: Link, addr: tuple[str, int], msg: Any) -> None:
-        if not self._for_me(msg, allow_broadcast_system=True):
-            return
-        mask = int(msg.type_mask)
-        frame = int(msg.coordinate_frame)
-        if frame not in (mav.MAV_FRAME_LOCAL_NED, mav.MAV_FRAME_BODY_NED) or mask & 512:
-            self.counters["setpoints_rejected_frame"] += 1
-            self._warn_once(f"frame{frame}", f"{self.name}: SET_POSITION_TARGET_LOCAL_NED frame {frame} / mask "
-                                             f"{mask} rejected (PX4 takes LOCAL_NED and BODY_NED, no FORCE_SET)")
-            return
-        use_pos = not mask & 0b111 and frame == mav.MAV_FRAME_LOCAL_NED
-        use_vel = not mask & 0b111000
-        use_acc = not mask & 0b111000000
-        pos = np.array([msg.x, msg.y, msg.z], dtype=float)
-        vel = np.array([msg.vx, msg.vy, msg.vz], dtype=float)
-        acc = np.array([msg.afx, msg.afy, msg.afz], dtype=float)
-        used = [v for v, ok in ((pos, use_pos), (vel, use_vel), (acc, use_acc)) if ok]
-        if not used:
-            self.counters["setpoints_empty"] += 1
-            return
-        if not all(np.all(np.isfinite(v)) for v in used):
-            self.counters["setpoints_invalid"] += 1
-            return
-        if frame == mav.MAV_FRAME_BODY_NED:
-            yaw_ned = telemetry.px4_view(self.state).euler_ned_rad[2]
-            c, s = math.cos(yaw_ned), math.sin(yaw_ned)
-            vel = np.array([c * vel[0] - s * vel[1], s * vel[0] + c * vel[1], vel[2]])
-            q_ned = frames.quat_enu_flu_to_ned_frd(self.state[6:10])
-            acc = frames.quat_to_rotmat(q_ned) @ acc
-        yaw = None if mask & 1024 or not math.isfinite(msg.yaw) else float(frames.yaw_enu_to_ned(msg.yaw))
-        yaw_rate = None if mask & 2048 or not math.isfinite(msg.yaw_rate) else -float(msg.yaw_rate)
-        sp = Setpoint(KIND_POSITION if use_pos else KIND_VELOCITY, self.now_s,
-                      pos_enu_m=frames.ned_to_enu(pos) if use_pos else None,
-                      vel_enu_m_s=frames.ned_to_enu(vel) if use_vel else None,
-                      acc_enu_m_s2=frames.ned_to_enu(acc) if use_acc else None,
-                      yaw_enu_rad=yaw, yaw_rate_enu_rad_s=yaw_rate)
-        self.counters["setpoints"] += 1
-        self.autopilot.set_setpoint(sp)
+        if self._for_me(msg, allow_broadcast_system=True):
+            self._take_setpoint(position_target_setpoint(msg, self.now_s, self.state))
 
     def _on_set_actuator_target(self, link: Link, addr: tuple[str, int], msg: Any) -> None:
         if self.params["EMU_LEGACY_ACT"] < 0.5:
@@ -453,12 +373,18 @@ class EmulatedVehicle:
             self._warn_once("actuator", f"{self.name}: SET_ACTUATOR_CONTROL_TARGET ignored, as PX4 >= v1.14 does "
                                         "(set EMU_LEGACY_ACT = 1 to emulate older PX4)")
             return
-        if not self._for_me(msg, allow_broadcast_system=True) or msg.group_mlx != 0:
+        if self._for_me(msg, allow_broadcast_system=True) and msg.group_mlx == 0:
+            self._take_setpoint(actuator_target_setpoint(msg, self.now_s))
+
+    def _take_setpoint(self, setpoint: Setpoint | Dropped) -> None:
+        """Hand a setpoint to the autopilot, or count (and say once) why it was dropped."""
+        if isinstance(setpoint, Dropped):
+            self.counters[setpoint.counter] += 1
+            if setpoint.warning:
+                self._warn_once(setpoint.warning_key, f"{self.name}: {setpoint.warning}")
             return
-        controls = np.array(msg.controls[0:4], dtype=float)
         self.counters["setpoints"] += 1
-        self.autopilot.set_setpoint(Setpoint(KIND_ACTUATOR, self.now_s,
-                                             rel_thrust=np.clip(np.nan_to_num(controls), 0.0, 1.0)))
+        self.autopilot.set_setpoint(setpoint)
 
     # ------------------------------------------------------------------ vision
     def _on_vision_position_estimate(self, link: Link, addr: tuple[str, int], msg: Any) -> None:
@@ -606,52 +532,7 @@ class EmulatedVehicle:
     # ------------------------------------------------------------------ telemetry
     def heartbeat(self) -> Any:
         """The HEARTBEAT PX4 would send now."""
-        ap = self.autopilot
-        base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mav.MAV_MODE_FLAG_STABILIZE_ENABLED
-        if ap.mode[0] == 4:
-            base |= mav.MAV_MODE_FLAG_AUTO_ENABLED | mav.MAV_MODE_FLAG_GUIDED_ENABLED
-        if ap.armed:
-            base |= mav.MAV_MODE_FLAG_SAFETY_ARMED
-        if ap.terminated:
-            status = mav.MAV_STATE_FLIGHT_TERMINATION
-        elif not ap.armed:
-            status = mav.MAV_STATE_STANDBY
-        else:
-            status = mav.MAV_STATE_CRITICAL if ap.failsafe else mav.MAV_STATE_ACTIVE
-        return self.codec.mav.heartbeat_encode(int(self.params["MAV_TYPE"]), mav.MAV_AUTOPILOT_PX4, base,
-                                               px4_custom_mode(*ap.mode), status, 3)
-
-    def _sys_status(self) -> Any:
-        ap = self.autopilot
-        now = self.now_s
-        present = _SENSORS_ALWAYS
-        healthy = _SENSORS_ALWAYS
-        if not ap.require_vision:
-            present |= mav.MAV_SYS_STATUS_SENSOR_GPS
-            healthy |= mav.MAV_SYS_STATUS_SENSOR_GPS
-        if now - ap.vision.last_received_s < 1.0:
-            present |= mav.MAV_SYS_STATUS_SENSOR_VISION_POSITION
-            if now - ap.vision.last_fused_s <= self.params["EMU_EV_TOUT"]:
-                healthy |= mav.MAV_SYS_STATUS_SENSOR_VISION_POSITION
-        present |= mav.MAV_SYS_STATUS_PREARM_CHECK
-        if ap.armed or ap.can_arm(now)[0]:
-            healthy |= mav.MAV_SYS_STATUS_PREARM_CHECK
-        return self.codec.mav.sys_status_encode(present, present, healthy, 200, 16200, -1, 100, 0, 0, 0, 0, 0, 0)
-
-    def _home_position(self) -> Any:
-        ap = self.autopilot
-        p_ned = frames.enu_to_ned(ap.home_enu_m)
-        lat = self.origin.lat_deg + float(p_ned[0]) / 6378137.0 * 180.0 / math.pi
-        lon = self.origin.lon_deg + float(p_ned[1]) / (6378137.0 * math.cos(math.radians(self.origin.lat_deg))) \
-            * 180.0 / math.pi
-        alt = self.origin.alt_amsl_m - float(p_ned[2])
-        q = frames.quat_enu_flu_to_ned_frd(frames.quat_from_euler(0.0, 0.0, ap.home_yaw_rad))
-        return self.codec.mav.home_position_encode(int(lat * 1e7), int(lon * 1e7), int(alt * 1000), *map(float, p_ned),
-                                                   [float(c) for c in q], 0.0, 0.0, 0.0, int(self.now_s * 1e6))
-
-    def _autopilot_version(self) -> Any:
-        return self.codec.mav.autopilot_version_encode(
-            _CAPABILITIES, _FLIGHT_SW_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, self.system_id)
+        return heartbeat_message(self.codec, self.autopilot, int(self.params["MAV_TYPE"]))
 
     def _build(self, name: str, view: telemetry.Px4View) -> Any | None:
         """The message ``name`` as of now (the state seen through ``view``), or ``None`` if PX4 would not send it
@@ -662,7 +543,7 @@ class EmulatedVehicle:
         if name == "HEARTBEAT":
             return self.heartbeat()
         if name == "SYS_STATUS":
-            return self._sys_status()
+            return sys_status_message(self.codec, self.autopilot, self.now_s, self.params["EMU_EV_TOUT"])
         if name == "EXTENDED_SYS_STATE":
             return codec.mav.extended_sys_state_encode(mav.MAV_VTOL_STATE_UNDEFINED, self.autopilot.landed_state())
         if name == "ATTITUDE":
@@ -674,7 +555,7 @@ class EmulatedVehicle:
             return telemetry.highres_imu_message(codec, stamp_s, view, self._imu_acceleration(), alt, self.imu_noise,
                                                  self.rng)
         if name == "HOME_POSITION":
-            return self._home_position()
+            return home_position_message(self.codec, self.autopilot, self.origin, self.now_s)
         if name == "TIMESYNC":
             return codec.mav.timesync_encode(0, int(stamp_s * 1e9))
         if not self.autopilot.position_valid(t):
@@ -788,4 +669,4 @@ class EmulatedVehicle:
                 self.mocap.tlog.close()
 
 
-__all__ = ["API_LINK_RATES_HZ", "GCS_LINK_RATES_HZ", "MODE_OFFBOARD", "EmulatedVehicle", "GlobalOrigin", "Link"]
+__all__ = ["API_LINK_RATES_HZ", "GCS_LINK_RATES_HZ", "MODE_OFFBOARD", "EmulatedVehicle", "Link"]
