@@ -81,7 +81,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 def _cmd_emulate(args: argparse.Namespace) -> int:
     from flightstack.config import load_mission, load_vehicle
-    from flightstack.emulator.emulator import Emulator, EmulatorConfig, default_run_dir, line_mission
+    from flightstack.emulator.config import EmulatorConfig, line_mission
+    from flightstack.emulator.emulator import Emulator, default_run_dir
     from flightstack.emulator.mocap import MocapConfig
     from flightstack.faults.spec import parse_faults
 

@@ -80,7 +80,8 @@ from flightstack.comms.neighbour_wire import COMPONENT_ID, NeighbourState, encod
 from flightstack.comms.neighbours import NeighbourChannel, NeighbourChannelConfig
 from flightstack.comms.signing import SigningCodec, split_packets
 from flightstack.config import load_vehicle
-from flightstack.emulator.emulator import Emulator, EmulatorConfig, line_mission
+from flightstack.emulator.config import EmulatorConfig, line_mission
+from flightstack.emulator.emulator import Emulator
 from flightstack.emulator.testing import free_udp_port
 from flightstack.errors import FlightstackError
 from flightstack.estimation.mocap import UdpMocapSource

@@ -35,7 +35,6 @@ counters, ports).
 
 from __future__ import annotations
 
-import csv
 import json
 import logging
 import math
@@ -43,8 +42,7 @@ import os
 import selectors
 import threading
 import time
-from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -52,47 +50,37 @@ import numpy as np
 from numpy.typing import NDArray
 
 from flightstack.comms.mavlink import (
-    PORT_API_LOCAL,
-    PORT_API_REMOTE,
-    PORT_GCS,
-    PORT_GCS_LOCAL,
-    PORT_MOCAP,
     MavlinkError,
     TlogWriter,
     UdpEndpoint,
     unix_time_us,
 )
 from flightstack.config import (
-    ArenaConfig,
-    ConfigError,
     MissionConfig,
-    VehicleConfig,
     VehicleEntry,
     vehicle_name,
 )
 from flightstack.emulator.autopilot import Autopilot
+from flightstack.emulator.config import EmulatorConfig
 from flightstack.emulator.faults import VehicleFaults, faults_by_vehicle
-from flightstack.emulator.mocap import MocapConfig, MocapPublisher
+from flightstack.emulator.mocap import MocapPublisher
 from flightstack.emulator.params import ParameterError, ParameterStore, default_param_specs, hover_collective
 from flightstack.emulator.physics import BATCH_STEPS, CATCH_UP_STEPS, VehiclePhysics, ground_states
-from flightstack.emulator.status import GlobalOrigin
-from flightstack.emulator.telemetry import ImuNoise
+from flightstack.emulator.truth import GroundTruthLog
 from flightstack.emulator.vehicle import API_LINK_RATES_HZ, GCS_LINK_RATES_HZ, EmulatedVehicle, Link
 from flightstack.errors import FlightstackError
-from flightstack.faults.spec import FaultSpec, check_faults
+from flightstack.faults.spec import check_faults
 from flightstack.sim import run as sim_run
 from flightstack.sim.metrics import SafetyMonitor
 from flightstack.sim.world import PairSet
 from flightstack.stats import CpuByPart
 
-__all__ = ["COUNT_SPACING_M", "LOCKSTEP_EPOCH_US", "Emulator", "EmulatorConfig", "EmulatorError", "line_mission"]
+__all__ = ["LOCKSTEP_EPOCH_US", "Emulator", "EmulatorError", "default_run_dir"]
 
 log = logging.getLogger(__name__)
 
 Array = NDArray[np.float64]
 
-#: Spacing of the vehicles of ``flightstack emulate --count N``, m.
-COUNT_SPACING_M = 1.5
 #: Lockstep: the stamp clock at world time 0 (2026-01-01 00:00 UTC), Unix us.
 LOCKSTEP_EPOCH_US = 1_767_225_600_000_000
 _REPORT_EVERY_S = 10.0
@@ -108,125 +96,6 @@ _TRUTH_FLUSH_S = 1.0
 
 class EmulatorError(FlightstackError):
     """The emulator cannot start (a port is taken, the run folder cannot be written)."""
-
-
-@dataclass(frozen=True)
-class EmulatorConfig:
-    """How the emulator is wired and how real its clock and sensors are.
-
-    Attributes
-    ----------
-    host : str
-        Address every socket binds to and sends to (loopback by default).
-    api_remote_base_port : int
-        Vehicle ``k``'s API/offboard link sends to ``api_remote_base_port + k`` (PX4 SITL: 14540).
-    gcs_remote_port : int
-        Every vehicle's ground-station link sends here (14550).
-    api_local_base_port, gcs_local_base_port : int
-        Local ports of those links, ``+ k`` per vehicle (PX4 SITL: 14580, 18570); 0 lets the system choose.
-    mocap_base_port : int
-        Vehicle ``k``'s mocap frames go to ``mocap_base_port + k`` (14640); 0 disables the mocap streams.
-    mocap : MocapConfig
-        Mocap rate, latency, noise and dropouts.
-    speedup : float
-        World seconds per wall-clock second.
-    require_vision : bool
-        The mocap-lab setup: a position estimate only while fused vision arrives (``EMU_REQ_VISION``).
-    legacy_actuator : bool
-        Honour ``SET_ACTUATOR_CONTROL_TARGET`` like PX4 <= v1.13 (``EMU_LEGACY_ACT``).
-    param_overrides : mapping of str to float
-        Initial values of any emulated parameter, for every vehicle.
-    seed : int
-        Seed of the sensor and mocap noise.
-    imu_noise : ImuNoise
-        Noise of HIGHRES_IMU.
-    floor_z_m : float
-        Floor height (ENU z), m.
-    truth_rate_hz : float
-        Ground-truth recording rate, Hz.
-    max_catch_up_s : float
-        Largest lag behind the wall clock that is caught up; beyond it world time slips (counted, logged).
-    tlogs : bool
-        Write ``.tlog`` files.
-    origin : GlobalOrigin
-        Earth position of the local origin (HOME_POSITION).
-    faults : tuple of FaultSpec
-        Fault injection (``--fault``; emulator kinds of :mod:`flightstack.faults.spec`, injected by
-        :mod:`flightstack.emulator.faults`); empty in normal runs.
-    lockstep : bool
-        The world waits for the companions every control period instead of following the wall clock.
-    lockstep_timeout_s : float
-        Lockstep: wall time after which a companion that does not answer a tick is taken for dead, s.
-    lockstep_start_timeout_s : float
-        Lockstep: wall time the world waits, before its first step, for every vehicle's companion to answer, s.
-    """
-
-    host: str = "127.0.0.1"
-    api_remote_base_port: int = PORT_API_REMOTE
-    gcs_remote_port: int = PORT_GCS
-    api_local_base_port: int = PORT_API_LOCAL
-    gcs_local_base_port: int = PORT_GCS_LOCAL
-    mocap_base_port: int = PORT_MOCAP
-    mocap: MocapConfig = field(default_factory=MocapConfig)
-    speedup: float = 1.0
-    require_vision: bool = False
-    legacy_actuator: bool = False
-    param_overrides: Mapping[str, float] = field(default_factory=dict)
-    seed: int = 0
-    imu_noise: ImuNoise = field(default_factory=ImuNoise)
-    floor_z_m: float = 0.0
-    truth_rate_hz: float = 100.0
-    max_catch_up_s: float = 0.1
-    tlogs: bool = True
-    origin: GlobalOrigin = field(default_factory=GlobalOrigin)
-    faults: tuple[FaultSpec, ...] = ()
-    lockstep: bool = False
-    lockstep_timeout_s: float = 2.0
-    lockstep_start_timeout_s: float = 120.0
-
-    def __post_init__(self) -> None:
-        for key in ("api_remote_base_port", "gcs_remote_port", "api_local_base_port", "gcs_local_base_port",
-                    "mocap_base_port"):
-            port = getattr(self, key)
-            if not isinstance(port, int) or not 0 <= port <= 65535:
-                raise ConfigError("not a UDP port", key_path=key, value=port, allowed="an integer 0..65535")
-        for key, low in (("speedup", 0.0), ("truth_rate_hz", 0.0), ("max_catch_up_s", 0.0),
-                         ("lockstep_timeout_s", 0.0), ("lockstep_start_timeout_s", 0.0)):
-            value = getattr(self, key)
-            if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= low:
-                raise ConfigError("out of range", key_path=key, value=value, allowed=f"a finite number > {low:g}")
-        object.__setattr__(self, "param_overrides", dict(self.param_overrides))
-        object.__setattr__(self, "faults", tuple(self.faults))
-        check_faults(self.faults, layer="emulator")
-
-
-def line_mission(count: int, vehicle: VehicleConfig, *, spacing_m: float = COUNT_SPACING_M,
-                 duration_s: float = 3600.0) -> MissionConfig:
-    """A mission of ``count`` vehicles on the floor along the x axis, ``spacing_m`` apart, centred on the origin.
-
-    Parameters
-    ----------
-    count : int
-        Number of vehicles, >= 1.
-    vehicle : VehicleConfig
-        Their airframe.
-    spacing_m : float
-        Distance between neighbours, m.
-    duration_s : float
-        The mission's time limit (the emulator runs until stopped anyway).
-
-    Returns
-    -------
-    MissionConfig
-    """
-    if not isinstance(count, int) or count < 1:
-        raise ConfigError("not a vehicle count", key_path="count", value=count, allowed="an integer >= 1")
-    xs = (np.arange(count) - (count - 1) / 2.0) * spacing_m
-    half = max(5.0, float(np.max(np.abs(xs))) + 5.0)
-    entries = tuple(VehicleEntry(id=k, start_m=(float(x), 0.0, 0.0), goal_m=(float(x), 0.0, 1.5), vehicle=vehicle)
-                    for k, x in enumerate(xs))
-    return MissionConfig(name=f"line{count}", duration_s=duration_s,
-                         arena=ArenaConfig(min_m=(-half, -half, 0.0), max_m=(half, half, 5.0)), vehicles=entries)
 
 
 def default_run_dir(mission: MissionConfig, root: str | os.PathLike[str] = "runs") -> Path:
@@ -294,8 +163,6 @@ class Emulator:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._closed = False
-        self._truth_rows: list[Array] = []
-        self._distance_rows: list[Array] = []
         self._truth_every = max(1, round(1.0 / (cfg.truth_rate_hz * self.plant_dt_s)))
         self.stats: dict[str, Any] = {"steps": 0, "slipped_s": 0.0, "slips": 0, "wall_s": 0.0, "world_s": 0.0,
                                       "achieved_rate_hz": 0.0, "real_time_factor": 0.0, "max_lag_s": 0.0,
@@ -319,7 +186,7 @@ class Emulator:
         for faults in self._faults:
             if faults.vehicle.mocap is not None:
                 faults.vehicle.mocap.frame_filter = faults.mocap_frame
-        self._open_truth()
+        self.truth = self._open_truth()
         self.ready = threading.Event()
 
     # ------------------------------------------------------------------ construction
@@ -660,13 +527,7 @@ class Emulator:
         thrusts, ``obstacles_m`` (m, 3) the obstacle positions, ``distances_m`` (P,) the pair distances."""
         flags = np.array([[v.autopilot.armed, v.autopilot.mode[0], v.autopilot.mode[1], v.autopilot.landed]
                           for v in self.vehicles], dtype=float)
-        clock_unix_us = self.epoch_us + round(t_s * 1e6)
-        row = np.concatenate([[t_s], np.hstack([bodies, flags]).reshape(-1), obstacles_m.reshape(-1),
-                              [clock_unix_us]])
-        self._truth_rows.append(row)
-        self._distance_rows.append(np.concatenate([[t_s], distances_m]))
-        if len(self._truth_rows) * self._truth_every * self.plant_dt_s >= _TRUTH_FLUSH_S:
-            self._flush_truth()
+        self.truth.record(t_s, bodies, flags, obstacles_m, distances_m, self.epoch_us + round(t_s * 1e6))
 
     def _close_sockets(self) -> None:
         for v in self.vehicles:
@@ -680,47 +541,26 @@ class Emulator:
         self._closed = True
         self._record_truth_now()
         self._close_sockets()
-        self._flush_truth()
-        for stream in self._truth_files:
-            stream.close()
+        self.truth.flush()
+        self.truth.close()
         self._summary = self.summary()
         with (self.run_dir / "summary.json").open("w") as stream:
             json.dump(self._summary, stream, indent=2, allow_nan=False, default=_json_default)
             stream.write("\n")
         return self._summary
 
-    def _open_truth(self) -> None:
-        """Open ``ground_truth.csv`` and ``distances.csv`` and write their headers; the rows follow every
-        ``_TRUTH_FLUSH_S`` of world time (a killed emulator loses at most that much)."""
-        axes = ("x", "y", "z")
-        header = ["t_s"]
-        for name in self.vehicle_names:
-            header += [f"{name}_pos_{a}_m" for a in axes] + [f"{name}_vel_{a}_m_s" for a in axes]
-            header += [f"{name}_q_{c}" for c in "wxyz"] + [f"{name}_omega_{a}_rad_s" for a in axes]
-            header += [f"{name}_thrust_{m}_n" for m in range(4)]
-            header += [f"{name}_armed", f"{name}_main_mode", f"{name}_sub_mode", f"{name}_landed"]
-        for name in self.obstacle_names:
-            header += [f"{name}_pos_{a}_m" for a in axes]
-        header.append("clock_unix_us")  # the stamp clock at that world time (what the mocap and telemetry send)
+    def _open_truth(self) -> GroundTruthLog:
+        """Open ``ground_truth.csv`` and ``distances.csv``; their rows are written every ``_TRUTH_FLUSH_S`` of world
+        time (a killed emulator loses at most that much)."""
+        rows = 1
+        while rows * self._truth_every * self.plant_dt_s < _TRUTH_FLUSH_S:
+            rows += 1
         try:
-            self._truth_files = [(self.run_dir / name).open("w", newline="")
-                                 for name in ("ground_truth.csv", "distances.csv")]
+            return GroundTruthLog(self.run_dir, self.vehicle_names, self.obstacle_names, self.pairs.names,
+                                  rows_per_block=rows)
         except OSError as exc:
             self._close_sockets()
             raise EmulatorError(f"cannot write the ground truth in {self.run_dir}: {exc.strerror or exc}") from None
-        csv.writer(self._truth_files[0]).writerow(header)
-        csv.writer(self._truth_files[1]).writerow(["t_s", *[f"{name}_m" for name in self.pairs.names]])
-
-    def _flush_truth(self) -> None:
-        # One %-format per row; the last truth column is the stamp clock in whole microseconds (exact, not 9 digits).
-        for stream, rows, last in zip(self._truth_files, (self._truth_rows, self._distance_rows), ("%.0f", "%.9g"),
-                                      strict=True):
-            if rows:
-                fmt = ",".join(["%.9g"] * (len(rows[0]) - 1) + [last]) + "\r\n"
-                stream.write("".join(fmt % tuple(row) for row in rows))
-            stream.flush()
-        self._truth_rows.clear()
-        self._distance_rows.clear()
 
     def summary(self) -> dict[str, Any]:
         """Ground-truth safety results, loop statistics and per-vehicle counters (JSON-ready)."""

@@ -15,7 +15,8 @@ from pathlib import Path
 from typing import Any
 
 from flightstack.config import MissionConfig
-from flightstack.emulator.emulator import Emulator, EmulatorConfig
+from flightstack.emulator.config import EmulatorConfig
+from flightstack.emulator.emulator import Emulator
 
 HOST = "127.0.0.1"
 

@@ -26,7 +26,7 @@ from flightstack.bridge.setpoints import (
 from flightstack.comms.mavlink import MavlinkCodec, MavlinkLink, UdpEndpoint, mav, px4_custom_mode
 from flightstack.config import load_vehicle
 from flightstack.emulator.autopilot import KIND_ACTUATOR, KIND_BODY_RATE, MODE_OFFBOARD, Autopilot, Setpoint
-from flightstack.emulator.emulator import EmulatorConfig, line_mission
+from flightstack.emulator.config import EmulatorConfig, line_mission
 from flightstack.emulator.params import ParameterStore, default_param_specs
 from flightstack.emulator.testing import running_emulator
 from flightstack.model.quadrotor import hover_state

@@ -21,8 +21,8 @@ from flightstack.emulator.autopilot import (
     Autopilot,
     Setpoint,
 )
+from flightstack.emulator.config import line_mission
 from flightstack.emulator.control import Mixer, MotorModel
-from flightstack.emulator.emulator import line_mission
 from flightstack.emulator.params import ParameterStore, default_param_specs, hover_collective
 from flightstack.emulator.physics import (
     BATCH_STEPS,

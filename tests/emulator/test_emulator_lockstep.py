@@ -10,7 +10,8 @@ import pytest
 
 from flightstack.comms.mavlink import MavlinkCodec, UdpEndpoint
 from flightstack.config import load_mission
-from flightstack.emulator.emulator import LOCKSTEP_EPOCH_US, Emulator, EmulatorConfig, EmulatorError
+from flightstack.emulator.config import EmulatorConfig
+from flightstack.emulator.emulator import LOCKSTEP_EPOCH_US, Emulator, EmulatorError
 from flightstack.emulator.testing import free_udp_port
 from flightstack.emulator.vehicle import API_LINK_RATES_HZ
 

@@ -12,7 +12,8 @@ from pathlib import Path
 import pytest
 
 from flightstack.config import load_vehicle
-from flightstack.emulator.emulator import Emulator, EmulatorConfig, line_mission
+from flightstack.emulator.config import EmulatorConfig, line_mission
+from flightstack.emulator.emulator import Emulator
 from flightstack.emulator.testing import free_udp_port
 
 pytest.importorskip("MAVProxy")

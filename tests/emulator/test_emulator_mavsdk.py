@@ -27,7 +27,7 @@ from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync  # noqa:
 
 from flightstack.config import load_vehicle  # noqa: E402
 from flightstack.emulator.autopilot import MODE_HOLD, MODE_OFFBOARD  # noqa: E402
-from flightstack.emulator.emulator import line_mission  # noqa: E402
+from flightstack.emulator.config import line_mission  # noqa: E402
 from flightstack.emulator.testing import running_emulator  # noqa: E402
 
 VEHICLE_FILE = Path(__file__).resolve().parents[2] / "vehicles" / "voxl2_quad.yaml"

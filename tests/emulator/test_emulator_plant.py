@@ -25,7 +25,7 @@ rotorpy_multirotor = pytest.importorskip("rotorpy.vehicles.multirotor")
 
 from flightstack import frames  # noqa: E402
 from flightstack.config import load_vehicle  # noqa: E402
-from flightstack.emulator.emulator import line_mission  # noqa: E402
+from flightstack.emulator.config import line_mission  # noqa: E402
 from flightstack.model.quadrotor import MOTOR_XY_UNIT, MOTOR_YAW_SIGN, allocation_matrix, hover_thrust_n  # noqa: E402
 from flightstack.sim.world import World  # noqa: E402
 

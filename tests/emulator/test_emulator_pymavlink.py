@@ -21,7 +21,7 @@ from pymavlink import mavutil
 from flightstack.comms.mavlink import decode_mocap_pose, px4_custom_mode, read_tlog
 from flightstack.config import load_vehicle
 from flightstack.emulator.autopilot import MODE_HOLD, MODE_LAND
-from flightstack.emulator.emulator import EmulatorConfig, line_mission
+from flightstack.emulator.config import EmulatorConfig, line_mission
 from flightstack.emulator.mocap import MocapConfig
 from flightstack.emulator.testing import running_emulator
 

@@ -19,7 +19,8 @@ from flightstack.comms.mavlink import MavlinkCodec, TlogWriter, UdpEndpoint, dec
 from flightstack.comms.neighbours import NeighbourChannel, NeighbourChannelConfig
 from flightstack.config import ConfigError, load_mission
 from flightstack.emulator.autopilot import MODE_LAND
-from flightstack.emulator.emulator import Emulator, EmulatorConfig
+from flightstack.emulator.config import EmulatorConfig
+from flightstack.emulator.emulator import Emulator
 from flightstack.emulator.mocap import MocapConfig
 from flightstack.emulator.testing import free_udp_port
 from flightstack.estimation.ekf import Estimate

@@ -26,7 +26,7 @@ from flightstack.comms.neighbours import NeighbourChannel, NeighbourChannelConfi
 from flightstack.comms.signing import SigningCodec
 from flightstack.comms.team_start import STALE_AFTER_S, StartListener, decode_ack, decode_start, encode_start
 from flightstack.config import ConfigError, load_mission, load_vehicle
-from flightstack.emulator.emulator import EmulatorConfig, line_mission
+from flightstack.emulator.config import EmulatorConfig, line_mission
 from flightstack.emulator.testing import HOST, EmulatorHandle, free_udp_port, running_emulator
 from flightstack.lab.fleet import ACTIONS, START_LEAD_S, Fleet, FleetConfig, VehicleRow, format_reports, format_table
 from flightstack.lab.site import onboard_argv, site_from_dict

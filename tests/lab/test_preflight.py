@@ -31,7 +31,7 @@ from flightstack.comms.mavlink import (
 from flightstack.comms.neighbour_wire import NeighbourState, Phase
 from flightstack.comms.neighbours import NeighbourChannel, NeighbourChannelConfig
 from flightstack.config import ConfigError, MissionConfig, load_mission
-from flightstack.emulator.emulator import EmulatorConfig
+from flightstack.emulator.config import EmulatorConfig
 from flightstack.emulator.testing import free_udp_port, running_emulator
 from flightstack.lab.preflight import CHECKS, PreflightReport, cpu_check, cpu_headroom, format_report, run_preflight
 from flightstack.lab.site import SiteConfig, neighbour_spec, site_from_dict
