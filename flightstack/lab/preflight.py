@@ -74,7 +74,7 @@ from flightstack.comms.mavlink import DecodeResult, MavlinkCodec, MavlinkError, 
 from flightstack.comms.neighbour_wire import MAX_VEHICLE_ID, NeighbourState, Phase
 from flightstack.comms.neighbours import NeighbourChannel, NeighbourChannelConfig, load_signing_key
 from flightstack.config import ConfigError, MissionConfig
-from flightstack.estimation.ekf import EstimatorConfig
+from flightstack.estimation.config import EstimatorConfig
 from flightstack.estimation.mocap import MocapSample, MocapSource, MocapSourceError, open_mocap_source
 from flightstack.lab.site import OFFBOARD_LOSS_ACTIONS, SiteConfig, mocap_source_spec, neighbour_spec
 

@@ -12,7 +12,7 @@ from flightstack.comms.mavlink import PORT_API_REMOTE, PORT_MOCAP, PORT_NEIGHBOU
 from flightstack.comms.team_start import START_MODES
 from flightstack.config import ConfigError, MissionConfig, VehicleEntry, require_positive
 from flightstack.errors import FlightstackError
-from flightstack.estimation.ekf import EstimatorConfig
+from flightstack.estimation.config import EstimatorConfig
 
 __all__ = ["NEIGHBOUR_MCAST", "OnboardConfig", "OnboardError", "default_links"]
 

@@ -13,7 +13,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from flightstack import frames
 from flightstack.emulator.telemetry import ImuNoise, specific_force_frd
-from flightstack.estimation.ekf import Estimator, EstimatorConfig
+from flightstack.estimation.config import EstimatorConfig
+from flightstack.estimation.ekf import Estimator
 from flightstack.model.flatness import flat_attitude
 
 __all__ = ["LabSensorModel", "VelocityEvaluation", "evaluate_velocity_rmse", "truth_trajectory"]

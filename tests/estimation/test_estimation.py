@@ -15,13 +15,8 @@ import pytest
 from flightstack import frames
 from flightstack.config import ConfigError
 from flightstack.emulator.telemetry import specific_force_frd
-from flightstack.estimation.ekf import (
-    MODE_IMU,
-    MODE_MOCAP_ONLY,
-    Estimator,
-    EstimatorConfig,
-    MocapVerdict,
-)
+from flightstack.estimation.config import EstimatorConfig
+from flightstack.estimation.ekf import MODE_IMU, MODE_MOCAP_ONLY, Estimator, MocapVerdict
 from flightstack.model.quadrotor import hover_state
 from flightstack.sim.ekf_evaluation import evaluate_velocity_rmse, truth_trajectory
 
