@@ -1,68 +1,21 @@
-"""Fuzzing every parser that takes bytes from the network, driven by hypothesis (``flightstack fuzz``).
-
-This module sits at the top of the package, like :mod:`flightstack.onboard`, because its targets wire the emulator,
-the PX4 bridge, the neighbour channel and the mocap source together; in :mod:`flightstack.comms` it would import
-upwards. It needs ``hypothesis`` (the ``test`` extra).
-
-Targets (:data:`TARGETS`)
--------------------------
-``emulator``
-    :meth:`EmulatedVehicle.handle_datagram`: the emulated PX4's MAVLink input (API link), called in process, then
-    its telemetry (``tick``) and one step of its flight logic.
-``px4``
-    The onboard process's PX4 link: ``MavlinkLink('udpin:...')`` and :meth:`Px4Link.poll`, datagrams sent over
-    real loopback UDP by a fake autopilot.
-``neighbours``
-    :meth:`NeighbourChannel.poll` (framing, signature and timestamp checks, decoding) and
-    :meth:`NeighbourTable.update`, over real loopback UDP.
-``mocap``
-    :meth:`UdpMocapSource.poll` (``ATT_POS_MOCAP``), over real loopback UDP.
-
-Examples and checks
--------------------
-An example is a list of up to 12 inputs, each one of
-
-* *garbage*: random bytes, or valid packets mutated (bytes flipped, cut, extended, the length or message id
-  rewritten, the CRC broken, packets glued together, replayed);
-* *hostile*: a well-formed packet (correct CRC; signed with the team key, or forged with another key and a
-  timestamp up to ~12 days ahead, for the neighbour channel) whose every field is drawn freely: NaN, inf, extreme
-  integers, odd names, random target ids; for the emulator also a hostile setpoint followed by a proper request
-  for OFFBOARD mode and arming, so that its flight logic flies hostile setpoints;
-* *marker*: a valid message the target must deliver, alone in its datagram or followed by garbage.
-
-After every example (a failed check is a *finding*):
-
-* the entry point raised nothing (each documents that it never raises) and counted no handler error;
-* every marker was delivered: an IMU sample, a neighbour state (exactly one per marker: replays and forgeries
-  add none), a mocap pose, a heartbeat;
-* what the target hands on is sane: finite motor commands, finite neighbours for the controller, unit mocap
-  quaternions, IMU times not after their arrival;
-* its state stays bounded (peers, stream and neighbour tables, parameters, counters). One harness lives for the
-  whole run, so growth over many examples shows.
-
-The targets' own logging is muted during a run (their warnings about hostile input would flood the console).
-"""
+"""The fuzz targets: one harness per parser that takes bytes from the network, wired as it runs in the stack, with
+the checks every example must pass (:data:`TARGETS`)."""
 
 from __future__ import annotations
 
 import abc
-import contextlib
 import hashlib
-import logging
 import math
 import selectors
 import socket
 import tempfile
 import time
 from collections import Counter
-from collections.abc import Callable, Iterator, Mapping, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from hypothesis import HealthCheck, Phase, Verbosity, given, settings
-from hypothesis import seed as hypothesis_seed
 from hypothesis import strategies as st
 from hypothesis.strategies import SearchStrategy
 
@@ -85,139 +38,17 @@ from flightstack.emulator.emulator import Emulator
 from flightstack.emulator.testing import free_udp_port
 from flightstack.errors import FlightstackError
 from flightstack.estimation.mocap import UdpMocapSource
+from flightstack.fuzz.inputs import Input, build_message, example_lists, garbage_datagrams, message
 
-__all__ = ["TARGETS", "FuzzReport", "format_reports", "garbage_datagrams", "run_target"]
+__all__ = ["TARGETS", "FuzzCheckError", "Harness"]
 
-log = logging.getLogger(__name__)
 
 _HOST = "127.0.0.1"
-_DEFAULT_VEHICLE = Path(__file__).resolve().parents[1] / "vehicles" / "voxl2_quad.yaml"
-_EXAMPLE_SIZE = 12
-_ROUND_EXAMPLES = 50  # examples per hypothesis run of a timed fuzz
+_DEFAULT_VEHICLE = Path(__file__).resolve().parents[2] / "vehicles" / "voxl2_quad.yaml"
 _GUARD_S = 10.0  # longest wait for datagrams that must arrive on the loopback (a hang guard)
 _MAX_COUNTER_KINDS = 80  # a counter table with more kinds than this is growing from input
-_MAX_FINDINGS = 5
 _KEY = hashlib.sha256(b"flightstack fuzz team key").digest()
 _FORGER_KEY = hashlib.sha256(b"flightstack fuzz forger key").digest()
-
-Input = tuple[Any, ...]
-
-
-# --------------------------------------------------------------------------------------------------------------------
-# Strategies
-
-
-_INTEGER_RANGES = {"uint8_t": (0, 255), "int8_t": (-128, 127), "uint16_t": (0, 65535), "int16_t": (-32768, 32767),
-                   "uint32_t": (0, 2**32 - 1), "int32_t": (-2**31, 2**31 - 1), "uint64_t": (0, 2**64 - 1),
-                   "int64_t": (-2**63, 2**63 - 1)}
-# Floats over their whole range, and the values that mean something: small integers (modes, flags), PX4's
-# force-disarm magic number, the extremes.
-_FLOAT32 = st.one_of(st.floats(width=32), st.sampled_from([0.0, -0.0, 1.0, -1.0, 2.0, 3.0, 4.0, 6.0, 21196.0,
-                                                           1e30, math.nan, math.inf, -math.inf]))
-_FLOAT64 = st.one_of(st.floats(), st.sampled_from([0.0, 1e300, math.nan, math.inf, -math.inf]))
-
-
-def _field(kind: str, length: int) -> SearchStrategy[Any]:
-    if kind == "char":
-        return st.binary(max_size=max(length, 1))
-    if kind == "float":
-        element: SearchStrategy[Any] = _FLOAT32
-    elif kind == "double":
-        element = _FLOAT64
-    else:
-        low, high = _INTEGER_RANGES[kind]
-        element = st.one_of(st.integers(low, high), st.sampled_from([low, high, 0, 1]))
-    return st.lists(element, min_size=length, max_size=length) if length else element
-
-
-def message(name: str, overrides: Mapping[str, SearchStrategy[Any]] | None = None
-            ) -> SearchStrategy[tuple[str, tuple[Any, ...]]]:
-    """``(name, field values)`` of a MAVLink message of the common dialect, every field drawn over its whole type.
-
-    Parameters
-    ----------
-    name : str
-        Lower-case message name, e.g. ``"odometry"``.
-    overrides : mapping, optional
-        Strategies for some fields by name (e.g. ``target_system`` biased to the target's id).
-
-    Returns
-    -------
-    SearchStrategy
-        Values in the message's ``fieldnames`` order (see :func:`build_message`).
-    """
-    cls = getattr(mav, f"MAVLink_{name}_message")
-    overrides = overrides or {}
-    parts = [overrides[f] if f in overrides else _field(kind, cls.array_lengths[cls.ordered_fieldnames.index(f)])
-             for f, kind in zip(cls.fieldnames, cls.fieldtypes, strict=True)]
-    return st.tuples(*parts).map(lambda values: (name, values))
-
-
-def build_message(spec: tuple[str, tuple[Any, ...]], *, time_usec: int = 0) -> Any:
-    """The pymavlink message of a :func:`message` draw; a ``time_usec`` drawn as -1 becomes ``time_usec``."""
-    name, values = spec
-    cls = getattr(mav, f"MAVLink_{name}_message")
-    if "time_usec" in cls.fieldnames:
-        i = cls.fieldnames.index("time_usec")
-        if values[i] == -1:
-            values = (*values[:i], time_usec, *values[i + 1:])
-    return cls(*values)
-
-
-@st.composite
-def _mutation(draw: Callable[[SearchStrategy[Any]], Any], valid: Sequence[bytes]) -> bytes:
-    packet = bytearray(draw(st.sampled_from(valid)))
-    how = draw(st.sampled_from(("flip", "cut", "extend", "length", "msgid", "crc", "glue", "magic", "replay")))
-    if how == "flip":
-        for _ in range(draw(st.integers(1, 4))):
-            packet[draw(st.integers(0, len(packet) - 1))] ^= draw(st.integers(1, 255))
-    elif how == "cut":
-        packet = packet[:draw(st.integers(0, len(packet) - 1))]
-    elif how == "extend":
-        packet += draw(st.binary(min_size=1, max_size=64))
-    elif how == "length":
-        packet[1] = draw(st.integers(0, 255))
-    elif how == "msgid" and packet[0] == 0xFD:
-        packet[7:10] = draw(st.binary(min_size=3, max_size=3))
-    elif how == "crc":
-        packet[-1] ^= 0xFF
-    elif how == "glue":
-        other = draw(st.sampled_from(valid))
-        packet = packet + bytearray(other[:draw(st.integers(1, len(other)))]) + packet
-    elif how == "magic":
-        packet[0] = draw(st.sampled_from([0xFD, 0xFE, 0x00, 0x55]))
-    return bytes(packet)  # "replay": the valid packet as it was
-
-
-def garbage_datagrams(valid: Sequence[bytes]) -> SearchStrategy[bytes]:
-    """Datagrams that must be dropped and counted: random bytes, and ``valid`` MAVLink packets mutated (bits flipped,
-    cut, extended, a wrong length, message id, CRC or magic, glued to parts of others) or replayed, alone or several
-    in one datagram.
-
-    Parameters
-    ----------
-    valid : sequence of bytes
-        Well-formed packets to start from.
-
-    Returns
-    -------
-    hypothesis SearchStrategy of bytes
-    """
-    return st.one_of(st.binary(max_size=300), _mutation(valid),
-                     st.lists(_mutation(valid), min_size=2, max_size=4).map(b"".join))
-
-
-_TAIL = st.one_of(st.just(b""), st.binary(min_size=1, max_size=40))
-
-
-def _examples(garbage: SearchStrategy[bytes], hostile: SearchStrategy[Input]) -> SearchStrategy[list[Input]]:
-    item = st.one_of(garbage.map(lambda data: ("garbage", data)), hostile,
-                     _TAIL.map(lambda tail: ("marker", tail)))
-    return st.lists(item, max_size=_EXAMPLE_SIZE)
-
-
-# --------------------------------------------------------------------------------------------------------------------
-# Harnesses
 
 
 class FuzzCheckError(FlightstackError, AssertionError):
@@ -342,7 +173,7 @@ class EmulatorHarness(Harness):
             m.timesync_encode(0, 5))]
 
     def examples(self) -> SearchStrategy[list[Input]]:
-        return _examples(garbage_datagrams(self._valid), self._hostile)
+        return example_lists(garbage_datagrams(self._valid), self._hostile)
 
     def _datagrams(self, item: Input) -> list[tuple[bytes, bool]]:
         """The datagrams of one input, each with whether it is a marker."""
@@ -449,7 +280,7 @@ class Px4Harness(Harness):
         _wait(self.link.fileno(), self._poll, lambda: self.link.rx_bytes >= self._sent_bytes, what)
 
     def examples(self) -> SearchStrategy[list[Input]]:
-        return _examples(garbage_datagrams(self._valid), self._hostile)
+        return example_lists(garbage_datagrams(self._valid), self._hostile)
 
     def _datagram(self, item: Input) -> bytes:
         if item[0] == "garbage":
@@ -535,7 +366,7 @@ class NeighbourHarness(Harness):
                               vel_enu_m_s=(0.3, 0.0, 0.0), radius_m=0.2)
 
     def examples(self) -> SearchStrategy[list[Input]]:
-        return _examples(garbage_datagrams(self._valid), self._hostile)
+        return example_lists(garbage_datagrams(self._valid), self._hostile)
 
     def _datagram(self, item: Input, now: float) -> tuple[bytes, int | None]:
         kind = item[0]
@@ -614,7 +445,7 @@ class MocapHarness(Harness):
         return encode_mocap_pose(self.codec, time_usec, (0.5, -0.25, 1.0), (0.9238795, 0.0, 0.0, 0.3826834))
 
     def examples(self) -> SearchStrategy[list[Input]]:
-        return _examples(garbage_datagrams(self._valid), self._hostile)
+        return example_lists(garbage_datagrams(self._valid), self._hostile)
 
     def _datagram(self, item: Input, markers: set[int]) -> bytes:
         if item[0] == "garbage":
@@ -660,135 +491,3 @@ class MocapHarness(Harness):
 #: The fuzz targets by name.
 TARGETS: dict[str, type[Harness]] = {h.name: h for h in (EmulatorHarness, Px4Harness, NeighbourHarness,
                                                           MocapHarness)}
-
-
-# --------------------------------------------------------------------------------------------------------------------
-# Running
-
-
-@dataclass
-class FuzzReport:
-    """What a fuzz run of one target did.
-
-    Attributes
-    ----------
-    target : str
-    examples, datagrams, markers : int
-        Examples run (hypothesis's replays while shrinking included), datagrams and markers fed.
-    seconds : float
-        Wall-clock time.
-    findings : list of str
-        Failed checks and unexpected exceptions, each with its (shrunk) failing example.
-    """
-
-    target: str
-    examples: int = 0
-    datagrams: int = 0
-    markers: int = 0
-    seconds: float = 0.0
-    findings: list[str] = field(default_factory=list)
-
-
-@contextlib.contextmanager
-def _muted_logs() -> Iterator[None]:
-    logger = logging.getLogger("flightstack")
-    level = logger.level
-    logger.setLevel(logging.CRITICAL)
-    try:
-        yield
-    finally:
-        logger.setLevel(level)
-
-
-def _describe(exc: BaseException) -> list[str]:
-    """One text per failure (hypothesis raises a group when it found several distinct ones)."""
-    group = getattr(exc, "exceptions", None)
-    if group:
-        return [text for sub in group for text in _describe(sub)]
-    first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-    lines = [f"{type(exc).__name__}: {first}"]
-    lines += [note for note in getattr(exc, "__notes__", []) if "Falsifying" in note or "Failing" in note]
-    text = "\n".join(lines)
-    return [text if len(text) <= 2000 else text[:1997] + "..."]
-
-
-def _hypothesis_run(harness: Harness, max_examples: int, seed: int | None, shrink: bool) -> None:
-    phases = [phase for phase in Phase if shrink or phase is not Phase.shrink]
-
-    @settings(max_examples=max_examples, derandomize=seed is None, database=None, deadline=None, phases=phases,
-              suppress_health_check=list(HealthCheck), verbosity=Verbosity.normal, print_blob=False)
-    @given(harness.examples())
-    def fuzz(example: list[Input]) -> None:
-        harness.feed(example)
-
-    if seed is not None:
-        fuzz = hypothesis_seed(seed)(fuzz)
-    fuzz()
-
-
-def run_target(name: str, *, max_examples: int = 100, seconds: float | None = None, seed: int = 0,
-               shrink: bool = True) -> FuzzReport:
-    """Fuzz one target.
-
-    Parameters
-    ----------
-    name : str
-        A key of :data:`TARGETS`.
-    max_examples : int, optional
-        Without ``seconds``: one deterministic hypothesis run (``derandomize``) of this many examples.
-    seconds : float, optional
-        Fuzz for about this long instead: runs of 50 examples with seeds ``seed``, ``seed + 1``, ... until the time
-        is up (the last run is finished).
-    seed : int, optional
-        First seed of a timed fuzz.
-    shrink : bool, optional
-        Shrink a failing example to a small one before reporting it (hypothesis's shrink phase).
-
-    Returns
-    -------
-    FuzzReport
-    """
-    report = FuzzReport(name)
-    start = time.perf_counter()
-    harness: Harness | None = None
-    round_seed = seed
-    with _muted_logs():
-        try:
-            while True:
-                if harness is None:
-                    harness = TARGETS[name]()
-                try:
-                    _hypothesis_run(harness, max_examples if seconds is None else _ROUND_EXAMPLES,
-                                    None if seconds is None else round_seed, shrink)
-                except Exception as exc:  # a finding: record it, start afresh (the harness may be broken)
-                    report.findings = (report.findings + _describe(exc))[:_MAX_FINDINGS]
-                    report.examples, report.datagrams, report.markers = _add(report, harness)
-                    harness.close()
-                    harness = None
-                round_seed += 1
-                if seconds is None or time.perf_counter() - start >= seconds \
-                        or len(report.findings) >= _MAX_FINDINGS:
-                    break
-        finally:
-            if harness is not None:
-                report.examples, report.datagrams, report.markers = _add(report, harness)
-                harness.close()
-    report.seconds = time.perf_counter() - start
-    return report
-
-
-def _add(report: FuzzReport, harness: Harness) -> tuple[int, int, int]:
-    s = harness.stats
-    return report.examples + s["examples"], report.datagrams + s["datagrams"], report.markers + s["markers"]
-
-
-def format_reports(reports: Sequence[FuzzReport]) -> str:
-    """A table of fuzz reports, one line per target, then every finding."""
-    lines = [f"{'target':<11} {'examples':>9} {'datagrams':>10} {'markers':>8} {'seconds':>8} {'findings':>8}"]
-    for r in reports:
-        lines.append(f"{r.target:<11} {r.examples:>9} {r.datagrams:>10} {r.markers:>8} {r.seconds:>8.1f} "
-                     f"{len(r.findings):>8}")
-    for r in reports:
-        for finding in r.findings:
-            lines.append(f"\n{r.target}: {finding}")
-    return "\n".join(lines)
