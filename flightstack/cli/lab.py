@@ -83,7 +83,8 @@ def _cmd_install_service(args: argparse.Namespace) -> int:
 
 def _cmd_fleet(args: argparse.Namespace) -> int:
     from flightstack.config import load_mission
-    from flightstack.lab.fleet import Fleet, FleetConfig, format_reports, format_table, run_console
+    from flightstack.lab.console import format_reports, format_table, run_console
+    from flightstack.lab.fleet import Fleet, FleetConfig
     from flightstack.lab.site import load_site
 
     site = load_site(args.site)

@@ -28,7 +28,8 @@ from flightstack.comms.team_start import STALE_AFTER_S, StartListener, decode_ac
 from flightstack.config import ConfigError, load_mission, load_vehicle
 from flightstack.emulator.config import EmulatorConfig, line_mission
 from flightstack.emulator.testing import HOST, EmulatorHandle, free_udp_port, running_emulator
-from flightstack.lab.fleet import ACTIONS, START_LEAD_S, Fleet, FleetConfig, VehicleRow, format_reports, format_table
+from flightstack.lab.console import format_reports, format_table
+from flightstack.lab.fleet import ACTIONS, START_LEAD_S, Fleet, FleetConfig, VehicleRow
 from flightstack.lab.site import onboard_argv, site_from_dict
 from flightstack.mission import make_controller
 from flightstack.onboard import OnboardConfig
