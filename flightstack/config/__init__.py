@@ -9,10 +9,11 @@ value raises :class:`ConfigError`, whose message names the file, the key path, t
     got (0.0, 0.7, 1.5); at least 0.55 m = radius 0.15 + vehicle radius 0.2 + safety_distance_obstacle_m 0.2
 
 The package: :mod:`flightstack.config.rules` (the error, the field rules, the section reader),
-:mod:`flightstack.config.schema` (the sections) and :mod:`flightstack.config.files` (the YAML files). How it
-works: each dataclass field carries a *rule* in its metadata (a number with bounds, a list of three numbers,
-one of some words, a nested section, ...). ``__post_init__`` applies the rules (type check, range check, conversion
-to float and tuple) and then the cross-field checks of the class. The YAML reader uses the same fields to know the
+:mod:`flightstack.config.controller` (the controller section), :mod:`flightstack.config.schema` (the other
+sections) and :mod:`flightstack.config.files` (the YAML files). How it works: each dataclass field carries a
+*rule* in its metadata (a number with bounds, a list of three numbers, one of some words, a nested section, ...).
+``__post_init__`` applies the rules (type check, range check, conversion to float and tuple) and then the
+cross-field checks of the class. The YAML reader uses the same fields to know the
 allowed keys, the required keys and how to build nested sections, so a new field needs one line.
 
 Mission files (top-level keys; unknown keys anywhere are errors)::
@@ -35,6 +36,15 @@ of metres, ``inf`` (or YAML ``.inf``) for no limit, or ``auto`` (the default whe
 paper's non-conservative discrete bound, see :func:`auto_detection_ranges`.
 """
 
+from flightstack.config.controller import (
+    CONTROLLER_PROFILES,
+    DEADLOCK_MODES,
+    DETECTION_RANGE_KEYS,
+    RELATIVE_VELOCITY_MODES,
+    ControllerConfig,
+    WeightsConfig,
+    auto_detection_ranges,
+)
 from flightstack.config.files import (
     MAX_FILE_BYTES,
     load_mission,
@@ -49,22 +59,15 @@ from flightstack.config.rules import (
     require_positive,
 )
 from flightstack.config.schema import (
-    CONTROLLER_PROFILES,
-    DEADLOCK_MODES,
-    DETECTION_RANGE_KEYS,
     MOTION_KINDS,
     REFERENCE_KINDS,
-    RELATIVE_VELOCITY_MODES,
     ArenaConfig,
-    ControllerConfig,
     MissionConfig,
     ObstacleConfig,
     ObstacleMotion,
     ReferenceConfig,
     VehicleConfig,
     VehicleEntry,
-    WeightsConfig,
-    auto_detection_ranges,
     vehicle_name,
 )
 

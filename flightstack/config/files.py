@@ -13,6 +13,7 @@ from typing import Any
 
 import yaml
 
+from flightstack.config.controller import DETECTION_RANGE_KEYS, ControllerConfig, _detection_value
 from flightstack.config.rules import (
     _TEXT,
     ConfigError,
@@ -22,16 +23,7 @@ from flightstack.config.rules import (
     _sequence,
     _yaml_fields,
 )
-from flightstack.config.schema import (
-    _TEAM,
-    DETECTION_RANGE_KEYS,
-    ControllerConfig,
-    MissionConfig,
-    VehicleConfig,
-    VehicleEntry,
-    _detection_value,
-    _resolve_auto,
-)
+from flightstack.config.schema import _TEAM, MissionConfig, VehicleConfig, VehicleEntry, _resolve_auto
 
 #: Configuration files larger than this are refused (bytes).
 MAX_FILE_BYTES = 1 << 20

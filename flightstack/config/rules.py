@@ -68,6 +68,9 @@ def _short_repr(value: Any, limit: int = 100) -> str:
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
+_RATIO_TOLERANCE = 1e-9  # how close horizon/dt and control period/plant step must be to an integer
+
+
 class ConfigError(FlightstackError):
     """A configuration file or dictionary is invalid: unknown key, wrong type, impossible value.
 
