@@ -9,8 +9,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
+from flightstack.comms.mavlink import (
+    PARAM_TYPE_FLOAT,
+    PARAM_TYPE_INT32,
+    MavlinkCodec,
+    mav,
+    param_id_text,
+    param_to_wire,
+)
 from flightstack.errors import FlightstackError
 from flightstack.model.quadrotor import GRAVITY_M_S2
 
@@ -208,3 +216,33 @@ class ParameterStore:
 def hover_collective(mass_kg: float, motor_thrust_max_n: float) -> float:
     """Normalized collective (relative thrust per motor) that balances gravity: ``m g / (4 T_max)``."""
     return mass_kg * GRAVITY_M_S2 / (4.0 * motor_thrust_max_n)
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# The MAVLink parameter protocol
+
+
+def param_value_message(codec: MavlinkCodec, params: ParameterStore, index: int) -> Any:
+    """``PARAM_VALUE`` of the parameter at ``index``: its value in PX4's byte-wise wire encoding."""
+    spec, value = params.value_at(index)
+    kind = PARAM_TYPE_INT32 if spec.kind == "int32" else PARAM_TYPE_FLOAT
+    return codec.mav.param_value_encode(spec.name.encode("ascii"), param_to_wire(value, kind), kind, len(params), index)
+
+
+def param_error_message(codec: MavlinkCodec, request: Any, name: str, index: int, error: int) -> Any:
+    """``PARAM_ERROR`` answering ``request`` (a ``PARAM_REQUEST_READ`` or ``PARAM_SET``) about parameter ``name``."""
+    return codec.mav.param_error_encode(request.get_srcSystem(), request.get_srcComponent(),
+                                        name.encode("ascii", errors="replace")[:16], index, error)
+
+
+def param_read_reply(codec: MavlinkCodec, params: ParameterStore, request: Any) -> Any:
+    """The answer to ``PARAM_REQUEST_READ``: the value by name (index -1) or by index, else ``PARAM_ERROR``."""
+    name = param_id_text(request.param_id)
+    index = int(request.param_index)
+    if index < 0:
+        if name not in params:
+            return param_error_message(codec, request, name, index, mav.MAV_PARAM_ERROR_DOES_NOT_EXIST)
+        index = params.index(name)
+    elif index >= len(params):
+        return param_error_message(codec, request, name, index, mav.MAV_PARAM_ERROR_DOES_NOT_EXIST)
+    return param_value_message(codec, params, index)

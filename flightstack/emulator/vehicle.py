@@ -36,7 +36,6 @@ from flightstack.comms.mavlink import (
     mav,
     param_from_wire,
     param_id_text,
-    param_to_wire,
     px4_mode_parts,
 )
 from flightstack.emulator import telemetry
@@ -49,7 +48,13 @@ from flightstack.emulator.autopilot import (
     Setpoint,
 )
 from flightstack.emulator.mocap import MocapPublisher
-from flightstack.emulator.params import ParameterError, ParameterStore
+from flightstack.emulator.params import (
+    ParameterError,
+    ParameterStore,
+    param_error_message,
+    param_read_reply,
+    param_value_message,
+)
 from flightstack.emulator.setpoints import (
     Dropped,
     actuator_target_setpoint,
@@ -124,6 +129,20 @@ class Link:
         self.intervals_s[name] = 1.0 / rate_hz if rate_hz > 0.0 else math.inf
         self.next_due_s[name] = now_s if rate_hz > 0.0 else math.inf  # a stream switched off sends nothing more
         self.next_due_min_s = min(self.next_due_min_s, self.next_due_s[name])
+
+    def set_interval(self, message_id: float, interval_us: float, now_s: float) -> bool:
+        """``MAV_CMD_SET_MESSAGE_INTERVAL``: stream message ``message_id`` every ``interval_us`` (-1: off, 0: the
+        link's default rate, at most 1 kHz); ``False`` for a message that is not a stream or a non-finite value."""
+        if not (math.isfinite(message_id) and math.isfinite(interval_us)) or int(message_id) not in STREAM_IDS:
+            return False
+        name = STREAM_IDS[int(message_id)]
+        if interval_us < -0.5:
+            self.set_rate(name, 0.0, now_s)
+        elif interval_us < 0.5:
+            self.set_rate(name, self.default_rates_hz.get(name, 0.0), now_s)
+        else:
+            self.set_rate(name, min(1e6 / interval_us, 1000.0), now_s)
+        return True
 
     def destinations(self, now_s: float) -> list[tuple[str, int]]:
         """The configured remote and every peer heard from recently."""
@@ -311,7 +330,7 @@ class EmulatedVehicle:
             self._send_to(link, addr, home_position_message(self.codec, self.autopilot, self.origin, self.now_s))
             return RESULT_ACCEPTED
         if command == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
-            return self._set_message_interval(link, p[0], p[1])
+            return RESULT_ACCEPTED if link.set_interval(p[0], p[1], self.now_s) else RESULT_DENIED
         self.counters["commands_unsupported"] += 1
         return RESULT_UNSUPPORTED
 
@@ -328,18 +347,6 @@ class EmulatedVehicle:
         if msg is None:
             return RESULT_DENIED
         self._send_to(link, addr, msg)
-        return RESULT_ACCEPTED
-
-    def _set_message_interval(self, link: Link, msg_id_f: float, interval_us: float) -> int:
-        if not (math.isfinite(msg_id_f) and math.isfinite(interval_us)) or int(msg_id_f) not in STREAM_IDS:
-            return RESULT_DENIED
-        name = STREAM_IDS[int(msg_id_f)]
-        if interval_us < -0.5:
-            link.set_rate(name, 0.0, self.now_s)
-        elif interval_us < 0.5:
-            link.set_rate(name, link.default_rates_hz.get(name, 0.0), self.now_s)
-        else:
-            link.set_rate(name, min(1e6 / interval_us, 1000.0), self.now_s)
         return RESULT_ACCEPTED
 
     def _ack(self, link: Link, addr: tuple[str, int], src: tuple[int, int], command: int, result: int) -> None:
@@ -431,43 +438,23 @@ class EmulatedVehicle:
         self.autopilot.vision.rejected["mocap_topic"] += 1  # vehicle_mocap_odometry: EKF2 ignores it
 
     # ------------------------------------------------------------------ parameters
-    def _param_value(self, index: int) -> Any:
-        spec, value = self.params.value_at(index)
-        kind = PARAM_TYPE_INT32 if spec.kind == "int32" else PARAM_TYPE_FLOAT
-        return self.codec.mav.param_value_encode(spec.name.encode("ascii"), param_to_wire(value, kind), kind,
-                                                 len(self.params), index)
-
-    def _param_error(self, msg: Any, name: str, index: int, error: int) -> Any:
-        return self.codec.mav.param_error_encode(msg.get_srcSystem(), msg.get_srcComponent(), name.encode("ascii",
-                                                 errors="replace")[:16], index, error)
-
     def _on_param_request_list(self, link: Link, addr: tuple[str, int], msg: Any) -> None:
         if not self._for_me(msg, allow_broadcast_system=False):
             return
         for i in range(len(self.params)):
-            self._send_to(link, addr, self._param_value(i))
+            self._send_to(link, addr, param_value_message(self.codec, self.params, i))
 
     def _on_param_request_read(self, link: Link, addr: tuple[str, int], msg: Any) -> None:
-        if not self._for_me(msg, allow_broadcast_system=False):
-            return
-        name = param_id_text(msg.param_id)
-        index = int(msg.param_index)
-        if index < 0:
-            if name not in self.params:
-                self._send_to(link, addr, self._param_error(msg, name, index, mav.MAV_PARAM_ERROR_DOES_NOT_EXIST))
-                return
-            index = self.params.index(name)
-        elif index >= len(self.params):
-            self._send_to(link, addr, self._param_error(msg, name, index, mav.MAV_PARAM_ERROR_DOES_NOT_EXIST))
-            return
-        self._send_to(link, addr, self._param_value(index))
+        if self._for_me(msg, allow_broadcast_system=False):
+            self._send_to(link, addr, param_read_reply(self.codec, self.params, msg))
 
     def _on_param_set(self, link: Link, addr: tuple[str, int], msg: Any) -> None:
         if not self._for_me(msg, allow_broadcast_system=False):
             return
         name = param_id_text(msg.param_id)
         if name not in self.params:
-            self._send_to(link, addr, self._param_error(msg, name, -1, mav.MAV_PARAM_ERROR_DOES_NOT_EXIST))
+            error = param_error_message(self.codec, msg, name, -1, mav.MAV_PARAM_ERROR_DOES_NOT_EXIST)
+            self._send_to(link, addr, error)
             return
         kind = PARAM_TYPE_INT32 if int(msg.param_type) == PARAM_TYPE_INT32 else PARAM_TYPE_FLOAT
         value = param_from_wire(float(msg.param_value), kind)
@@ -475,12 +462,12 @@ class EmulatedVehicle:
             self.params.set(name, value)
         except ParameterError as exc:
             log.warning("%s: PARAM_SET refused: %s", self.name, exc)
-            self._send_to(link, addr, self._param_error(msg, name, self.params.index(name),
-                                                        mav.MAV_PARAM_ERROR_VALUE_OUT_OF_RANGE))
+            self._send_to(link, addr, param_error_message(self.codec, msg, name, self.params.index(name),
+                                                          mav.MAV_PARAM_ERROR_VALUE_OUT_OF_RANGE))
             return
         self.autopilot.params_changed()
         log.info("%s: parameter %s = %g", self.name, name, self.params[name])
-        reply = self._param_value(self.params.index(name))
+        reply = param_value_message(self.codec, self.params, self.params.index(name))
         for other in self.links:
             self._send_all(other, reply)
         if addr not in link.destinations(self.now_s):
