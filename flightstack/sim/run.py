@@ -365,16 +365,11 @@ def run_simulation(
     Returns
     -------
     dict
-        The contents of ``summary.json`` plus ``run_dir`` (the folder, as a string). Keys: ``mission``,
-        ``mission_file``, ``seed``, ``duration_s`` (simulated), ``duration_limit_s``, ``stop_reason``,
-        ``vehicles`` (count), ``vehicle_ids``,
-        ``violations``, ``collisions``, ``min_margin_m`` (``None`` without pairs), ``min_distance_m``,
-        ``goals_reached``, ``time_to_goal_s`` (per vehicle, mission time, ``None`` if not reached),
-        ``goal_distance_m`` (final distance to the goal, m), ``left_arena`` (ids of the vehicles that were outside the
-        arena box at some control tick), ``solve_ms`` {median, p95, max}, ``control_steps``, ``infeasible_steps``,
-        ``detour_steps`` (the deadlock rule shifted the reference), ``status_counts``, ``events`` (at most
-        :data:`MAX_SUMMARY_EVENTS`), ``events_total``, ``pairs``,
-        ``controller``, ``build_s``, ``wall_s`` (simulation loop), ``realtime_factor`` (simulated / wall).
+        The contents of ``summary.json`` plus ``run_dir`` (the folder, as a string): the keys of
+        :class:`~flightstack.summary.RunSummary`, then the simulation's own: ``seed``, ``duration_limit_s``,
+        ``min_distance_m``, ``left_arena`` (ids of the vehicles outside the arena box at some control tick),
+        ``detour_steps`` (the deadlock rule shifted the reference), ``events_total``, ``controller``, ``build_s``,
+        ``wall_s`` (simulation loop), ``realtime_factor`` (simulated / wall).
 
     Raises
     ------
@@ -392,23 +387,19 @@ def run_simulation(
         raise ValueError(f"initial_perturbation_m must be >= 0, got {initial_perturbation_m!r}")
     run_dir = Path(out_dir) if out_dir is not None else default_run_dir(mission)
     run_dir.mkdir(parents=True, exist_ok=True)
-
-    rng = np.random.default_rng(seed)
-    world = World(mission, initial_states=_initial_states(mission, rng, initial_perturbation_m))
+    world = World(mission, initial_states=_initial_states(mission, np.random.default_rng(seed), initial_perturbation_m))
     references = build_references(mission)
     build_start = time.perf_counter()
     controllers = [make_controller(entry, mission) for entry in mission.vehicles]
     build_s = time.perf_counter() - build_start
 
-    ctrl_cfg = mission.controller
-    period_s = 1.0 / ctrl_cfg.rate_hz
+    period_s = 1.0 / mission.controller.rate_hz
     steps_per_tick = mission.plant_steps_per_control
     n_ticks = max(1, math.ceil(limit_s / period_s - 1e-9))
-    names = world.vehicle_names
     pairs = world.pairs
     monitor = SafetyMonitor.from_pairs(pairs)
     goals = GoalMonitor([ref.final_goal_m for ref in references], [ref.end_time_s for ref in references],
-                        mission.goal_tolerance_m, names)
+                        mission.goal_tolerance_m, world.vehicle_names)
     rec = _Recorder(n_ticks, world.n_vehicles, world.n_obstacles, len(pairs))
     monitor.update(world.time_s, world.pair_distances())
     world.add_step_listener(monitor.update)
@@ -418,10 +409,7 @@ def run_simulation(
     arena_min, arena_max = np.asarray(mission.arena.min_m), np.asarray(mission.arena.max_m)
     left_arena = np.zeros(world.n_vehicles, dtype=bool)
 
-    from tqdm.auto import tqdm
-
-    bar = tqdm(total=n_ticks, unit_scale=period_s, unit="s", desc=f"sim {mission.name}", disable=not progress,
-               bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.2f}/{total:.2f} s sim [{elapsed}<{remaining}]")
+    bar = _progress_bar(mission.name, n_ticks, period_s, enabled=progress)
     loop_start = time.perf_counter()
     try:
         for _tick in range(n_ticks):
@@ -456,14 +444,28 @@ def run_simulation(
     if plots:
         _write_plots(run_dir, mission, rec, world, references)
     summary["run_dir"] = str(run_dir)
+    _log_result(summary, wall_s)
+    log.debug("whole run_simulation call %.2f s", time.perf_counter() - wall_start)
+    return summary
+
+
+def _progress_bar(name: str, n_ticks: int, period_s: float, *, enabled: bool) -> Any:
+    """A tqdm bar of simulated time over ``n_ticks`` control ticks of ``period_s`` (hidden unless ``enabled``)."""
+    from tqdm.auto import tqdm
+
+    return tqdm(total=n_ticks, unit_scale=period_s, unit="s", desc=f"sim {name}", disable=not enabled,
+                bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.2f}/{total:.2f} s sim [{elapsed}<{remaining}]")
+
+
+def _log_result(summary: Mapping[str, Any], wall_s: float) -> None:
+    """One log line of a finished simulation (its summary with ``run_dir``; ``wall_s``: the loop's wall time)."""
     log.info(
         "sim %s seed %d: %.2f s simulated in %.1f s (x%.1f), %s; violations %d, collisions %d, min margin %s m, "
         "goals %d/%d, solve ms median %s p95 %s, infeasible steps %d -> %s",
-        mission.name, seed, t_end, wall_s, summary["realtime_factor"] or 0.0, stop_reason, summary["violations"],
-        summary["collisions"], _short(summary["min_margin_m"]), summary["goals_reached"], summary["vehicles"],
-        _short(summary["solve_ms"]["median"]), _short(summary["solve_ms"]["p95"]), tally.infeasible, run_dir)
-    log.debug("whole run_simulation call %.2f s", time.perf_counter() - wall_start)
-    return summary
+        summary["mission"], summary["seed"], summary["duration_s"], wall_s, summary["realtime_factor"] or 0.0,
+        summary["stop_reason"], summary["violations"], summary["collisions"], _short(summary["min_margin_m"]),
+        summary["goals_reached"], summary["vehicles"], _short(summary["solve_ms"]["median"]),
+        _short(summary["solve_ms"]["p95"]), summary["infeasible_steps"], summary["run_dir"])
 
 
 def _short(value: float | None) -> str:
