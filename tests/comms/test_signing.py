@@ -72,10 +72,10 @@ def test_one_signed_packet_is_decoded_without_the_byte_wise_parser(monkeypatch):
     does: its length counts the 13-byte signature block."""
     codec = MavlinkCodec(1, 0)
 
-    def byte_wise(data):
+    def byte_wise(self, data):
         raise AssertionError("framed byte by byte")
 
-    monkeypatch.setattr(codec._rx, "parse_buffer", byte_wise)
+    monkeypatch.setattr(mav.MAVLink, "parse_buffer", byte_wise)
     for packet in (_heartbeat(SigningCodec(3, COMP, KEY)), _heartbeat(MavlinkCodec(3, COMP))):
         result = codec.decode(packet)
         assert [m.get_type() for m in result.messages] == ["HEARTBEAT"] and result.bad == 0
