@@ -23,6 +23,9 @@ Array = NDArray[np.float64]
 Q_NED_FROM_ENU: Array = np.array([0.0, np.sqrt(0.5), np.sqrt(0.5), 0.0])
 #: Quaternion of the FLU <-> FRD sign flip read as a rotation (FLU <- FRD, which equals FRD <- FLU), w, x, y, z.
 Q_FLU_FROM_FRD: Array = np.array([0.0, 1.0, 0.0, 0.0])
+#: Their conjugates (the inverse rotations) as plain floats, signed zeros included, for one quaternion at a time.
+_Q_ENU_FROM_NED: tuple[float, ...] = tuple((Q_NED_FROM_ENU * [1.0, -1.0, -1.0, -1.0]).tolist())
+_Q_FRD_FROM_FLU: tuple[float, ...] = tuple((Q_FLU_FROM_FRD * [1.0, -1.0, -1.0, -1.0]).tolist())
 
 
 def hamilton_parts(a: Any, b: Any) -> tuple[Any, Any, Any, Any]:
@@ -253,9 +256,14 @@ def state_enu_flu_to_ned_frd(state: ArrayLike) -> tuple[tuple[float, ...], ...]:
 
 
 def quat_ned_frd_to_enu_flu(q_ned_frd_wxyz: ArrayLike) -> Array:
-    """Inverse of :func:`quat_enu_flu_to_ned_frd`; shape (..., 4)."""
-    q = quat_multiply(quat_conjugate(Q_NED_FROM_ENU), quat_multiply(q_ned_frd_wxyz, quat_conjugate(Q_FLU_FROM_FRD)))
-    return quat_normalize(q)
+    """Inverse of :func:`quat_enu_flu_to_ned_frd`: ``q_enu_flu = q_ned_enu* ⊗ q_ned_frd ⊗ q_flu_frd*``; shape
+    (..., 4)."""
+    q = np.asarray(q_ned_frd_wxyz, dtype=float)
+    if q.ndim == 1:  # the common case in the loops: the same products in plain floats
+        inner = hamilton_parts(q.tolist(), _Q_FRD_FROM_FLU)
+        return np.array(_unit_w_positive(*hamilton_parts(_Q_ENU_FROM_NED, inner)))
+    return quat_normalize(quat_multiply(quat_conjugate(Q_NED_FROM_ENU),
+                                        quat_multiply(q, quat_conjugate(Q_FLU_FROM_FRD))))
 
 
 def yaw_enu_to_ned(yaw_enu_rad: ArrayLike) -> Array:

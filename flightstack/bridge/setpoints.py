@@ -28,6 +28,7 @@ pose in ``MAV_FRAME_LOCAL_NED``, FRD -> NED quaternion, velocity unknown (NaN).
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import dataclass
 from typing import Any
 
@@ -104,15 +105,20 @@ class SetpointConverter:
         if not (isinstance(self.param_factor, (int, float)) and 0.0 <= self.param_factor <= 1.0):
             raise ConfigError("out of range", key_path="THR_MDL_FAC", value=self.param_factor, allowed="0..1")
 
-    def _rel(self, thrust_n: ArrayLike) -> Array:
+    def _rel(self, thrust_n: ArrayLike) -> Array | float:
         v = self.vehicle
         return rel_thrust_for_thrust(thrust_n, param_factor=self.param_factor, true_factor=v.thrust_model_factor,
                                      thrust_min_n=v.motor_thrust_min_n, thrust_max_n=v.motor_thrust_max_n)
 
     def collective(self, thrusts_n: ArrayLike) -> float:
         """Normalized collective thrust in [0, 1] whose per-motor share gives the mean of ``thrusts_n`` (4,)."""
-        mean_n = float(np.mean(np.nan_to_num(np.asarray(thrusts_n, dtype=float), nan=0.0)))
-        return float(self._rel(mean_n))
+        values = np.asarray(thrusts_n, dtype=float).reshape(-1).tolist()
+        # NaN counts as 0 N and an infinite thrust as the largest finite one (np.nan_to_num), in plain floats: this
+        # runs once per setpoint.
+        total_n = 0.0
+        for t in values:  # in order, as NumPy sums a few numbers (the builtin sum compensates from Python 3.12 on)
+            total_n += 0.0 if t != t else min(max(t, -sys.float_info.max), sys.float_info.max)
+        return float(self._rel(total_n / len(values)))
 
     def motor_commands(self, thrusts_n: ArrayLike) -> Array:
         """Relative thrust command per motor in [0, 1], PX4 motor order, shape (4,)."""

@@ -666,9 +666,11 @@ def decode_mocap_pose(msg: Any) -> MocapPose | None:
     """The pose of an ``ATT_POS_MOCAP`` message in ENU/FLU, or ``None`` if it is not one or is not finite/unit."""
     if msg is None or msg.get_type() != "ATT_POS_MOCAP":
         return None
-    pos_ned = np.array([msg.x, msg.y, msg.z], dtype=float)
-    q = np.array(msg.q, dtype=float)
-    norm = float(np.linalg.norm(q)) if np.all(np.isfinite(q)) else 0.0
-    if not np.all(np.isfinite(pos_ned)) or abs(norm - 1.0) > 1e-3:
+    if not all(math.isfinite(value) for value in (msg.x, msg.y, msg.z, *msg.q)):
         return None
-    return MocapPose(int(msg.time_usec), frames.ned_to_enu(pos_ned), frames.quat_ned_frd_to_enu_flu(q / norm))
+    q = np.array(msg.q, dtype=float)
+    norm = float(np.linalg.norm(q))
+    if abs(norm - 1.0) > 1e-3:
+        return None
+    return MocapPose(int(msg.time_usec), frames.ned_to_enu((msg.x, msg.y, msg.z)),
+                     frames.quat_ned_frd_to_enu_flu(q / norm))

@@ -203,7 +203,7 @@ class NeighbourTable:
 
     def _is_good(self, state: NeighbourState) -> bool:
         return (state.quality >= 0 and state.quality >= self.min_quality
-                and bool(np.all(np.isfinite(state.pos_enu_m)) and np.all(np.isfinite(state.vel_enu_m_s))))
+                and bool(np.isfinite(state.pos_enu_m).all() and np.isfinite(state.vel_enu_m_s).all()))
 
     def update(self, state: NeighbourState, now_s: float) -> bool:
         """Take a received state.

@@ -304,7 +304,7 @@ def decode_states(messages: Iterable[Any], *, default_radius_m: float, counters:
             if phase is Phase.UNKNOWN and companion.y != Phase.UNKNOWN.code:
                 counts["unknown_phase"] += 1
         q = np.array(msg.q, dtype=float)
-        norm = float(np.linalg.norm(q)) if np.all(np.isfinite(q)) else 0.0
+        norm = float(np.linalg.norm(q)) if np.isfinite(q).all() else 0.0
         try:
             state = NeighbourState(
                 vehicle_id=msg.get_srcSystem() - 1, t_s=msg.time_usec * 1e-6,

@@ -103,13 +103,23 @@ class CompiledFunction:
         self._args = (self._arg, self._res, self._iw.ctypes.data_as(ctypes.POINTER(ctypes.c_longlong)),
                       self._w.ctypes.data_as(dp), ctypes.c_int(0))
 
-    def __call__(self, *inputs: Array) -> list[Array]:
-        """Evaluate; each input is copied into its buffer (any array that reshapes to its shape)."""
+    def __call__(self, *inputs: Array | float) -> list[Array]:
+        """Evaluate; each input is copied into its buffer (any array that reshapes to its shape, or a number for a
+        1 x 1 input).
+
+        The loops call these functions several times per tick with a handful of inputs each, so the copy avoids
+        NumPy's shape helpers: an array's ``shape`` attribute is read once, and a number goes straight in.
+        """
+        if len(inputs) != len(self._in):
+            raise CodegenError(f"{len(inputs)} inputs given, {len(self._in)} expected")
         for buf, flat, value in zip(self._in, self._in_flat, inputs, strict=True):
-            if np.shape(value) == buf.shape:
+            shape = getattr(value, "shape", None)
+            if shape == buf.shape:
                 buf[...] = value
-            elif np.ndim(value) == 1 and buf.shape[1] == 1:  # a vector into a column (no reshape needed)
+            elif shape is not None and len(shape) == 1 and buf.shape[1] == 1:  # a vector into a column
                 flat[...] = value
+            elif not shape and flat.shape[0] == 1:  # a number (or a 0-d array) into a 1 x 1 input
+                flat[0] = value
             else:
                 buf[...] = np.reshape(value, buf.shape, order="F")
         if self._fn(*self._args) != 0:

@@ -126,7 +126,7 @@ class BrakingController:
         v_rel = np.asarray(hazards.vel_enu_m_s, dtype=float) - x[3:6]
         g0 = ecbf.ecbf_constraint(np, p_rel, v_rel, np.zeros_like(p_rel), np.asarray(hazards.required_m, dtype=float),
                                   cfg.alpha1, cfg.alpha2, conservative=cfg.relative_velocity == "conservative")
-        if not np.all(np.isfinite(g0)) or not np.all(np.isfinite(p_rel)):
+        if not np.isfinite(g0).all() or not np.isfinite(p_rel).all():
             return nominal
         m = len(g0)
         H = np.diag([1.0, 1.0, 1.0, FILTER_SLACK_QUADRATIC])
@@ -135,7 +135,7 @@ class BrakingController:
         upper = np.concatenate([np.full(3, self.a_max), [1e30], np.full(m, 1e30)])
         lower = np.concatenate([np.full(3, -self.a_max), [0.0], -g0])
         z, _, exitflag, _ = daqp.solve(H, f, A, upper, lower, np.zeros(4 + m, dtype=np.int32))
-        if exitflag < 1 or not np.all(np.isfinite(z)):
+        if exitflag < 1 or not np.isfinite(z).all():
             return nominal
         return np.asarray(z[:3], dtype=float)
 

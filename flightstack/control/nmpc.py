@@ -300,7 +300,7 @@ class EcbfNmpc:
         """
         start = time.perf_counter()
         x0 = np.array(state, dtype=float).reshape(13)
-        if not np.all(np.isfinite(x0)) or np.linalg.norm(x0[6:10]) < 1e-6:
+        if not np.isfinite(x0).all() or np.linalg.norm(x0[6:10]) < 1e-6:
             self._log(logging.ERROR, "state", "invalid state estimate %s: braking fallback", x0)
             return self._fallback_output(t_s, x0, start, "invalid state")
         x0[6:10] /= np.linalg.norm(x0[6:10])
@@ -391,7 +391,7 @@ class EcbfNmpc:
         predicted = np.tile(x_safe, (self.n + 1, 1))
         command = None
         if self._u_plan is not None and self._t_plan is not None and t_s - self._t_last_good <= PLAN_REUSE_S \
-                and np.all(np.isfinite(x0)):
+                and np.isfinite(x0).all():
             u = self._warm_start(t_s)
             status = "reused"
             thrusts = u[0]

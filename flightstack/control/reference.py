@@ -28,7 +28,7 @@ _PEAK_ACCEL_FACTOR = 10.0 / math.sqrt(3.0)  # max_tau |s''(tau)|
 
 def _point(name: str, value: ArrayLike) -> NDArray[np.float64]:
     arr = np.array(value, dtype=float).reshape(-1)
-    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+    if arr.shape != (3,) or not np.isfinite(arr).all():
         raise ValueError(f"{name} must be 3 finite coordinates (ENU, m), got {value!r}")
     arr.setflags(write=False)
     return arr
@@ -180,7 +180,7 @@ class MinimumJerkReference:
         if t.ndim > 1:
             raise ValueError(f"times_s must be a scalar or 1-D, got shape {t.shape}")
         t = t.reshape(-1)
-        if not np.all(np.isfinite(t)):
+        if not np.isfinite(t).all():
             raise ValueError("times_s must be finite")
         k, local = self._leg_and_local(t - self.start_time_s)
         if self.leg_duration_s > 0.0:

@@ -285,7 +285,7 @@ class TrustRegionSqp:
             if ctx.n_active:
                 change = np.concatenate([change, (trial.G - plan.G).reshape(-1)])
             shift = change - A[:, :nu] @ z[:nu]
-        if not np.all(np.isfinite(shift)):
+        if not np.isfinite(shift).all():
             return None
         bu_c, bl_c = bu.copy(), bl.copy()
         bu_c[nb:] -= shift
@@ -400,7 +400,7 @@ class TrustRegionSqp:
             z, _, exitflag, info = self.qp_solver(H, f, A_k[kept], bu_k[sub], bl_k[sub],
                                                   np.zeros(len(sub), dtype=np.int32), iter_limit=QP_ITERATION_LIMIT)
             keep = np.concatenate([np.arange(nb), nb + rows[kept]])
-        if exitflag < 1 or not np.all(np.isfinite(z)):
+        if exitflag < 1 or not np.isfinite(z).all():
             self._active_set.pop(n_active, None)  # start the next solve of this layout from scratch
             self._log(logging.WARNING, "qp", "QP solver failed (DAQP exit flag %d)", exitflag)
             return None

@@ -412,7 +412,7 @@ class Autopilot:
         status.received += 1
         status.last_received_s = now_s
         ctrl = int(self.params["EKF2_EV_CTRL"])
-        if pos_ned_m is None or not np.all(np.isfinite(pos_ned_m)) or not ctrl & 0b11:
+        if pos_ned_m is None or not np.isfinite(pos_ned_m).all() or not ctrl & 0b11:
             status.rejected["no_position"] += 1
             return False
         gate = self.params["EKF2_EVP_GATE"]

@@ -80,12 +80,12 @@ def attitude_target_setpoint(msg: Any, now_s: float, *, thrust_used: bool) -> Se
     thrust = min(max(thrust, 0.0), 1.0)
     if use_attitude:
         q = np.array(msg.q, dtype=float)
-        norm = float(np.linalg.norm(q)) if np.all(np.isfinite(q)) else 0.0
+        norm = float(np.linalg.norm(q)) if np.isfinite(q).all() else 0.0
         if norm < 0.5 or not math.isfinite(rates[2]):
             return Dropped("setpoints_invalid")
         return Setpoint(KIND_ATTITUDE, now_s, rates_frd=np.array([0.0, 0.0, rates[2]]), thrust=thrust,
                         q_enu_flu=frames.quat_ned_frd_to_enu_flu(q / norm))
-    if not np.all(np.isfinite(rates)):
+    if not np.isfinite(rates).all():
         return Dropped("setpoints_invalid")
     return Setpoint(KIND_BODY_RATE, now_s, rates_frd=rates, thrust=thrust)
 
@@ -122,7 +122,7 @@ def position_target_setpoint(msg: Any, now_s: float, state: Array) -> Setpoint |
     used = [v for v, ok in ((pos, use_pos), (vel, use_vel), (acc, use_acc)) if ok]
     if not used:
         return Dropped("setpoints_empty")
-    if not all(np.all(np.isfinite(v)) for v in used):
+    if not all(np.isfinite(v).all() for v in used):
         return Dropped("setpoints_invalid")
     if frame == mav.MAV_FRAME_BODY_NED:
         yaw_ned = telemetry.px4_view(state).euler_ned_rad[2]

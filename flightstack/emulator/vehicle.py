@@ -427,7 +427,7 @@ class EmulatedVehicle:
             return
         q = np.array(msg.q, dtype=float)
         yaw = None
-        if np.all(np.isfinite(q)) and np.linalg.norm(q) > 0.5:
+        if np.isfinite(q).all() and np.linalg.norm(q) > 0.5:
             yaw = float(frames.quat_to_euler(q / np.linalg.norm(q))[2])  # q is copied as given (body -> local)
         cov0 = float(msg.pose_covariance[0]) if msg.pose_covariance else math.nan
         use_cov = est != mav.MAV_ESTIMATOR_TYPE_NAIVE and math.isfinite(cov0) and cov0 > 0

@@ -166,9 +166,11 @@ class _Node:
         self.bias_cov = bias_cov  # (6, 6)
 
     def replace(self, **changes: Any) -> _Node:
-        values = {name: getattr(self, name) for name in self.__slots__}
-        values.update(changes)
-        return _Node(**values)
+        """A copy with the attributes named in ``changes`` set to their new values (the arrays are shared)."""
+        node = _Node(self.t_s, self.x, self.cov, self.mode, self.u, self.t_imu_s, self.bias, self.bias_cov)
+        for name, value in changes.items():
+            setattr(node, name, value)
+        return node
 
 
 class _Event:
@@ -258,7 +260,7 @@ class Estimator:
         except (TypeError, ValueError):
             self.counters["imu_invalid"] += 1
             return False
-        if not (math.isfinite(t) and np.all(np.isfinite(accel)) and np.all(np.isfinite(gyro))):
+        if not (math.isfinite(t) and np.isfinite(accel).all() and np.isfinite(gyro).all()):
             self.counters["imu_non_finite"] += 1
             return False
         if t <= self._imu_t_s:
@@ -318,7 +320,7 @@ class Estimator:
             q = np.asarray(q_enu_flu_wxyz, dtype=float).reshape(4)
         except (TypeError, ValueError):
             return MocapVerdict.INVALID
-        if not (math.isfinite(t) and np.all(np.isfinite(pos)) and np.all(np.isfinite(q))):
+        if not (math.isfinite(t) and np.isfinite(pos).all() and np.isfinite(q).all()):
             return MocapVerdict.NON_FINITE
         norm = float(np.linalg.norm(q))
         if abs(norm - 1.0) > self.config.quat_norm_tolerance:

@@ -305,8 +305,8 @@ class MotionCaptureSource(MocapSource):
             return None
         pos = np.array(values[2:5], dtype=float)
         q = np.array(values[5:9], dtype=float)
-        norm = float(np.linalg.norm(q)) if np.all(np.isfinite(q)) else math.nan
-        if not (np.all(np.isfinite(pos)) and abs(norm - 1.0) <= _QUAT_NORM_TOLERANCE):
+        norm = float(np.linalg.norm(q)) if np.isfinite(q).all() else math.nan
+        if not (np.isfinite(pos).all() and abs(norm - 1.0) <= _QUAT_NORM_TOLERANCE):
             self.counters["invalid_poses"] += 1
             return None
         q = frames.quat_normalize(q)

@@ -212,7 +212,7 @@ class EmulatorHarness(Harness):
         _check(c["handler_errors"] == 0, f"{c['handler_errors']} handler errors (see the log)")
         _check(c["heartbeats_api"] - before >= expected,
                f"{expected} heartbeats sent, {c['heartbeats_api'] - before} handled")
-        _check(bool(np.all(np.isfinite(motors))), f"non-finite motor commands {motors}")
+        _check(bool(np.isfinite(motors).all()), f"non-finite motor commands {motors}")
         _check(len(self.link.peers) <= 1, f"{len(self.link.peers)} peers from one address")
         _check(len(vehicle.params) == self.param_count, f"parameter count changed to {len(vehicle.params)}")
         _check_counters(c, "vehicle")
@@ -412,7 +412,7 @@ class NeighbourHarness(Harness):
         _check(len(self.table) <= self.table.max_neighbours, "neighbour table over its size")
         _check(len(getattr(chan, "commands", ())) <= 64, "more than 64 commands kept")
         for other in self.table.others(time.time()):
-            _check(bool(np.all(np.isfinite(other.pos_enu_m)) and np.all(np.isfinite(other.vel_enu_m_s))
+            _check(bool(np.isfinite(other.pos_enu_m).all() and np.isfinite(other.vel_enu_m_s).all()
                         and math.isfinite(other.radius_m) and other.radius_m >= 0.0),
                    f"neighbour {other.ident} handed to the controller with non-finite values")
         _check_counters(chan.counters, "channel")
@@ -478,7 +478,7 @@ class MocapHarness(Harness):
         self.stats["examples"] += 1
         _check(markers <= seen, f"marker poses {sorted(markers - seen)} not delivered")
         for s in samples:
-            _check(bool(np.all(np.isfinite(s.pos_enu_m)) and math.isfinite(s.t_capture_s)),
+            _check(bool(np.isfinite(s.pos_enu_m).all() and math.isfinite(s.t_capture_s)),
                    f"non-finite sample {s}")
             _check(abs(float(np.linalg.norm(s.q_enu_flu_wxyz)) - 1.0) < 1e-6, f"non-unit quaternion {s}")
         _check_counters(self.source.counters, "mocap source")

@@ -446,7 +446,7 @@ class Fleet:
         now_s = time.time() if now_s is None else now_s
         fresh = {vid: v.state for vid, v in self.vehicles.items()
                  if v.state is not None and now_s - v.state.t_s <= NEIGHBOUR_STALE_S
-                 and bool(np.all(np.isfinite(v.state.pos_enu_m)))}
+                 and bool(np.isfinite(v.state.pos_enu_m).all())}
         rows = []
         for vid in sorted(self.vehicles):
             vehicle = self.vehicles[vid]

@@ -79,7 +79,7 @@ def thrust_for_rel_thrust(rel_thrust: ArrayLike, *, param_factor: float, true_fa
 
 
 def rel_thrust_for_thrust(thrust_n: ArrayLike, *, param_factor: float, true_factor: float, thrust_min_n: float,
-                          thrust_max_n: float) -> Array:
+                          thrust_max_n: float) -> Array | float:
     """Inverse of :func:`thrust_for_rel_thrust`: the relative thrust command that yields ``thrust_n``.
 
     Parameters
@@ -91,9 +91,12 @@ def rel_thrust_for_thrust(thrust_n: ArrayLike, *, param_factor: float, true_fact
 
     Returns
     -------
-    ndarray
-        Relative thrust commands in [0, 1], same shape.
+    ndarray or float
+        Relative thrust commands in [0, 1], same shape (a float for a float).
     """
     span = thrust_max_n - thrust_min_n
+    if isinstance(thrust_n, float):  # one value (the collective of a setpoint): plain floats, no NumPy overhead
+        rel = min(max((thrust_n - thrust_min_n) / span, 0.0), 1.0)
+        return rel_thrust_from_output_expr(output_on_curve(rel, true_factor), param_factor)
     true_rel = np.clip((np.asarray(thrust_n, dtype=float) - thrust_min_n) / span, 0.0, 1.0)
     return rel_thrust_from_output(output_from_rel_thrust(true_rel, true_factor), param_factor)

@@ -216,7 +216,7 @@ class World:
             if states.shape != (self.n_vehicles, STATE_SIZE):
                 raise ValueError(f"initial_states must have shape ({self.n_vehicles}, {STATE_SIZE}), "
                                  f"got {states.shape}")
-            if not np.all(np.isfinite(states)):
+            if not np.isfinite(states).all():
                 raise ValueError("initial_states must be finite")
 
         # One batched plant per distinct vehicle configuration.
