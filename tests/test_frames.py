@@ -150,3 +150,15 @@ def test_the_one_state_conversions_agree_with_the_array_ones():
         np.testing.assert_allclose(frames.quat_rotate_inverse(state[6:10], vec),
                                    frames.quat_to_rotmat(state[6:10]).T @ vec, atol=1e-12)
         np.testing.assert_allclose(frames.euler_of_quat(list(q)), frames.quat_to_euler(np.array(q)), atol=1e-15)
+
+
+def test_one_quaternion_converts_exactly_as_a_batch_row():
+    rng = np.random.default_rng(8)
+    q_ned = frames.quat_normalize(rng.normal(size=(200, 4)))
+    q_ned = np.vstack([q_ned, [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, -0.0, 1.0]]])
+    batch = frames.quat_ned_frd_to_enu_flu(q_ned)
+    for row, expected in zip(q_ned, batch, strict=True):
+        one = frames.quat_ned_frd_to_enu_flu(row)
+        np.testing.assert_array_equal(one, expected)
+        round_trip = frames.quat_enu_flu_to_ned_frd(one)  # the same rotation (q and -q alike when w = 0)
+        np.testing.assert_allclose(frames.quat_to_rotmat(round_trip), frames.quat_to_rotmat(row), atol=1e-12)

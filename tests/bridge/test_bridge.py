@@ -63,6 +63,19 @@ def test_collective_compensates_a_mismatched_thr_mdl_fac(vehicle):
     assert x > rel  # a linear-curve autopilot must be asked for more to get the same thrust from a quadratic prop
 
 
+def test_collective_of_any_thrusts_is_the_motor_command_of_their_mean(vehicle):
+    # The collective is computed in plain floats; the per-motor commands in arrays: both ways agree exactly,
+    # with a NaN thrust as 0 N and thrusts outside the motors' range clipped.
+    rng = np.random.default_rng(6)
+    for factor in (0.0, vehicle.thrust_model_factor, 1.0):
+        conv = SetpointConverter(vehicle, factor)
+        for thrusts in [*rng.uniform(-1.0, 1.5 * T_MAX, size=(200, 4)), [math.nan, 1.0, 2.0, 3.0], [math.inf] * 4]:
+            with np.errstate(over="ignore"):  # four of the largest finite thrusts sum to inf
+                mean_n = float(np.mean(np.nan_to_num(np.asarray(thrusts, dtype=float), nan=0.0)))
+            assert conv.collective(thrusts) == float(conv.motor_commands([mean_n] * 4)[0])
+            assert 0.0 <= conv.collective(thrusts) <= 1.0
+
+
 def test_motor_commands_keep_px4_motor_order(vehicle):
     conv = SetpointConverter(vehicle, vehicle.thrust_model_factor)
     thrusts = np.array([1.0, 2.0, 3.0, 4.0])
