@@ -3,12 +3,12 @@
 The emulator runs in its mocap-lab setup (``--require-vision``: a vehicle has a position estimate, can arm and can
 hold position only while its onboard process forwards the mocap pose as vision input). Each onboard process talks
 to its emulated autopilot over real UDP exactly as it would to PX4, reads its mocap stream, and shares its state
-with the others over the signed neighbour channel (a fresh random key per run, in ``team.key``, mode 0600).
+with the others over the signed neighbour channel (fresh keyrings per run, in ``keys/``, mode 0600).
 
 The orchestrator
 
 1. builds the NMPC and the estimator's steps once (so the processes load the compiled code from the cache instead
-   of compiling it three times at once), writes the key, picks free UDP ports;
+   of compiling it three times at once), writes the keyrings, picks free UDP ports;
 2. starts the emulator, then the onboard processes, each in its own session (a Ctrl-C in the terminal reaches only
    the orchestrator, which stops the children in order) and with a parent-death signal (Linux), so nothing is
    orphaned even if the orchestrator is killed;
@@ -51,6 +51,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from flightstack.comms.keys import keyring_file, make_team, write_keyring
 from flightstack.comms.mavlink import (
     PORT_API_LOCAL,
     PORT_API_REMOTE,
@@ -238,12 +239,15 @@ def fly(config: FlyConfig) -> dict[str, Any]:
     if config.lockstep and wall_clock:
         raise ConfigError("these faults act on the wall clock: not with --lockstep", key_path="fault",
                           value=", ".join(wall_clock), allowed=", ".join(sorted(LOCKSTEP_KINDS)))
+    key_dir = run_dir / "keys"
+    key_dir.mkdir(exist_ok=True)
+    keyrings = make_team([e.id for e in mission.vehicles])
+    for keyring in keyrings.values():
+        vehicle_id = None if keyring.system_id == keyring.console_system_id else keyring.system_id - 1
+        write_keyring(keyring_file(key_dir, vehicle_id), keyring)
     injector = FlyFaults([f for f in faults if f.layer == "fly"], mission,
-                         PortPlan(config.host, _API_BASE + offset, _MOCAP_BASE + offset, _NEIGHBOUR_BASE + offset))
-    key_path = run_dir / "team.key"
-    fd = os.open(key_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "w") as stream:
-        stream.write(os.urandom(32).hex() + "\n")
+                         PortPlan(config.host, _API_BASE + offset, _MOCAP_BASE + offset, _NEIGHBOUR_BASE + offset),
+                         keyrings)
     build_start = time.perf_counter()
     for entry in {e.vehicle.name: e for e in mission.vehicles}.values():
         make_controller(entry, mission)  # warms the compiled-code cache for the children
@@ -288,7 +292,8 @@ def fly(config: FlyConfig) -> dict[str, Any]:
                     "--time-limit", f"{limit_s:.1f}", *onboard_faults_args(faults, entry.id), *lockstep,
                     *config.onboard_args]
             if n > 1:
-                argv += ["--neighbours", injector.neighbour_channel(k), "--key-file", str(key_path)]
+                argv += ["--neighbours", injector.neighbour_channel(k),
+                         "--key-file", str(keyring_file(key_dir, entry.id))]
             start(vehicle_name(entry.id), argv, folder, entry.id)
         # The onboard processes start first: importing and loading the controller takes each a few seconds of
         # CPU, which would otherwise starve the real-time emulator while the vehicles take off.

@@ -3,7 +3,7 @@
 # A site file holds what differs from one lab to the next; missions (missions/*.yaml) stay the same everywhere.
 # Copy this file, replace each value by your lab's as described next to it, then check every vehicle with
 #   flightstack preflight --site sites/my_lab.yaml --vehicle 0 --mission missions/two_swap.yaml
-# Relative paths (the signing key) start from this file's folder. Units: SI (s, m, Hz, rad).
+# Relative paths (the key folder) start from this file's folder. Units: SI (s, m, Hz, rad).
 
 name: example_lab
 
@@ -56,9 +56,10 @@ neighbours:
   group: 239.255.145.51
   # UDP port of the channel (with peers, a vehicle's neighbour_port overrides it).
   port: 14700
-  # The team's 32-byte MAVLink signing key, 64 hex digits, the same file on every companion (mode 600). Make it with
-  #   python -c "import secrets; print(secrets.token_hex(32))" > team.key && chmod 600 team.key
-  key_file: team.key
+  # The folder of the team's keyrings: v<id>.keys for each vehicle, console.keys for the ground PC (mode 600). Make
+  # them with `flightstack keys make --site sites/example_lab.yaml` and copy each vehicle's file, and only that one,
+  # to its companion's folder of the same name. A companion's keyring lets it speak as itself only.
+  key_dir: keys
 
 vehicles:
   # One entry per quadrotor. id: its mission id; its PX4 MAV_SYS_ID must be id + 1.

@@ -23,8 +23,8 @@ def test_neighbour_checks_catch_a_verifier_that_stores_timestamps_before_the_sig
     far-future packets of the fuzzer must then lock the marker stream out, and be reported."""
     verify = signing.SignatureVerifier.verify
 
-    def pymavlink_order(self, packet, now_s):
-        verdict = verify(self, packet, now_s)
+    def pymavlink_order(self, packet, now_s, commit=True):
+        verdict = verify(self, packet, now_s, commit=commit)
         if verdict is signing.Verdict.BAD_SIGNATURE:
             block = len(packet) - signing.SIGNATURE_BLOCK_LEN
             stream = (packet[block], packet[5], packet[6])

@@ -15,12 +15,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from team_keys import KEY, TEAM, ring, sealed
 
 from flightstack.bridge.px4 import MAX_PARAMS, Px4Link
 from flightstack.cli import main
 from flightstack.comms.mavlink import MavlinkCodec, MavlinkLink, mav, param_to_wire
 from flightstack.comms.neighbour_table import NeighbourTable
-from flightstack.comms.neighbour_wire import COMPONENT_ID, NeighbourState, encode_state
+from flightstack.comms.neighbour_wire import COMPONENT_ID, NeighbourState, encode_state, seal
 from flightstack.comms.neighbours import NeighbourChannel, NeighbourChannelConfig
 from flightstack.comms.signing import SigningCodec, split_packets
 from flightstack.config import MAX_FILE_BYTES, ConfigError, load_mission, load_vehicle
@@ -28,7 +29,6 @@ from flightstack.emulator.testing import free_udp_port
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_VEHICLE = REPO_ROOT / "vehicles" / "voxl2_quad.yaml"
-KEY = bytes(range(1, 33))
 OTHER_KEY = bytes(range(101, 133))
 HOST = "127.0.0.1"
 GUARD_S = 10.0  # how long to wait for datagrams that must arrive (a guard against a hang, not a timing check)
@@ -40,7 +40,8 @@ def _state(vehicle_id: int = 1, t_s: float = 0.0, pos=(1.0, 2.0, 3.0), **kwargs)
 
 
 def _channel(**options) -> NeighbourChannel:
-    return NeighbourChannel(NeighbourChannelConfig.parse(f"peers:{HOST}:9,bind={HOST}:0", 0, **options), 0, KEY)
+    return NeighbourChannel(NeighbourChannelConfig.parse(f"peers:{HOST}:9,bind={HOST}:0", 0, **options), 0,
+                            ring(0))
 
 
 @pytest.fixture
@@ -85,8 +86,8 @@ def _forged_signature(packet: bytes, rng: random.Random) -> bytes:
 
 
 def test_flood_of_forged_packets_from_many_ids_and_links_leaves_no_state(receiver, attacker):
-    """Without the key a flood can neither fill the stream table nor the neighbour table, nor lock anybody out:
-    5000 datagrams from 250 system ids x 20 link ids, half with a wrong key, half with random signature bytes,
+    """Without the team's keys a flood can neither fill the stream table nor the neighbour table, nor lock anybody
+    out: 5000 datagrams from 250 system ids x 20 link ids, half with a wrong key, half with random signature bytes,
     all with timestamps a day ahead."""
     rng = random.Random(3)
     now = time.time()
@@ -95,19 +96,22 @@ def test_flood_of_forged_packets_from_many_ids_and_links_leaves_no_state(receive
     for link_id in range(20):
         for sysid in range(2, 252):
             key = OTHER_KEY if sysid % 2 else KEY
-            datagram = encode_state(SigningCodec(sysid, COMPONENT_ID, key, link_id=link_id),
-                                    _state(sysid - 1, now), now + 86400.0)
+            codec = SigningCodec(sysid, COMPONENT_ID, key, link_id=link_id)
+            datagram = seal(codec, TEAM[sysid], encode_state(codec, _state(sysid - 1, now), now + 86400.0),
+                            now + 86400.0) if sysid in TEAM else encode_state(codec, _state(sysid - 1, now),
+                                                                                now + 86400.0)
             if key is KEY:
                 datagram = b"".join(_forged_signature(p, rng) for p in split_packets(datagram)[0])
             flood.append(datagram)
     for state in _deliver(receiver, attacker, flood, now):
         table.update(state, now)
     c = receiver.counters
-    assert c["bad_signature"] == 2 * len(flood) and c["accepted"] == 0
+    packets = sum(len(split_packets(d)[0]) for d in flood)
+    assert c["bad_signature"] == packets and c["accepted"] == 0
     assert receiver.verifier.stream_count == 0 and len(table) == 0
     # Every real sender is still heard, on the links and ids the flood used.
-    real = [encode_state(SigningCodec(sysid, COMPONENT_ID, KEY, link_id=link_id), _state(sysid - 1, now), now)
-            for link_id in (0, 19) for sysid in (2, 251)]
+    real = [sealed(SigningCodec(sysid, COMPONENT_ID, KEY, link_id=link_id), _state(sysid - 1, now), now)
+            for link_id in (0, 19) for sysid in (2, 40)]
     assert len(_deliver(receiver, attacker, real, now)) == 4
 
 
@@ -116,56 +120,61 @@ def test_forged_future_packets_on_every_link_id_do_not_lock_out_the_real_sender(
     forged = [encode_state(SigningCodec(2, COMPONENT_ID, OTHER_KEY, link_id=link_id), _state(1, now),
                            now + 3600.0) for link_id in range(256)]
     real = SigningCodec(2, COMPONENT_ID, KEY)
-    states = _deliver(receiver, attacker, [encode_state(real, _state(1, now), now), *forged,
-                                           encode_state(real, _state(1, now + 0.01), now + 0.01)], now + 0.02)
+    states = _deliver(receiver, attacker, [sealed(real, _state(1, now), now), *forged,
+                                           sealed(real, _state(1, now + 0.01), now + 0.01)], now + 0.02)
     assert [s.t_s for s in states] == pytest.approx([now, now + 0.01], abs=1e-6)
     assert receiver.verifier.stream_timestamp(0, 2, COMPONENT_ID) is not None
 
 
 def test_a_correctly_signed_timestamp_ahead_locks_its_stream_at_most_for_the_tolerance(attacker):
-    """A key holder whose clock runs ahead: beyond ``future_tolerance_s`` its packets are dropped and change nothing;
+    """A member whose clock runs ahead: beyond ``future_tolerance_s`` its packets are dropped and change nothing;
     within it they are accepted and its stream's older packets count as replays, until the local clock catches up."""
     with _channel(future_tolerance_s=2.0) as chan:
         now = time.time()
         codec = SigningCodec(2, COMPONENT_ID, KEY)
-        assert _deliver(chan, attacker, [encode_state(codec, _state(1, now), now + 3.0)], now) == []
-        assert chan.counters["future"] == 2 and chan.verifier.stream_count == 0
+        assert _deliver(chan, attacker, [sealed(codec, _state(1, now), now + 3.0)], now) == []
+        assert chan.counters["future"] == 5 and chan.verifier.stream_count == 0
         ahead = SigningCodec(2, COMPONENT_ID, KEY)
-        assert len(_deliver(chan, attacker, [encode_state(ahead, _state(1, now + 1.9), now + 1.9)], now)) == 1
+        assert len(_deliver(chan, attacker, [sealed(ahead, _state(1, now + 1.9), now + 1.9)], now)) == 1
         behind = SigningCodec(2, COMPONENT_ID, KEY)
-        assert _deliver(chan, attacker, [encode_state(behind, _state(1, now + 0.5), now + 0.5)], now + 0.5) == []
-        assert chan.counters["replayed"] == 2
-        assert len(_deliver(chan, attacker, [encode_state(behind, _state(1, now + 2.0), now + 2.0)], now + 2.0)) == 1
+        assert _deliver(chan, attacker, [sealed(behind, _state(1, now + 0.5), now + 0.5)], now + 0.5) == []
+        assert chan.counters["replayed"] == 5
+        assert len(_deliver(chan, attacker, [sealed(behind, _state(1, now + 2.0), now + 2.0)], now + 2.0)) == 1
 
 
 def test_a_captured_session_replayed_is_dropped_now_and_after_a_restart(receiver, attacker):
     now = time.time()
     codec = SigningCodec(2, COMPONENT_ID, KEY)
-    capture = [encode_state(codec, _state(1, now + 0.01 * i), now + 0.01 * i) for i in range(50)]
+    capture = [sealed(codec, _state(1, now + 0.01 * i), now + 0.01 * i) for i in range(50)]
     assert len(_deliver(receiver, attacker, capture, now + 0.5)) == 50
     assert _deliver(receiver, attacker, capture[::-1] + capture, now + 0.5) == []
-    assert receiver.counters["replayed"] == 2 * 2 * 50
-    # A receiver that starts more than a minute later has no stream state, and still takes none of it.
+    assert receiver.counters["replayed"] == 2 * 5 * 50
+    # A receiver that starts more than its window (1 s) later has no stream state, and still takes none of it.
     with _channel() as restarted:
-        assert _deliver(restarted, attacker, capture, now + 61.0) == []
-        assert restarted.counters["too_old"] == 2 * 50 and restarted.verifier.stream_count == 0
+        assert _deliver(restarted, attacker, capture, now + 1.6) == []
+        assert restarted.counters["too_old"] == 5 * 50 and restarted.verifier.stream_count == 0
 
 
 def test_a_datagram_cut_at_every_length_never_yields_a_partial_packet(receiver, attacker):
     now = time.time()
-    datagram = encode_state(SigningCodec(2, COMPONENT_ID, KEY), _state(1, now), now)
-    odometry_len = len(split_packets(datagram)[0][0])
+    datagram = sealed(SigningCodec(2, COMPONENT_ID, KEY), _state(1, now), now)
+    packets = split_packets(datagram)[0]
+    boundaries = np.cumsum([len(p) for p in packets])[:-1]  # cuts there leave whole packets
+    covered = int(boundaries[2])  # the state's two packets and the first TUNNEL, which holds our tag
     states = _deliver(receiver, attacker, [datagram[:cut] for cut in range(len(datagram))], now)
-    # Only cuts that keep the whole ODOMETRY packet can give a state, and the first of them is the only fresh one.
+    # Only cuts that keep the first TUNNEL whole give a state, and the first of them is the only fresh one; cuts
+    # before it leave the state's packets untagged, and so are the later ones that bring a whole second TUNNEL
+    # (fresh, but without our tag): they change nothing.
     assert len(states) == 1 and states[0].radius_m == pytest.approx(0.2)
     c = receiver.counters
-    assert c["accepted"] == 1 and c["replayed"] == len(datagram) - odometry_len - 1
-    assert c["malformed"] == len(datagram) - 1  # every cut but the one at the packet boundary
+    assert c["authenticated"] == 1
+    assert c["untagged"] == (covered - len(packets[0])) + (len(datagram) - int(boundaries[3]))
+    assert c["malformed"] == len(datagram) - len(boundaries)  # every cut but those at packet boundaries
 
 
 def test_oversized_datagrams_are_dropped_unread(receiver, attacker):
     now = time.time()
-    good = encode_state(SigningCodec(2, COMPONENT_ID, KEY), _state(1, now), now)
+    good = sealed(SigningCodec(2, COMPONENT_ID, KEY), _state(1, now), now)
     big = good * (receiver.config.max_datagram_bytes // len(good) + 1)
     assert _deliver(receiver, attacker, [big, bytes(65507)], now) == []
     assert receiver.counters["oversized"] == 2 and receiver.counters["bad_signature"] == 0
@@ -197,7 +206,7 @@ def test_signed_absurd_values_never_reach_the_controller_as_non_finite_numbers(r
     now = time.time()
     table = NeighbourTable(own_id=0, v_max_m_s=1.5)
     codec = SigningCodec(2, COMPONENT_ID, KEY)
-    datagrams = [encode_state(codec, _state(1, now - 0.01), now)]  # a good state first
+    datagrams = [sealed(codec, _state(1, now - 0.01), now)]  # a good state first
     nan, inf = math.nan, math.inf
     fields = [((nan, 0.0, 0.0), 100, 0.2), ((inf, -inf, 1.0), 100, 0.2), ((1.0, 1.0, 1.0), 127, 0.2),
               ((1.0, 1.0, 1.0), -128, 0.2), ((1.0, 1.0, 1.0), 100, nan), ((1.0, 1.0, 1.0), 100, -1.0),
@@ -208,14 +217,14 @@ def test_signed_absurd_values_never_reach_the_controller_as_non_finite_numbers(r
                                              [nan, 0, 0, 0], nan, inf, 0.0, nan, nan, nan, [nan] * 21, [inf] * 21, 0,
                                              mav.MAV_ESTIMATOR_TYPE_VISION, quality)
         companion = codec.mav.debug_vect_encode(b"FS_NBR", time_usec, radius, nan, inf)
-        datagrams.append(codec.encode(odometry, now) + codec.encode(companion, now))
+        datagrams.append(seal(codec, ring(1), codec.encode(odometry, now) + codec.encode(companion, now), now))
     late = codec.mav.odometry_encode(2**64 - 1, mav.MAV_FRAME_LOCAL_NED, mav.MAV_FRAME_LOCAL_NED, 0, 0, 0,
                                      [1, 0, 0, 0], 0, 0, 0, 0, 0, 0, [nan] * 21, [nan] * 21, 0, 0, 100)
-    datagrams.append(codec.encode(late, now))
+    datagrams.append(seal(codec, ring(1), codec.encode(late, now), now))
     for state in _deliver(receiver, attacker, datagrams, now):
         table.update(state, now + 0.1)
     c = receiver.counters
-    assert c["accepted"] == 2 + 2 * len(fields) + 1 and c["bad_state"] == 4 and c["state_time_mismatch"] == 1
+    assert c["authenticated"] == 2 + len(fields) and c["bad_state"] == 4 and c["state_time_mismatch"] == 1
     assert table.counters["accepted"] == 4 and table.counters["failed"] == 3
     (other,) = table.others(now + 0.1)  # held from its good state
     assert np.all(np.isfinite(other.pos_enu_m)) and np.all(np.isfinite(other.vel_enu_m_s))

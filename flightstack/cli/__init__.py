@@ -12,7 +12,7 @@ import logging
 import sys
 
 from flightstack.cli.flight import add_bench, add_emulate, add_fly, add_onboard, add_sim
-from flightstack.cli.lab import add_fleet, add_install_service, add_mocap_relay, add_netem, add_preflight
+from flightstack.cli.lab import add_fleet, add_install_service, add_keys, add_mocap_relay, add_netem, add_preflight
 from flightstack.cli.studies import (
     add_bounds,
     add_campaign,
@@ -29,8 +29,8 @@ __all__ = ["build_parser", "main"]
 #: Every subcommand's argument builder, in the order of ``flightstack --help``.
 _SUBCOMMANDS = (
     add_bounds, add_sim, add_bench, add_emulate, add_onboard, add_fly, add_campaign, add_campaign_compare,
-    add_experiment, add_mocap_relay, add_preflight, add_install_service, add_replay, add_fleet, add_netem, add_fuzz,
-    add_faults,
+    add_experiment, add_mocap_relay, add_preflight, add_install_service, add_replay, add_fleet, add_keys, add_netem,
+    add_fuzz, add_faults,
 )
 
 

@@ -288,7 +288,7 @@ def add_onboard(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--mocap-body", default=None, help="rigid-body name in the mocap system (default quad<id>)")
     p.add_argument("--neighbours", default=None, help="neighbour channel: mcast:GROUP:PORT or "
                                                       "peers:bind=HOST:PORT,HOST:PORT,...")
-    p.add_argument("--key-file", type=Path, default=None, help="the team's 32-byte signing key (hex)")
+    p.add_argument("--key-file", type=Path, default=None, help="this vehicle's keyring (`flightstack keys make`)")
     p.add_argument("--setpoints", choices=("rate", "actuator"), default="rate",
                    help="attitude rate + thrust (current PX4) or per-motor actuator setpoints (PX4 <= 1.13)")
     p.add_argument("--start-at", type=float, default=None, help="Unix time the mission starts (default: when the "

@@ -1,4 +1,4 @@
-"""Subcommands of a real lab: ``mocap-relay``, ``preflight``, ``install-service``, ``fleet``, ``netem``."""
+"""Subcommands of a real lab: ``mocap-relay``, ``preflight``, ``install-service``, ``fleet``, ``netem``, ``keys``."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import signal
 import sys
 from pathlib import Path
 
-__all__ = ["add_fleet", "add_install_service", "add_mocap_relay", "add_netem", "add_preflight"]
+__all__ = ["add_fleet", "add_install_service", "add_keys", "add_mocap_relay", "add_netem", "add_preflight"]
 
 log = logging.getLogger("flightstack")
 
@@ -125,6 +125,60 @@ def _cmd_netem(args: argparse.Namespace) -> int:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     return 0
+
+
+def _cmd_keys_make(args: argparse.Namespace) -> int:
+    from flightstack.comms.keys import keyring_file, make_team, write_keyring
+    from flightstack.config import ConfigError
+    from flightstack.lab.site import load_site
+
+    if (args.site is None) == (args.vehicles is None):
+        raise ConfigError("name the team once", key_path="keys make", allowed="--site SITE or --vehicles ID ...")
+    out = args.out
+    vehicle_ids = args.vehicles
+    if args.site is not None:
+        site = load_site(args.site)
+        if site.neighbours is None:
+            raise ConfigError("the site has no neighbour channel, so no keys", key_path="neighbours", file=args.site)
+        out = out or site.neighbours.key_dir
+        vehicle_ids = [v.id for v in site.vehicles]
+    if out is None:
+        raise ConfigError("where to write the keyrings", key_path="keys make", allowed="--out FOLDER")
+    out.mkdir(parents=True, exist_ok=True)
+    team = make_team(vehicle_ids, console_system_id=args.console_system_id)
+    for keyring in team.values():
+        vehicle_id = None if keyring.system_id == keyring.console_system_id else keyring.system_id - 1
+        path = keyring_file(out, vehicle_id)
+        write_keyring(path, keyring)
+        print(f"{path}: system id {keyring.system_id}, pair keys with {list(keyring.peers)}")
+    print("copy each vehicle's file, and only that one, to its companion; console.keys stays on the ground PC")
+    return 0
+
+
+def _cmd_keys_show(args: argparse.Namespace) -> int:
+    from flightstack.comms.keys import key_fingerprint, load_keyring
+
+    for path in args.files:
+        keyring = load_keyring(path)
+        pairs = ", ".join(f"{peer}:{key_fingerprint(key)}" for peer, key in keyring.pair_keys.items())
+        print(f"{path}: system id {keyring.system_id} (console {keyring.console_system_id}), link key "
+              f"{key_fingerprint(keyring.link_key)}, pair keys {pairs}")
+    return 0
+
+
+def add_keys(sub: argparse._SubParsersAction) -> None:
+    """The ``keys`` subcommand's arguments (``make``, ``show``)."""
+    p = sub.add_parser("keys", help="make or show the team's keyrings for the signed neighbour channel")
+    actions = p.add_subparsers(dest="action", required=True)
+    make = actions.add_parser("make", help="fresh keyrings: one per vehicle (v<id>.keys) and the console's")
+    make.add_argument("--site", type=Path, default=None, help="site file: its vehicles, into its neighbours.key_dir")
+    make.add_argument("--vehicles", type=int, nargs="+", default=None, help="vehicle ids (without a site)")
+    make.add_argument("--out", type=Path, default=None, help="folder to write (default: the site's key_dir)")
+    make.add_argument("--console-system-id", type=int, default=250, help="the ground console's MAVLink system id")
+    make.set_defaults(func=_cmd_keys_make)
+    show = actions.add_parser("show", help="who a keyring speaks as and with whom (key fingerprints, never keys)")
+    show.add_argument("files", type=Path, nargs="+", help="keyring files")
+    show.set_defaults(func=_cmd_keys_show)
 
 
 def add_mocap_relay(sub: argparse._SubParsersAction) -> None:

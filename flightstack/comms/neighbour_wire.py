@@ -1,7 +1,8 @@
-"""The neighbour channel's wire format: one vehicle's state as two signed standard MAVLink messages.
+"""The neighbour channel's wire format: one vehicle's state as signed standard MAVLink messages, and its sender's
+pair tags.
 
-One UDP datagram per broadcast holding two standard MAVLink 2 messages of the ``common`` dialect, both **signed**
-with the team's shared 32-byte key (:func:`flightstack.comms.neighbours.load_signing_key`), source system id =
+One UDP datagram per broadcast holding three standard MAVLink 2 messages of the ``common`` dialect, all **signed**
+with the team's MAVLink signing key (:attr:`flightstack.comms.keys.Keyring.link_key`), source system id =
 vehicle id + 1, source component ``MAV_COMP_ID_ONBOARD_COMPUTER`` (191):
 
 ``ODOMETRY`` (#331), the state
@@ -15,10 +16,18 @@ vehicle id + 1, source component ``MAV_COMP_ID_ONBOARD_COMPUTER`` (191):
 ``DEBUG_VECT`` (#250) named ``"FS_NBR"``, the same ``time_usec``
     ``x`` the vehicle's radius (m), ``y`` the code of its :class:`Phase`, ``z`` reserved (0).
 
-Why two messages: ``ODOMETRY`` has no field for the vehicle's size (nor for what it is doing), and a message of our
+Why these messages: ``ODOMETRY`` has no field for the vehicle's size (nor for what it is doing), and a message of our
 own would need a custom dialect that standard tools cannot decode. With two standard messages QGroundControl,
 MAVProxy or ``mavlogdump`` read the state from a capture or a ``.tlog``. A datagram whose ``ODOMETRY`` has no
 companion is still used, with the channel's ``default_radius_m`` (counted ``no_companion``).
+
+``TUNNEL`` (#385), the pair tags, after the messages it tags
+    ``payload_type`` :data:`PAIR_TAGS_PAYLOAD_TYPE` (in the private range, above 32767), ``target_system`` and
+    ``target_component`` 0; ``payload`` one record of 9 bytes per receiver: its system id (1 byte) and the
+    :func:`~flightstack.comms.keys.pair_tag` (8 bytes) the sender's pair key with it gives over the bytes of the
+    datagram's other packets (whole, signature blocks included, in order). At most 14 records fit in one
+    ``TUNNEL``; a larger team's datagram carries several. Without its tag a receiver drops the datagram: the
+    team's signing key says "a member sent this", the tag says which one (:mod:`flightstack.comms.keys`).
 
 The channel (:class:`flightstack.comms.neighbours.NeighbourChannel`) also carries the ground console's signed
 team start (``COMMAND_LONG``) and the vehicles' answers (``COMMAND_ACK``, sent back to the start's sender); it
@@ -43,6 +52,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from flightstack import frames
+from flightstack.comms.keys import TAG_LEN, Keyring
 from flightstack.comms.mavlink import mav
 from flightstack.comms.signing import SigningCodec
 from flightstack.enums import TextEnum
@@ -51,10 +61,14 @@ __all__ = [
     "COMPANION_NAME",
     "COMPONENT_ID",
     "MAX_VEHICLE_ID",
+    "PAIR_TAGS_PAYLOAD_TYPE",
     "NeighbourState",
     "Phase",
     "decode_states",
     "encode_state",
+    "is_tag_packet",
+    "seal",
+    "tag_for",
 ]
 
 log = logging.getLogger(__name__)
@@ -67,6 +81,13 @@ COMPONENT_ID = mav.MAV_COMP_ID_ONBOARD_COMPUTER
 COMPANION_NAME = "FS_NBR"
 #: Largest vehicle id (its system id, id + 1, must fit in a byte).
 MAX_VEHICLE_ID = 254
+
+#: ``TUNNEL.payload_type`` of the pair tags (``MAV_TUNNEL_PAYLOAD_TYPE`` leaves 32768..65535 to private use).
+PAIR_TAGS_PAYLOAD_TYPE = 50771
+_TUNNEL_ID = mav.MAVLINK_MSG_ID_TUNNEL
+_TUNNEL_PAYLOAD_LEN = 128
+_TAG_RECORD_LEN = 1 + TAG_LEN
+_TAGS_PER_TUNNEL = _TUNNEL_PAYLOAD_LEN // _TAG_RECORD_LEN
 
 _UNKNOWN_QUATERNION = (math.nan, 0.0, 0.0, 0.0)
 _COVARIANCE_LEN = 21
@@ -321,3 +342,57 @@ def decode_states(messages: Iterable[Any], *, default_radius_m: float, counters:
         counts["states"] += 1
         states.append(state)
     return states
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Who sent it: the pair tags
+
+
+def seal(codec: SigningCodec, keyring: Keyring, data: bytes, now_s: float | None = None) -> bytes:
+    """``data`` followed by the signed ``TUNNEL`` packets that carry its pair tags, one per other team member.
+
+    Parameters
+    ----------
+    codec : SigningCodec
+        The sender's codec; its system id must be the keyring's.
+    keyring : Keyring
+        The sender's keys.
+    data : bytes
+        The packets to tag (e.g. :func:`encode_state`'s datagram).
+    now_s : float, optional
+        Wall clock for the signing timestamp, Unix s; default now.
+
+    Returns
+    -------
+    bytes
+        The datagram.
+    """
+    if codec.system_id != keyring.system_id:
+        raise ValueError(f"the keyring of system {keyring.system_id} cannot tag packets of system {codec.system_id}")
+    records = [bytes((peer,)) + tag for peer, tag in keyring.tags(data)]
+    tunnels = []
+    for first in range(0, len(records), _TAGS_PER_TUNNEL):
+        payload = b"".join(records[first:first + _TAGS_PER_TUNNEL])
+        msg = codec.mav.tunnel_encode(0, 0, PAIR_TAGS_PAYLOAD_TYPE, len(payload),
+                                      list(payload.ljust(_TUNNEL_PAYLOAD_LEN, b"\x00")))
+        tunnels.append(codec.encode(msg, now_s))
+    return data + b"".join(tunnels)
+
+
+def is_tag_packet(packet: bytes) -> bool:
+    """Whether one MAVLink packet (already framed) is a ``TUNNEL``: the pair tags of a datagram are (read by
+    :func:`tag_for`), the other packets are what they tag."""
+    return len(packet) > 9 and packet[0] == mav.PROTOCOL_MARKER_V2 \
+        and int.from_bytes(packet[7:10], "little") == _TUNNEL_ID
+
+
+def tag_for(messages: Iterable[Any], receiver_system_id: int) -> bytes | None:
+    """The pair tag for ``receiver`` in a datagram's decoded ``TUNNEL`` messages, or ``None`` if it has none."""
+    for msg in messages:
+        if msg.get_type() != "TUNNEL" or msg.payload_type != PAIR_TAGS_PAYLOAD_TYPE:
+            continue
+        payload = bytes(msg.payload[:min(int(msg.payload_length), _TUNNEL_PAYLOAD_LEN)])
+        for start in range(0, len(payload) - _TAG_RECORD_LEN + 1, _TAG_RECORD_LEN):
+            if payload[start] == receiver_system_id:
+                return payload[start + 1:start + _TAG_RECORD_LEN]
+    return None

@@ -21,14 +21,16 @@ Transports
 
 Security
 --------
-The channel runs over Wi-Fi, so a packet counts only when :class:`~flightstack.comms.signing.SignatureVerifier`
-accepts it: signed, signature correct (checked before any state changes), timestamp newer than the last one of its
-stream (no replay, no reordering), not more than ``max_stream_age_s`` behind (new stream) nor ``future_tolerance_s``
-ahead of the local clock; a state must carry the time it was signed at (within ``state_sign_skew_s``), so that a key
-holder cannot stamp one ahead of its packet and shadow the sender's genuine updates. Everything else is dropped and
-counted in :attr:`NeighbourChannel.counters`; nothing a datagram contains makes :meth:`NeighbourChannel.poll` raise. The
-stream table and the neighbour table are bounded. Make a key with
-``python -c "import secrets; print(secrets.token_hex(32))" > team.key`` and keep the file private (mode 600).
+The channel runs over Wi-Fi, so a datagram counts only when it passes two checks. Every packet must be signed with
+the team's MAVLink signing key and pass :class:`~flightstack.comms.signing.SignatureVerifier`: signature correct,
+timestamp newer than the last one of its stream (no replay, no reordering), not more than ``max_stream_age_s``
+behind (new stream) nor ``future_tolerance_s`` ahead of the local clock. And the datagram must carry the pair tag
+its sender made for this receiver (:mod:`flightstack.comms.keys`), so that no team member can speak as another:
+nothing is stored, not even a stream's timestamp, before the tag has been checked. A state must carry the time it
+was signed at (within ``state_sign_skew_s``), so that a sender cannot stamp one ahead of its packet and shadow its
+own later updates; a team start is taken from the console's keyring only. Everything else is dropped and counted
+in :attr:`NeighbourChannel.counters`; nothing a datagram contains makes :meth:`NeighbourChannel.poll` raise. The
+stream table and the neighbour table are bounded. ``flightstack keys make`` writes the team's keyrings.
 """
 
 
@@ -37,94 +39,50 @@ from __future__ import annotations
 import dataclasses
 import ipaddress
 import logging
-import os
+import math
 import socket
 import time
 from collections import Counter, deque
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from flightstack.comms.keys import Keyring
 from flightstack.comms.mavlink import MavlinkError, TlogWriter, UdpEndpoint, mav
-from flightstack.comms.neighbour_wire import COMPONENT_ID, MAX_VEHICLE_ID, NeighbourState, decode_states, encode_state
-from flightstack.comms.signing import (
-    SIGNING_KEY_LEN,
-    SignatureVerifier,
-    SigningCodec,
-    Verdict,
-    packet_signing_time_s,
-    split_packets,
+from flightstack.comms.neighbour_wire import (
+    COMPONENT_ID,
+    MAX_VEHICLE_ID,
+    NeighbourState,
+    decode_states,
+    encode_state,
+    is_tag_packet,
+    seal,
+    tag_for,
 )
+from flightstack.comms.signing import SignatureVerifier, SigningCodec, Verdict, packet_signing_time_s, split_packets
 from flightstack.config import ConfigError, check_numbers
 
 __all__ = [
     "NeighbourChannel",
     "NeighbourChannelConfig",
-    "load_signing_key",
 ]
 
 log = logging.getLogger(__name__)
 
 Array = NDArray[np.float64]
 
-# One signed ODOMETRY (at most 258 bytes) plus one signed DEBUG_VECT (at most 55 bytes) fit in 320 bytes.
-_MIN_DATAGRAM_BYTES = 320
+# One signed ODOMETRY (at most 258 bytes), one signed DEBUG_VECT (at most 55 bytes) and one signed TUNNEL of pair
+# tags (at most 158 bytes) fit in 480 bytes.
+_MIN_DATAGRAM_BYTES = 480
 #: Verified messages the channel keeps for :meth:`NeighbourChannel.take_commands` (at most ``_MAX_COMMANDS``).
 _COMMAND_TYPES = frozenset({"COMMAND_LONG", "COMMAND_ACK"})
 _STATE_TYPES = frozenset({"ODOMETRY", "DEBUG_VECT"})  # the two messages of a state, both stamped with its time
 _MAX_COMMANDS = 64
 
 # --------------------------------------------------------------------------------------------------------------------
-# Key and channel configuration
-
-
-def load_signing_key(path: str | os.PathLike[str]) -> bytes:
-    """Read the team's 32-byte MAVLink signing key.
-
-    Parameters
-    ----------
-    path : str or Path
-        A file holding 64 hexadecimal digits (surrounding whitespace allowed) or exactly 32 raw bytes.
-
-    Returns
-    -------
-    bytes
-        The key.
-
-    Raises
-    ------
-    ConfigError
-        If the file cannot be read or does not hold a usable key (wrong length, not hex, all zeros).
-
-    Notes
-    -----
-    A key file that others can read is accepted with a warning.
-    """
-    path = Path(path)
-    allowed = f"64 hexadecimal digits or {SIGNING_KEY_LEN} raw bytes"
-    try:
-        blob = path.read_bytes()
-        mode = path.stat().st_mode
-    except OSError as exc:
-        raise ConfigError(f"cannot read the signing key: {exc.strerror or exc}", file=path) from None
-    text = blob.strip()
-    hex_digits = b"0123456789abcdefABCDEF"
-    if len(text) == 2 * SIGNING_KEY_LEN and all(c in hex_digits for c in text):
-        key = bytes.fromhex(text.decode("ascii"))
-    elif len(blob) == SIGNING_KEY_LEN and not all(c in hex_digits for c in blob):
-        key = blob
-    else:
-        what = f"{len(text)} hexadecimal digits" if text and all(c in hex_digits for c in text) else \
-            f"{len(blob)} bytes"
-        raise ConfigError(f"not a MAVLink signing key ({what})", file=path, allowed=allowed)
-    if not any(key):
-        raise ConfigError("an all-zero key disables MAVLink signing", file=path, allowed="a random key")
-    if mode & 0o077:
-        log.warning("signing key %s can be read by other users (mode %03o); chmod 600 it", path, mode & 0o777)
-    return key
+# Channel configuration
 
 
 def _parse_host_port(text: str, key_path: str) -> tuple[str, int]:
@@ -176,17 +134,21 @@ class NeighbourChannelConfig:
     default_radius_m : float
         Radius of a neighbour whose datagram has no companion ``DEBUG_VECT``, m.
     future_tolerance_s : float
-        How far ahead of the local clock a signing timestamp or a state's time may be, s: the bound on the
-        companions' clock offsets (``flightstack preflight`` reports signed packets outside it).
+        How far ahead of the local clock a signing timestamp or a state's time may be, s: the bound on two
+        companions' clock offset. ``flightstack preflight`` fails a companion whose clock is more than the site's
+        ``clock.max_offset_s`` (5 ms by default) off the ground PC's, so two differ by 10 ms at most; the rest is
+        margin. It reports signed packets outside the window.
     max_stream_age_s : float
-        How far behind the local clock the first packet of a stream may be signed, s (older ones are ``too_old``).
+        How far behind the local clock the first packet of a stream may be signed, s (older ones are ``too_old``):
+        the clock window plus the longest delivery time a first packet may take (a recorded packet of a stream
+        the receiver has no record of, e.g. after its restart, is older than that).
     state_sign_skew_s : float
         How far a state's own time may be from the signing time of its packet, s (else ``state_time_mismatch``):
         a sender stamps a state when it signs it, so a state cannot claim another time than its packet's.
     max_streams : int
         Size of the signing stream table.
     max_datagram_bytes : int
-        Longer datagrams are dropped unread (counted ``oversized``); at least 320 (one neighbour datagram).
+        Longer datagrams are dropped unread (counted ``oversized``); at least 480 (a state of a team of 15).
     max_datagrams_per_poll : int
         At most this many datagrams are read by one :meth:`NeighbourChannel.poll`.
 
@@ -204,8 +166,8 @@ class NeighbourChannelConfig:
     peers: tuple[tuple[str, int], ...] = ()
     link_id: int = 0
     default_radius_m: float = 0.2
-    future_tolerance_s: float = 0.1
-    max_stream_age_s: float = 1.0
+    future_tolerance_s: float = 0.05
+    max_stream_age_s: float = 0.25
     state_sign_skew_s: float = 0.1
     max_streams: int = 256
     max_datagram_bytes: int = 1500
@@ -351,8 +313,8 @@ class NeighbourChannel:
         Transport and limits.
     own_id : int
         This vehicle's mission id; its packets carry system id ``own_id + 1``.
-    key : bytes
-        The team's 32-byte signing key (:func:`load_signing_key`).
+    keyring : Keyring
+        This member's keys (:func:`~flightstack.comms.keys.load_keyring`); its system id must be ``own_id + 1``.
     tlog : TlogWriter, optional
         Receives every packet sent and every accepted packet received.
     component_id : int, optional
@@ -362,9 +324,9 @@ class NeighbourChannel:
     Raises
     ------
     ConfigError
-        If ``own_id`` is not 0..254.
+        If ``own_id`` is not 0..254 or the keyring is another member's.
     MavlinkError
-        If the socket cannot be opened, a peer's host name cannot be resolved or the key is unusable.
+        If the socket cannot be opened or a peer's host name cannot be resolved.
 
     Attributes
     ----------
@@ -373,27 +335,40 @@ class NeighbourChannel:
         could not be sent to). Packets: ``own`` (our system id, skipped unverified), the
         :class:`~flightstack.comms.signing.Verdict` names ``accepted``, ``unsigned``, ``bad_signature``,
         ``replayed``, ``too_old``, ``future``, ``malformed`` (also a datagram with bytes that are not a complete
-        packet, e.g. truncated), ``undecodable`` (accepted but not a message of the dialect). States: ``states``,
+        packet, e.g. truncated), ``undecodable`` (accepted but not a message of the dialect). Datagrams again:
+        ``authenticated`` (its pair tag for us checked), ``untagged`` (no tag for us), ``bad_tag`` (a tag that
+        the claimed sender's pair key does not give: another member, or an outsider, speaking as it),
+        ``unknown_sender`` (no pair key with it), ``mixed_senders`` (packets of several system ids).
+        ``command_not_from_console``: a ``COMMAND_LONG`` from a vehicle. States: ``states``,
         ``no_companion``, ``bad_state``, ``unknown_phase``, ``future_state`` (state time beyond
         ``future_tolerance_s``), ``state_time_mismatch`` (state time not its packet's signing time), ``ignored``
                 (other accepted messages). ``commands``: accepted ``COMMAND_LONG`` and ``COMMAND_ACK`` messages (kept
         for :meth:`take_commands`).
     verifier : SignatureVerifier
         The incoming signature check (``verifier.stream_count`` is the stream table's size).
+    clock_lead_s : dict of int to float
+        For each member heard, by vehicle id: the largest amount by which the signing time of one of its
+        authenticated datagrams was ahead of the local clock on arrival, s. About its clock's offset from ours
+        less the shortest delivery time: a negative number is a clock behind ours, or a slow network.
     """
 
-    def __init__(self, config: NeighbourChannelConfig, own_id: int, key: bytes, tlog: TlogWriter | None = None,
-                 *, component_id: int = COMPONENT_ID) -> None:
+    def __init__(self, config: NeighbourChannelConfig, own_id: int, keyring: Keyring,
+                 tlog: TlogWriter | None = None, *, component_id: int = COMPONENT_ID) -> None:
         check_numbers((("own_id", own_id, lambda v: 0 <= v <= MAX_VEHICLE_ID, f"0..{MAX_VEHICLE_ID}"),),
                        integer=("own_id",))
         self.config = config
         self.own_id = int(own_id)
         self.system_id = self.own_id + 1
-        self.codec = SigningCodec(self.system_id, component_id, key, link_id=config.link_id)
-        self.verifier = SignatureVerifier(key, max_streams=config.max_streams, max_behind_s=config.max_stream_age_s,
-                                          max_ahead_s=config.future_tolerance_s)
+        if keyring.system_id != self.system_id:
+            raise ConfigError("the keyring is another member's", key_path="keyring.system_id",
+                              value=keyring.system_id, allowed=f"{self.system_id} (this member's system id)")
+        self.keyring = keyring
+        self.codec = SigningCodec(self.system_id, component_id, keyring.link_key, link_id=config.link_id)
+        self.verifier = SignatureVerifier(keyring.link_key, max_streams=config.max_streams,
+                                          max_behind_s=config.max_stream_age_s, max_ahead_s=config.future_tolerance_s)
         self.tlog = tlog
         self.counters: Counter[str] = Counter()
+        self.clock_lead_s: dict[int, float] = {}
         self.commands: deque[tuple[Any, tuple[str, int]]] = deque(maxlen=_MAX_COMMANDS)
         self._reported: set[str] = set()
         if config.transport == "mcast":
@@ -433,7 +408,7 @@ class NeighbourChannel:
         if state.vehicle_id != self.own_id:
             raise ValueError(f"channel of vehicle {self.own_id} cannot send the state of vehicle {state.vehicle_id}")
         now_s = time.time() if now_s is None else now_s
-        datagram = encode_state(self.codec, state, now_s)
+        datagram = seal(self.codec, self.keyring, encode_state(self.codec, state, now_s), now_s)
         sent = [self.endpoint.send(datagram, destination) for destination in self.destinations]
         self.counters["tx"] += 1
         if not all(sent):
@@ -452,13 +427,14 @@ class NeighbourChannel:
             Whether it could be sent (a failure is counted ``send_errors``, never raised).
         """
         now_s = time.time() if now_s is None else now_s
-        packet = self.codec.encode(msg, now_s)
-        sent = self.endpoint.send(packet, address)
+        datagram = seal(self.codec, self.keyring, self.codec.encode(msg, now_s), now_s)
+        sent = self.endpoint.send(datagram, address)
         self.counters["tx_messages"] += 1
         if not sent:
             self.counters["send_errors"] += 1
         if self.tlog is not None:
-            self.tlog.write(packet, round(now_s * 1e6))
+            for packet in split_packets(datagram)[0]:
+                self.tlog.write(packet, round(now_s * 1e6))
         return sent
 
     def take_commands(self) -> list[tuple[Any, tuple[str, int]]]:
@@ -496,30 +472,30 @@ class NeighbourChannel:
         packets, malformed = split_packets(data)
         if malformed or not packets:
             self._reject("malformed", sender)
-        messages: list[Any] = []
-        for packet in packets:
+        accepted: list[int] = []
+        for index, packet in enumerate(packets):
             if packet[0] == mav.PROTOCOL_MARKER_V2 and len(packet) > 6 and packet[5] == self.system_id:
                 counters["own"] += 1
                 continue
-            verdict = self.verifier.verify(packet, now_s)
+            verdict = self.verifier.verify(packet, now_s, commit=False)
             if verdict is not Verdict.ACCEPTED:
                 self._reject(verdict.value, sender)
                 continue
             counters["accepted"] += 1
-            decoded = self.codec.decode(packet).messages
-            if not decoded:
+            accepted.append(index)
+        if not accepted:
+            return []
+        decoded: list[tuple[int, list[Any]]] = []
+        for index in accepted:
+            msgs = self.codec.decode(packets[index]).messages
+            if msgs:
+                decoded.append((index, msgs))
+            else:
                 self._reject("undecodable", sender)
-                continue
-            signed_s = packet_signing_time_s(packet)
-            for msg in decoded:
-                if msg.get_type() in _STATE_TYPES \
-                        and abs(msg.time_usec * 1e-6 - signed_s) > self.config.state_sign_skew_s:
-                    if msg.get_type() == "ODOMETRY":
-                        self._reject("state_time_mismatch", sender)
-                    continue
-                messages.append(msg)
-            if self.tlog is not None:
-                self.tlog.write(packet, round(now_s * 1e6))
+        messages = self._authenticated(packets, decoded, sender, now_s)
+        if self.tlog is not None and messages:
+            for index, _ in decoded:
+                self.tlog.write(packets[index], round(now_s * 1e6))
         commands = [msg for msg in messages if msg.get_type() in _COMMAND_TYPES]
         if commands:
             counters["commands"] += len(commands)
@@ -530,6 +506,53 @@ class NeighbourChannel:
         if len(fresh) < len(states):
             self._reject("future_state", sender, len(states) - len(fresh))
         return fresh
+
+    def _authenticated(self, packets: list[bytes], decoded: list[tuple[int, list[Any]]],
+                       sender: tuple[str, int], now_s: float) -> list[Any]:
+        """The messages of a datagram's verified packets (``decoded``: their indices in ``packets``) if its pair tag
+        for us is right, else none; their signing timestamps are committed then. The tag covers the packets before
+        the first ``TUNNEL``; a verified packet after it is not covered and fails the datagram (bytes there that
+        are no verified packet are ignored). The tags themselves, states whose time is not their signing time and
+        commands from a vehicle are left out."""
+        if not decoded:
+            return []
+        system_ids = {packets[index][5] for index, _ in decoded}
+        if len(system_ids) > 1:
+            self._reject("mixed_senders", sender)
+            return []
+        (system_id,) = system_ids
+        if system_id not in self.keyring.pair_keys:
+            self._reject("unknown_sender", sender)
+            return []
+        covered = next((i for i, packet in enumerate(packets) if is_tag_packet(packet)), len(packets))
+        tag = tag_for((msg for index, msgs in decoded if index >= covered for msg in msgs), self.system_id)
+        if tag is None or any(index > covered and not is_tag_packet(packets[index]) for index, _ in decoded):
+            self._reject("untagged", sender)
+            return []
+        if not self.keyring.check(system_id, b"".join(packets[:covered]), tag):
+            self._reject("bad_tag", sender)
+            return []
+        self.counters["authenticated"] += 1
+        lead_s = packet_signing_time_s(packets[decoded[0][0]]) - now_s
+        self.clock_lead_s[system_id - 1] = max(lead_s, self.clock_lead_s.get(system_id - 1, -math.inf))
+        messages: list[Any] = []
+        for index, msgs in decoded:
+            packet = packets[index]
+            self.verifier.commit(packet)
+            if index >= covered:
+                continue
+            signed_s = packet_signing_time_s(packet)
+            for msg in msgs:
+                kind = msg.get_type()
+                if kind in _STATE_TYPES and abs(msg.time_usec * 1e-6 - signed_s) > self.config.state_sign_skew_s:
+                    if kind == "ODOMETRY":
+                        self._reject("state_time_mismatch", sender)
+                    continue
+                if kind == "COMMAND_LONG" and system_id != self.keyring.console_system_id:
+                    self._reject("command_not_from_console", sender)
+                    continue
+                messages.append(msg)
+        return messages
 
     def _reject(self, reason: str, sender: tuple[str, int], count: int = 1) -> None:
         self.counters[reason] += count

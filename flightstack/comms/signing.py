@@ -213,7 +213,8 @@ class SignatureVerifier:
        ``REPLAYED``. New stream: timestamp at most ``max_behind_s`` behind the local clock, else ``TOO_OLD``, and
        greater than every timestamp of a stream forgotten by the bounded table, else ``REPLAYED`` (so evicting a
        stream does not reopen it to replays of its old packets).
-    5. Accepted: the stream's timestamp is stored and the stream becomes the most recently used.
+    5. Accepted: the stream's timestamp is stored and the stream becomes the most recently used, unless the
+       caller asks to commit it later (:meth:`commit`, once it has checked more than the signature).
 
     Only correctly signed packets can create streams, so without the key a flood cannot fill or churn the table;
     with the key, the table stays at ``max_streams`` entries.
@@ -243,7 +244,7 @@ class SignatureVerifier:
         """Last accepted timestamp of a stream, or ``None`` if it is not in the table."""
         return self._streams.get((link_id, system_id, component_id))
 
-    def verify(self, packet: bytes, now_s: float) -> Verdict:
+    def verify(self, packet: bytes, now_s: float, *, commit: bool = True) -> Verdict:
         """Check one packet (see the class notes for the rules).
 
         Parameters
@@ -252,6 +253,9 @@ class SignatureVerifier:
             Exactly one MAVLink frame (see :func:`split_packets`).
         now_s : float
             The local wall clock, Unix seconds.
+        commit : bool, optional
+            Store an accepted packet's timestamp now; if false, the stream table is left as it is until
+            :meth:`commit` is called with the packet.
 
         Returns
         -------
@@ -285,10 +289,22 @@ class SignatureVerifier:
             return Verdict.TOO_OLD
         elif timestamp <= self._evicted_max:
             return Verdict.REPLAYED
+        if commit:
+            self._store(stream, timestamp)
+        return Verdict.ACCEPTED
+
+    def commit(self, packet: bytes) -> None:
+        """Store the timestamp of a packet that :meth:`verify` accepted with ``commit=False`` (a stream keeps the
+        newest of its committed timestamps)."""
+        block = len(packet) - SIGNATURE_BLOCK_LEN
+        stream = (packet[block], packet[5], packet[6])
+        timestamp = int.from_bytes(packet[block + 1:block + 7], "little")
+        self._store(stream, max(timestamp, self._streams.get(stream, -1)))
+
+    def _store(self, stream: tuple[int, int, int], timestamp: int) -> None:
         self._streams[stream] = timestamp
         self._streams.move_to_end(stream)
         while len(self._streams) > self.max_streams:
             _, forgotten = self._streams.popitem(last=False)
             self._evicted_max = max(self._evicted_max, forgotten)
             self.evicted += 1
-        return Verdict.ACCEPTED

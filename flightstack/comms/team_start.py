@@ -13,8 +13,9 @@ multicast group, or every companion's peer address), never on a PX4 link: PX4 wo
 
 Wire format
 -----------
-The start: ``COMMAND_LONG`` (#76), signed with the team key, from the console (system id ``gcs_system_id``, 250 by
-default; component ``MAV_COMP_ID_MISSIONPLANNER``), to the multicast group or to every vehicle's peer address:
+The start: ``COMMAND_LONG`` (#76), signed and pair-tagged by the console (system id ``console_system_id`` of the
+keyrings, 250 by default; component ``MAV_COMP_ID_MISSIONPLANNER``), to the multicast group or to every vehicle's
+peer address:
 
 - ``target_system`` 0 (every vehicle) or one vehicle's id + 1, ``target_component`` 0;
 - ``command`` ``MAV_CMD_MISSION_START`` (300), ``confirmation`` how often this start was sent before (0, 1, ...);
@@ -40,7 +41,8 @@ component ``MAV_COMP_ID_ONBOARD_COMPUTER``), sent to the address the start came 
 
 What a vehicle ignores without answering: a start for another vehicle, a malformed start (logged). The channel has
 already dropped unsigned, wrongly signed, replayed and reordered packets (signing timestamps strictly increase per
-stream), so a recorded start cannot be played back; a copy that is merely late is judged by the instant it carries.
+stream) and starts from any member but the console, so a recorded start cannot be played back and a vehicle cannot
+start the team; a copy that is merely late is judged by the instant it carries.
 Every refusal is logged once per start instant and reason. Repeating a start changes nothing; a newer start
 instant replaces the scheduled one until the vehicle has started, after which every start is answered and ignored.
 

@@ -4,8 +4,9 @@
 whose PX4 link or mocap stream is impaired listens on a free port behind an
 :class:`~flightstack.comms.netem.ImpairmentProxy` that takes the emulator's port; every directed neighbour link
 (vehicle ``j`` to vehicle ``k``) that a ``neighbours`` fault names goes through a proxy of its own; a ``hostile``
-fault adds an attacker (a thread with its own socket, as a stranger on the lab's Wi-Fi) that sends to the vehicles'
-neighbour ports and, for ``replay``, hears every vehicle's broadcasts as one more peer. Without faults the wiring
+fault adds an attacker (a thread with its own socket: a stranger on the lab's Wi-Fi, or, for ``insider`` and
+``time-forgery``, a holder of one of the team's keyrings) that sends to the vehicles' neighbour ports and, for
+``replay``, hears every vehicle's broadcasts as one more peer. Without faults the wiring
 is the plain one and nothing runs.
 
 While the mission runs, :meth:`FlyFaults.poll` switches each proxy's impairment as its faults start and end (a
@@ -29,8 +30,9 @@ from typing import Any
 
 import numpy as np
 
+from flightstack.comms.keys import Keyring
 from flightstack.comms.mavlink import MavlinkCodec, UdpEndpoint
-from flightstack.comms.neighbour_wire import COMPONENT_ID, NeighbourState, encode_state
+from flightstack.comms.neighbour_wire import COMPONENT_ID, NeighbourState, encode_state, seal
 from flightstack.comms.netem import ImpairmentConfig, ImpairmentProxy
 from flightstack.comms.signing import SigningCodec
 from flightstack.config import MissionConfig
@@ -42,6 +44,14 @@ log = logging.getLogger(__name__)
 
 _REPLAY_DELAY_S = 1.0
 _FUTURE_S = 30.0
+#: The signing-time window the neighbour channel once allowed ahead of a receiver's clock, s: the time forgeries
+#: stay inside it.
+_OLD_WINDOW_S = 5.0
+#: The smallest time offset of a forgery, s: beyond the receivers' windows (signing times 0.05 s ahead, first
+#: packets of a stream 0.25 s behind, states 0.1 s off their signing time).
+_FORGED_OFFSET_MIN_S = 0.3
+#: A forged stream's link id (a stream the receivers have no record of).
+_FORGED_LINK_ID = 77
 _ATTACK_POLL_S = 0.01
 _OVERSIZED_BYTES = 1600
 _SEED_STRIDE = 7919
@@ -155,10 +165,13 @@ class _Attacker:
         For each target, where the forged neighbour is said to be (on the target's lane).
     host : str
     seed : int
+    keyrings : dict of int to Keyring
+        The team's keyrings by system id: ``insider`` holds the console's, ``time-forgery`` the impersonated
+        vehicle's.
     """
 
     def __init__(self, spec: FaultSpec, targets: list[tuple[int, tuple[str, int]]], impersonate: dict[int, int],
-                 lure_m: dict[int, np.ndarray], host: str, seed: int) -> None:
+                 lure_m: dict[int, np.ndarray], host: str, seed: int, keyrings: Mapping[int, Keyring]) -> None:
         self.spec = spec
         self.attack = str(spec.get("attack"))
         self.targets = targets
@@ -172,6 +185,13 @@ class _Attacker:
         self.counters: Counter[str] = Counter()
         wrong_key = bytes(self.rng.getrandbits(8) for _ in range(32))
         self._forgers = {vid: SigningCodec(vid + 1, COMPONENT_ID, wrong_key) for vid in set(impersonate.values())}
+        self._keyrings = keyrings
+        console = next(iter(keyrings.values())).console_system_id if keyrings else 0
+        self._insider = keyrings.get(console)
+        self._stolen = {vid: keyrings[vid + 1] for vid in set(impersonate.values()) if vid + 1 in keyrings}
+        # Streams of the time forgeries: the impersonated vehicle's own (link 0) and one nobody has a record of.
+        self._stream_codecs = {(vid, link): SigningCodec(vid + 1, COMPONENT_ID, ring.link_key, link_id=link)
+                               for vid, ring in self._stolen.items() for link in (0, _FORGED_LINK_ID)}
         self._recorded: deque[tuple[float, bytes]] = deque(maxlen=10_000)
         self._fake_id = 20
         self._stop = threading.Event()
@@ -212,6 +232,10 @@ class _Attacker:
                     next_s += self.period_s
                     if self.attack == "wrong-key":
                         self._wrong_key(now)
+                    elif self.attack == "insider":
+                        self._impersonate(now)
+                    elif self.attack == "time-forgery":
+                        self._forge_times(now)
                     else:
                         self._junk(now)
         finally:
@@ -239,6 +263,41 @@ class _Attacker:
             vid = self.impersonate[target]
             self._send(self._forged(target, self._forgers[vid], vid, now, now + (_FUTURE_S if ahead else 0.0)),
                        address, "future_forged" if ahead else "forged")
+
+    def _impersonate(self, now: float) -> None:
+        """States of another vehicle from a key holder (the console's keyring): signed with the team's key at the
+        right time, tagged with the only pair key it shares with the target, its own."""
+        assert self._insider is not None
+        ring = self._insider
+        for target, address in self.targets:
+            vid = self.impersonate[target]
+            codec = SigningCodec(vid + 1, COMPONENT_ID, ring.link_key, link_id=_FORGED_LINK_ID)
+            speaking_as = Keyring(vid + 1, ring.console_system_id, ring.link_key,
+                                  {target + 1: ring.pair_keys[target + 1]})
+            self._send(seal(codec, speaking_as, self._forged(target, codec, vid, now, now), now), address,
+                       "impersonated")
+
+    def _forge_times(self, now: float) -> None:
+        """States of the impersonated vehicle made with its own keyring (a copy of its companion's), with times
+        inside the old 5 s window but outside today's: signed ahead, stamped ahead of their signing time, and
+        signed behind on its own stream and on a new one, in turn."""
+        self.counters["ticks"] += 1
+        kind = ("signed_ahead", "stamped_ahead", "signed_behind_own_stream", "signed_behind_new_stream")[
+            self.counters["ticks"] % 4]
+        offset_s = self.rng.uniform(_FORGED_OFFSET_MIN_S, _OLD_WINDOW_S - 0.1)
+        for target, address in self.targets:
+            vid = self.impersonate[target]
+            codec = self._stream_codecs[(vid, _FORGED_LINK_ID if kind == "signed_behind_new_stream" else 0)]
+            state_s = sign_s = now
+            if kind == "signed_ahead":
+                state_s = sign_s = now + offset_s
+            elif kind == "stamped_ahead":
+                state_s = now + offset_s
+            else:
+                state_s = sign_s = now - offset_s
+            codec.mav.signing.timestamp = 0  # signed at sign_s: the codec never signs below its last packet
+            self._send(seal(codec, self._stolen[vid], self._forged(target, codec, vid, state_s, sign_s), sign_s),
+                       address, kind)
 
     def _junk(self, now: float) -> None:
         """Random bytes, an oversized datagram, a truncated and an unsigned state from a fake id, every tick."""
@@ -270,6 +329,8 @@ class FlyFaults:
         The run's fly-layer faults.
     mission : MissionConfig
     ports : PortPlan
+    keyrings : dict of int to Keyring, optional
+        The run's keyrings by system id (the ``insider`` and ``time-forgery`` attackers hold one).
 
     Raises
     ------
@@ -283,12 +344,14 @@ class FlyFaults:
         stopped and process killed.
     """
 
-    def __init__(self, faults: Sequence[FaultSpec], mission: MissionConfig, ports: PortPlan) -> None:
+    def __init__(self, faults: Sequence[FaultSpec], mission: MissionConfig, ports: PortPlan,
+                 keyrings: Mapping[int, Keyring] | None = None) -> None:
         ids = [e.id for e in mission.vehicles]
         check_faults(faults, vehicle_ids=ids, layer="fly")
         self.faults = tuple(faults)
         self.mission = mission
         self.ports = ports
+        self.keyrings = dict(keyrings or {})
         self.events: list[dict[str, Any]] = []
         self._ids = ids
         host = ports.host
@@ -329,7 +392,7 @@ class FlyFaults:
         impersonate = {v: next((o for o in ids if o != v), v) for v in victims}
         lure = {v: (np.asarray(mission.vehicle_by_id(v).start_m) + np.asarray(mission.vehicle_by_id(v).goal_m)) / 2.0
                 for v in victims}
-        return _Attacker(spec, targets, impersonate, lure, self.ports.host, seed=n)
+        return _Attacker(spec, targets, impersonate, lure, self.ports.host, seed=n, keyrings=self.keyrings)
 
     # ------------------------------------------------------------------ wiring
     def px4_connection(self, k: int) -> str:

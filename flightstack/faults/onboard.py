@@ -1,14 +1,18 @@
 """Fault injection in the onboard process (``flightstack onboard --fault SPEC``, a debug option).
 
-Two faults of the controller's inputs and of its solver, on the vehicle's mission clock (seconds since its mission
-started; nothing happens before):
+Faults of the controller's inputs and of its solver, on the vehicle's mission clock (seconds since its mission
+started; nothing happens before), and of the process's clock:
 
 - ``nan-estimate``: the state estimate handed to the phase logic, the controller and the neighbour broadcast is NaN
   (the estimator itself is untouched and recovers nothing: the fault is in what leaves it);
 - ``qp-fail``: every QP the NMPC solves fails, exactly as when DAQP returns an error, so the NMPC's own failure
   handling (the previous plan replayed, then the braking fallback) is what is exercised.
 
-``for_s = 0`` makes either fault last one control step. Each control step with a fault counts
+- ``clock-skew``: the team clock (the time the neighbour channel signs and stamps with and checks against, and
+  the neighbour table's) runs ``offset_s`` ahead of the wall clock for the whole run, as on a companion whose clock
+  is off; the estimator, the autopilot link and the phase logic keep the wall clock.
+
+``for_s = 0`` makes a controller fault last one control step. Each control step with a fault counts
 ``fault_<kind>_steps`` in the process's counters (``onboard.json``) and the first one of each fault is logged.
 """
 
@@ -74,6 +78,16 @@ class OnboardFaults:
                 self.counters[f"fault_{kind}_steps"] += 1
                 hit = True
         return hit
+
+    def team_clock(self, now_s: float) -> float:
+        """The team clock at wall time ``now_s`` (Unix s): ``now_s`` plus every ``clock-skew`` offset (counted as
+        ``fault_clock-skew_steps`` when there is one)."""
+        offset_s = sum(float(spec.get("offset_s")) for spec in self.faults if spec.kind == "clock-skew")
+        if offset_s:
+            if not self.counters["fault_clock-skew_steps"]:
+                log.warning("fault injection: the team clock runs %+.3f s off the wall clock", offset_s)
+            self.counters["fault_clock-skew_steps"] += 1
+        return now_s + offset_s
 
     def estimate(self, t_mission_s: float | None, estimate: Estimate) -> Estimate:
         """The estimate as the faulty estimator hands it over (NaN state during ``nan-estimate``)."""

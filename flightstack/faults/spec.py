@@ -23,6 +23,9 @@ kind                      layer      fault
                                      gives the time up, and its stamps say so
 ``qp-fail``               onboard    every QP of the NMPC fails for ``for_s`` (0: one control step)
 ``nan-estimate``          onboard    the state estimate is NaN for ``for_s`` (0: one control step)
+``clock-skew``            onboard    the process's team clock (the neighbour channel's signing and state
+                                     times, and the neighbour table's) runs ``offset_s`` ahead of the wall
+                                     clock, the whole run (a companion whose clock is off)
 ``kill``                  fly        SIGKILL to the vehicle's onboard process
 ``kill-emulator``         fly        SIGKILL to the emulator
 ``neighbours``            fly        impairs the neighbour channel from vehicle ``from`` to vehicle ``to``
@@ -33,8 +36,11 @@ kind                      layer      fault
 ``hostile``               fly        an attacker on the neighbour channel sends ``attack`` traffic to vehicle
                                      ``to`` (default every vehicle): ``wrong-key`` (forged states signed with
                                      another key, some with future time stamps), ``replay`` (the team's own
-                                     packets, recorded and sent again 1 s later) or ``junk`` (unsigned and
-                                     truncated packets, random and oversized datagrams, fake vehicle ids)
+                                     packets, recorded and sent again 1 s later), ``junk`` (unsigned and
+                                     truncated packets, random and oversized datagrams, fake vehicle ids),
+                                     ``insider`` (the console's keyring speaks as another vehicle) or
+                                     ``time-forgery`` (the impersonated vehicle's own keyring: signing and
+                                     state times up to 4.9 s off, ahead and behind)
 ========================  =========  ==========================================================================
 
 Impairment options (``neighbours``, ``px4-link``, ``mocap-link``): ``loss``, ``duplicate``, ``reorder``,
@@ -159,6 +165,8 @@ KINDS: dict[str, FaultKind] = {
                                                           "for_s": _Option(float, 0.0, 0.0, 3600.0)}),
     "nan-estimate": FaultKind("onboard", "the state estimate is NaN", {"vehicle": _VEHICLE, "at_s": _AT_REQUIRED,
                                                                       "for_s": _Option(float, 0.0, 0.0, 3600.0)}),
+    "clock-skew": FaultKind("onboard", "the team clock is off", {"vehicle": _VEHICLE,
+                                                                 "offset_s": _Option(float, _REQUIRED, -60.0, 60.0)}),
     "kill": FaultKind("fly", "SIGKILL to an onboard process", {"vehicle": _VEHICLE, "at_s": _AT_REQUIRED}),
     "kill-emulator": FaultKind("fly", "SIGKILL to the emulator", {"at_s": _AT_REQUIRED}),
     "neighbours": FaultKind("fly", "impaired neighbour channel", {
@@ -170,7 +178,8 @@ KINDS: dict[str, FaultKind] = {
     "mocap-link": FaultKind("fly", "impaired mocap stream", {
         "vehicle": _VEHICLE, "at_s": _AT_OPTIONAL, "for_s": _FOR_OPTIONAL, **_IMPAIRMENT}),
     "hostile": FaultKind("fly", "hostile traffic on the neighbour channel", {
-        "to": _Option(int, None, 0, 254), "attack": _Option(str, _REQUIRED, choices=("wrong-key", "replay", "junk")),
+        "to": _Option(int, None, 0, 254), "attack": _Option(str, _REQUIRED, choices=(
+            "wrong-key", "replay", "junk", "insider", "time-forgery")),
         "rate_hz": _Option(float, 50.0, 0.1, 2000.0), "at_s": _AT_OPTIONAL, "for_s": _FOR_OPTIONAL}),
 }
 
@@ -270,7 +279,7 @@ class FaultSpec:
     @property
     def at_s(self) -> float | None:
         """When it starts on its layer's clock, s (``None``: from the start of the run)."""
-        return self.get("at_s")
+        return self.get("at_s") if "at_s" in KINDS[self.kind].options else None
 
     @property
     def for_s(self) -> float | None:
@@ -302,10 +311,11 @@ def parse_faults(texts: Iterable[str]) -> tuple[FaultSpec, ...]:
 
 
 #: Kinds that act on simulated time alone, so that they keep their meaning in lockstep (``fly --lockstep``): the
-#: emulator's and the onboard process's, but for ``stall`` (wall time) and ``reboot`` (a silent autopilot cannot
-#: pass on the companion's tick answers). ``fly``'s own (proxies, attackers, kills) run on the wall clock.
+#: emulator's and the onboard process's, but for ``stall`` (wall time), ``reboot`` (a silent autopilot cannot
+#: pass on the companion's tick answers) and ``clock-skew`` (the wall clocks of companions).  ``fly``'s own
+#: (proxies, attackers, kills) run on the wall clock.
 LOCKSTEP_KINDS = frozenset(name for name, kind in KINDS.items()
-                           if kind.layer in ("emulator", "onboard") and name not in ("stall", "reboot"))
+                           if kind.layer in ("emulator", "onboard") and name not in ("stall", "reboot", "clock-skew"))
 
 
 def check_faults(faults: Sequence[FaultSpec], *, vehicle_ids: Sequence[int] | None = None,

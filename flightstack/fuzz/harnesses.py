@@ -20,6 +20,7 @@ from hypothesis import strategies as st
 from hypothesis.strategies import SearchStrategy
 
 from flightstack.bridge.px4 import MAX_PARAMS, Px4Link
+from flightstack.comms.keys import make_team
 from flightstack.comms.mavlink import (
     MOCAP_COMPONENT_ID,
     MOCAP_SYSTEM_ID,
@@ -29,7 +30,7 @@ from flightstack.comms.mavlink import (
     mav,
 )
 from flightstack.comms.neighbour_table import NeighbourTable
-from flightstack.comms.neighbour_wire import COMPONENT_ID, NeighbourState, encode_state
+from flightstack.comms.neighbour_wire import COMPONENT_ID, NeighbourState, encode_state, seal
 from flightstack.comms.neighbours import NeighbourChannel, NeighbourChannelConfig
 from flightstack.comms.signing import SigningCodec, split_packets
 from flightstack.config import load_vehicle
@@ -47,7 +48,6 @@ _HOST = "127.0.0.1"
 _DEFAULT_VEHICLE = Path(__file__).resolve().parents[2] / "vehicles" / "voxl2_quad.yaml"
 _GUARD_S = 10.0  # longest wait for datagrams that must arrive on the loopback (a hang guard)
 _MAX_COUNTER_KINDS = 80  # a counter table with more kinds than this is growing from input
-_KEY = hashlib.sha256(b"flightstack fuzz team key").digest()
 _FORGER_KEY = hashlib.sha256(b"flightstack fuzz forger key").digest()
 
 
@@ -330,15 +330,17 @@ class NeighbourHarness(Harness):
     def __init__(self) -> None:
         super().__init__()
         config = NeighbourChannelConfig.parse(f"peers:{_HOST}:9,bind={_HOST}:0", 0)
-        self.channel = NeighbourChannel(config, 0, _KEY)
+        team = make_team([0, self.MARKER_SYSID - 1])
+        self._marker_keyring = team[self.MARKER_SYSID]
+        self._key = self._marker_keyring.link_key  # the team's signing key: key holders sign with it
+        self.channel = NeighbourChannel(config, 0, team[1])
         self.table = NeighbourTable(own_id=0, v_max_m_s=1.5)
         self.sender = _udp_socket()
         self._signers: dict[tuple[bytes, int, int, int], SigningCodec] = {}
         self._last_us = 0
         self.sent: list[bytes] = []  # marker datagrams, for replays
         now = time.time()
-        self._valid = split_packets(encode_state(self._signer(_KEY, self.MARKER_SYSID, COMPONENT_ID, 0),
-                                                 self._state(now), now))[0]
+        self._valid = split_packets(self._marker(self._state(now), now))[0]
         key_holders = st.tuples(st.integers(1, 255).filter(lambda s: s != self.MARKER_SYSID),
                                 st.sampled_from([COMPONENT_ID, COMPONENT_ID, 1, 0]), st.integers(0, 255))
         # Forgers aim at the marker stream half the time: a forged packet must never lock out its real sender.
@@ -361,6 +363,10 @@ class NeighbourHarness(Harness):
             self._signers[index] = SigningCodec(sysid, compid, key, link_id=link_id)
         return self._signers[index]
 
+    def _marker(self, state: NeighbourState, now: float) -> bytes:
+        codec = self._signer(self._key, self.MARKER_SYSID, COMPONENT_ID, 0)
+        return seal(codec, self._marker_keyring, encode_state(codec, state, now), now)
+
     def _state(self, t_s: float) -> NeighbourState:
         return NeighbourState(vehicle_id=self.MARKER_SYSID - 1, t_s=t_s, pos_enu_m=(1.0, 2.0, 1.5),
                               vel_enu_m_s=(0.3, 0.0, 0.0), radius_m=0.2)
@@ -375,13 +381,12 @@ class NeighbourHarness(Harness):
         if kind == "replay":
             return (self.sent[item[1] % len(self.sent)] if self.sent else b""), None
         if kind in ("signed", "forged"):
-            key, ahead_s = (_KEY, 0.0) if kind == "signed" else (_FORGER_KEY, item[1][1])
+            key, ahead_s = (self._key, 0.0) if kind == "signed" else (_FORGER_KEY, item[1][1])
             sysid, compid, link_id = item[1] if kind == "signed" else item[1][0]
             msg = build_message(item[2], time_usec=round(now * 1e6))
             return self._signer(key, sysid, compid, link_id).encode(msg, now + ahead_s), None
         t_us = self._last_us = max(round(now * 1e6), self._last_us + 1)  # the wire's resolution
-        datagram = encode_state(self._signer(_KEY, self.MARKER_SYSID, COMPONENT_ID, 0), self._state(t_us * 1e-6),
-                                now)
+        datagram = self._marker(self._state(t_us * 1e-6), now)
         self.sent = [*self.sent[-99:], datagram]
         return datagram + item[1], t_us
 

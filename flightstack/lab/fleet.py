@@ -23,11 +23,11 @@ Commands (each returns one :class:`CommandReport` per vehicle):
 - :meth:`Fleet.disarm_landed`: a normal disarm (never forced) of the armed vehicles that report being on the
   ground (``EXTENDED_SYS_STATE``); a vehicle in the air is refused with a message.
 
-With the team key the console also listens to the signed neighbour channel (multicast transport only: with
-``peers`` the ground PC is not one of the peers) for each vehicle's phase, estimator quality and broadcast rate (the
-onboard loop sends one state per control step), and the distances between the vehicles: the closest neighbour and
-the barrier margin, distance minus the required ``d_s + r_i + r_j``. The team start needs the key too; its
-answers come back to the console's own socket on both transports.
+With its keyring (``console.keys`` of the site's key folder) the console also listens to the signed neighbour
+channel (multicast transport only: with ``peers`` the ground PC is not one of the peers) for each vehicle's phase,
+estimator quality and broadcast rate (the onboard loop sends one state per control step), and the distances between
+the vehicles: the closest neighbour and the barrier margin, distance minus the required ``d_s + r_i + r_j``. The
+team start needs the keyring too; its answers come back to the console's own socket on both transports.
 
 The table and the live keyboard console are in :mod:`flightstack.lab.console`. Times are ``time.time()`` seconds.
 """
@@ -45,6 +45,7 @@ from typing import Any
 import numpy as np
 
 from flightstack.bridge.px4 import COMMAND_RETRIES, COMMAND_TIMEOUT_S, CommandResult, Px4Link
+from flightstack.comms.keys import CONSOLE_KEYRING, DEFAULT_CONSOLE_SYSTEM_ID, Keyring, keyring_file, load_keyring
 from flightstack.comms.mavlink import (
     PORT_GCS,
     PX4_AUTO_LAND,
@@ -56,7 +57,7 @@ from flightstack.comms.mavlink import (
     mav,
 )
 from flightstack.comms.neighbour_wire import MAX_VEHICLE_ID, NeighbourState
-from flightstack.comms.neighbours import NeighbourChannel, NeighbourChannelConfig, load_signing_key
+from flightstack.comms.neighbours import NeighbourChannel, NeighbourChannelConfig
 from flightstack.comms.team_start import MAX_LEAD_S, STALE_AFTER_S, START_COMMAND, StartAck, decode_ack, encode_start
 from flightstack.config import ConfigError
 from flightstack.lab.site import SiteConfig
@@ -111,8 +112,8 @@ class FleetConfig:
         entry are waited for.
     neighbours : NeighbourChannelConfig or None
         The neighbour channel to listen to (``None``: no neighbour columns).
-    key : bytes or None
-        The team's signing key (needed with ``neighbours`` and ``start_to``).
+    keyring : Keyring or None
+        The console's keys (needed with ``neighbours`` and ``start_to``); its system id is ``gcs_system_id``.
     start_to : tuple of (str, int)
         Where the team start is sent: the neighbour channel's multicast group, or every companion's neighbour
         address (``peers``); empty: no team start.
@@ -131,10 +132,10 @@ class FleetConfig:
     listen: tuple[str, int] = ("0.0.0.0", GCS_PORT)
     remotes: dict[int, tuple[str, int]] = field(default_factory=dict)
     neighbours: NeighbourChannelConfig | None = None
-    key: bytes | None = field(default=None, repr=False)
+    keyring: Keyring | None = field(default=None, repr=False)
     start_to: tuple[tuple[str, int], ...] = ()
     safety_distance_m: float = 0.4
-    gcs_system_id: int = 250
+    gcs_system_id: int = DEFAULT_CONSOLE_SYSTEM_ID
 
     def __post_init__(self) -> None:
         ids = tuple(int(i) for i in self.vehicle_ids)
@@ -150,14 +151,17 @@ class FleetConfig:
         if not 1 <= self.gcs_system_id <= 255 or self.gcs_system_id - 1 in ids:
             raise ConfigError("not a free MAVLink system id", key_path="gcs_system_id", value=self.gcs_system_id,
                               allowed="1..255, not a vehicle's id + 1")
-        if self.neighbours is not None and self.key is None:
-            raise ConfigError("the neighbour channel needs the team key", key_path="key",
-                              allowed="the site's neighbours.key_file")
+        if self.neighbours is not None and self.keyring is None:
+            raise ConfigError("the neighbour channel needs the console's keyring", key_path="keyring",
+                              allowed=f"{CONSOLE_KEYRING} of the site's neighbours.key_dir")
+        if self.keyring is not None and self.keyring.system_id != self.gcs_system_id:
+            raise ConfigError("the keyring is not the console's", key_path="keyring.system_id",
+                              value=self.keyring.system_id, allowed=f"{self.gcs_system_id} (gcs_system_id)")
         start_to = tuple((str(host), int(port)) for host, port in self.start_to)
         object.__setattr__(self, "start_to", start_to)
-        if start_to and self.key is None:
-            raise ConfigError("the team start is signed: it needs the team key", key_path="key",
-                              allowed="the site's neighbours.key_file")
+        if start_to and self.keyring is None:
+            raise ConfigError("the team start is signed: it needs the console's keyring", key_path="keyring",
+                              allowed=f"{CONSOLE_KEYRING} of the site's neighbours.key_dir")
         for i, (host, port) in enumerate(start_to):
             if not host or not 1 <= port <= 65535:
                 raise ConfigError("not an address", key_path=f"start_to[{i}]", value=(host, port),
@@ -191,9 +195,9 @@ class FleetConfig:
             If the key file cannot be read or a value is invalid.
         """
         channel = site.neighbours
-        neighbours, key, start_to = None, None, ()
+        neighbours, keyring, start_to = None, None, ()
         if channel is not None:
-            key = load_signing_key(channel.key_file)
+            keyring = load_keyring(keyring_file(channel.key_dir, None))
             if channel.transport == "mcast":
                 neighbours = NeighbourChannelConfig(transport="mcast", group=channel.group, port=channel.port,
                                                     iface=site.ground.address)
@@ -205,7 +209,8 @@ class FleetConfig:
         return cls(vehicle_ids=tuple(v.id for v in site.vehicles),
                    listen=(listen_host or site.ground.address, gcs_port),
                    remotes={v.id: (v.companion, companion_gcs_port) for v in site.vehicles},
-                   neighbours=neighbours, key=key, start_to=start_to, safety_distance_m=safety_distance_m)
+                   neighbours=neighbours, keyring=keyring, start_to=start_to, safety_distance_m=safety_distance_m,
+                   gcs_system_id=keyring.system_id if keyring is not None else DEFAULT_CONSOLE_SYSTEM_ID)
 
 
 @dataclass(frozen=True)
@@ -364,14 +369,14 @@ class Fleet:
         self.commander: NeighbourChannel | None = None
         try:
             if config.neighbours is not None:
-                assert config.key is not None  # checked by the config
-                self.channel = NeighbourChannel(config.neighbours, MAX_VEHICLE_ID, config.key)
+                assert config.keyring is not None  # checked by the config
+                self.channel = NeighbourChannel(config.neighbours, config.gcs_system_id - 1, config.keyring)
             if config.start_to:
-                assert config.key is not None  # checked by the config
+                assert config.keyring is not None  # checked by the config
                 # The console's own socket: it sends the team start and receives the answers (sent back to it).
                 self.commander = NeighbourChannel(
                     NeighbourChannelConfig(transport="peers", bind=(config.listen[0], 0), peers=config.start_to),
-                    config.gcs_system_id - 1, config.key, component_id=mav.MAV_COMP_ID_MISSIONPLANNER)
+                    config.gcs_system_id - 1, config.keyring, component_id=mav.MAV_COMP_ID_MISSIONPLANNER)
         except Exception:
             self.close()
             raise
@@ -414,7 +419,7 @@ class Fleet:
                 if vehicle is not None and (vehicle.state is None or state.t_s > vehicle.state.t_s):
                     vehicle.state = state
                     vehicle.state_times.append(state.t_s)
-            self.channel.take_commands()  # team starts (ours, looped back by the group) are not for the console
+            self.channel.take_commands()  # answers to the start come to the commander's socket
         if self.commander is not None:
             self.commander.poll(now_s)
             for msg, _ in self.commander.take_commands():

@@ -2,7 +2,7 @@
 
 A mission says what the team flies; a site says where: the motion-capture system and how its poses reach the
 companions, each vehicle's mocap rigid body, PX4 link and companion address, the neighbour channel and its
-signing key, the clock synchronization the stack expects and the ground PC. The same mission flies in every lab;
+keyrings, the clock synchronization the stack expects and the ground PC. The same mission flies in every lab;
 :func:`onboard_arguments` and :func:`onboard_settings` turn (site, mission, vehicle id) into the arguments of
 ``flightstack onboard``. ``sites/example_lab.yaml`` documents every key.
 
@@ -12,7 +12,7 @@ Site files (top-level keys; unknown keys anywhere are errors)::
     ground: {address: 192.168.10.2, start: operator}
     mocap: {kind: relay, system: vicon, host: 192.168.10.3, up_axis: z, latency_s: 0.004, rate_hz: 100}
     clock: {max_offset_s: 0.005, expected_latency_s: 0.006}
-    neighbours: {transport: mcast, group: 239.255.145.51, port: 14700, key_file: team.key}
+    neighbours: {transport: mcast, group: 239.255.145.51, port: 14700, key_dir: keys}
     vehicles:
       - {id: 0, body: quad0, companion: 192.168.10.20, px4: "udpout:127.0.0.1:14550", mocap_port: 14640}
     preflight: {duration_s: 3, offboard_loss_max_s: 1.0, ...}
@@ -26,7 +26,9 @@ Mocap delivery (``mocap.kind``):
 ``vicon``, ``optitrack``, ``qualisys``, ``vrpn``, ``mock``
     Every companion connects to the mocap system itself through the ``motioncapture`` library.
 
-Relative ``neighbours.key_file`` paths start from the site file's folder.
+A relative ``neighbours.key_dir`` starts from the site file's folder. It holds the team's keyrings
+(``flightstack keys make --site SITE``): ``v<id>.keys`` for each vehicle, ``console.keys`` for the ground console;
+each companion needs its own file only.
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from flightstack.comms.keys import keyring_file
 from flightstack.comms.mavlink import PORT_MOCAP, PORT_NEIGHBOURS
 from flightstack.comms.team_start import START_MODES
 from flightstack.config import ConfigError, MissionConfig
@@ -274,18 +277,19 @@ class NeighboursSite(_Validated):
         Multicast group (``mcast``).
     port : int
         UDP port of the channel (each vehicle's ``neighbour_port`` may override it with ``peers``).
-    key_file : Path
-        The team's 32-byte signing key (relative paths start from the site file's folder).
+    key_dir : Path
+        The folder of the team's keyrings (:func:`flightstack.comms.keys.keyring_file`; a relative path starts
+        from the site file's folder).
     """
 
     transport: str = field(metadata=_rule(_Text(("mcast", "peers"))))
-    key_file: Path = field(metadata=_rule(_OptionalPath()))
+    key_dir: Path = field(metadata=_rule(_OptionalPath()))
     group: str = field(default="239.255.145.51", metadata=_rule(_Ipv4(multicast=True)))
     port: int = field(default=PORT_NEIGHBOURS, metadata=_rule(_PORT))
 
     def _check(self) -> None:
-        if self.key_file is None:
-            raise ConfigError("missing required key", key_path="key_file", allowed="the team's signing key file")
+        if self.key_dir is None:
+            raise ConfigError("missing required key", key_path="key_dir", allowed="the folder of the team's keyrings")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -434,7 +438,7 @@ def site_from_dict(data: Mapping[str, Any], *, source: str | os.PathLike[str] | 
     source : str or Path, optional
         The file the mapping came from (recorded, and named in errors).
     base_dir : str or Path, optional
-        Folder that a relative ``neighbours.key_file`` starts from; default the folder of ``source``, else the
+        Folder that a relative ``neighbours.key_dir`` starts from; default the folder of ``source``, else the
         current directory.
 
     Returns
@@ -452,8 +456,8 @@ def site_from_dict(data: Mapping[str, Any], *, source: str | os.PathLike[str] | 
     try:
         kwargs, _ = _read_section(data, "", SiteConfig)
         neighbours = kwargs.get("neighbours")
-        if neighbours is not None and not neighbours.key_file.is_absolute():
-            kwargs["neighbours"] = dataclasses.replace(neighbours, key_file=Path(base_dir) / neighbours.key_file)
+        if neighbours is not None and not neighbours.key_dir.is_absolute():
+            kwargs["neighbours"] = dataclasses.replace(neighbours, key_dir=Path(base_dir) / neighbours.key_dir)
         return _construct(SiteConfig, "", {**kwargs, "source": source_path})
     except ConfigError as exc:
         raise exc._in_file(source_path) from None
@@ -517,7 +521,7 @@ def neighbour_spec(site: SiteConfig, vehicle_id: int, team_ids: Sequence[int]) -
     if channel is None:
         raise ConfigError(f"{len(others) + 1} vehicles fly together: the site needs a neighbours section",
                           key_path="neighbours", file=site.source,
-                          allowed="transport, group/port and key_file of the signed neighbour channel")
+                          allowed="transport, group/port and key_dir of the signed neighbour channel")
     if channel.transport == "mcast":
         return f"mcast:{channel.group}:{channel.port},iface={own.companion}"
     return ",".join([f"peers:bind={own.companion}:{own.neighbour_port or channel.port}",
@@ -555,7 +559,8 @@ def _links(site: SiteConfig, vehicle_id: int, team_ids: Sequence[int]) -> dict[s
     spec = neighbour_spec(site, vehicle_id, team_ids)
     return {"px4": vehicle.px4, "mocap": mocap_source_spec(site, vehicle_id), "mocap_body": vehicle.body,
             "neighbours": spec,
-            "key_file": site.neighbours.key_file if spec is not None and site.neighbours is not None else None,
+            "key_file": keyring_file(site.neighbours.key_dir, vehicle_id)
+            if spec is not None and site.neighbours is not None else None,
             "start": site.ground.start if spec is not None else "auto"}
 
 

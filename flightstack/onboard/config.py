@@ -47,7 +47,7 @@ class OnboardConfig:
     neighbours : str or None
         Neighbour channel (``mcast:GROUP:PORT`` or ``peers:...``); ``None`` for a one-vehicle mission.
     key_file : Path or None
-        Shared 32-byte signing key of the neighbour channel (required with ``neighbours``).
+        This vehicle's keyring (:func:`flightstack.comms.keys.load_keyring`; required with ``neighbours``).
     out_dir : Path
         Run folder.
     setpoint_mode : str
@@ -130,8 +130,8 @@ class OnboardConfig:
             raise ConfigError("unknown action", key_path="mocap_lost_action", value=self.mocap_lost_action,
                               allowed="land or hold")
         if self.neighbours is not None and self.key_file is None:
-            raise ConfigError("the neighbour channel is signed: a key file is needed", key_path="key_file",
-                              allowed="a file with the team's 32-byte key")
+            raise ConfigError("the neighbour channel is signed: the vehicle's keyring is needed", key_path="key_file",
+                              allowed="the vehicle's file of `flightstack keys make`")
         if self.start not in START_MODES:
             raise ConfigError("unknown start mode", key_path="start", value=self.start,
                               allowed=" or ".join(START_MODES))

@@ -53,6 +53,7 @@ from flightstack.bridge.setpoints import (
     setpoint_thrusts,
     vision_odometry_message,
 )
+from flightstack.comms.keys import load_keyring
 from flightstack.comms.mavlink import (
     MavlinkCodec,
     MavlinkError,
@@ -62,7 +63,7 @@ from flightstack.comms.mavlink import (
 )
 from flightstack.comms.neighbour_table import NeighbourStatus, NeighbourTable
 from flightstack.comms.neighbour_wire import NeighbourState, Phase
-from flightstack.comms.neighbours import NeighbourChannel, NeighbourChannelConfig, load_signing_key
+from flightstack.comms.neighbours import NeighbourChannel, NeighbourChannelConfig
 from flightstack.comms.team_start import StartListener
 from flightstack.config import vehicle_name
 from flightstack.control.nmpc import ControlOutput, EcbfNmpc, Other
@@ -164,6 +165,7 @@ class Onboard:
         codec = MavlinkCodec(system_id, mav.MAV_COMP_ID_ONBOARD_COMPUTER)
         # In lockstep the records carry the loop's clock, like its table; in real time the wall clock.
         self._now_s = time.time()  # the loop's clock at its last tick
+        self._team_now_s = self._now_s  # the team clock (the neighbour channel's) at the last tick
         clock_us = (lambda: round(self._now_s * 1e6)) if config.lockstep else None
         link = MavlinkLink(config.px4, codec, tlog=TlogWriter(self.out_dir / "px4.tlog", clock_us=clock_us))
         self.px4 = Px4Link(link, target_system=system_id, on_imu=self._on_imu)
@@ -176,9 +178,9 @@ class Onboard:
         self.table: NeighbourTable | None = None
         if config.neighbours is not None:
             assert config.key_file is not None
-            key = load_signing_key(config.key_file)
+            keyring = load_keyring(config.key_file)
             channel_cfg = NeighbourChannelConfig.parse(config.neighbours, own_id=self.entry.id)
-            self.channel = NeighbourChannel(channel_cfg, own_id=self.entry.id, key=key,
+            self.channel = NeighbourChannel(channel_cfg, own_id=self.entry.id, keyring=keyring,
                                             tlog=TlogWriter(self.out_dir / "neighbours.tlog"))
             self._opened.append(self.channel)
             self.table = NeighbourTable(own_id=self.entry.id, v_max_m_s=self.ctrl_cfg.v_max_m_s,
@@ -346,6 +348,7 @@ class Onboard:
 
     def _tick(self, now: float, loop_dt_ms: float) -> None:
         self._now_s = now
+        self._team_now_s = self.faults.team_clock(now) if self.faults is not None else now
         cpu = self.cpu_by_part
         cpu.start()
         self.px4.poll(now)  # the autopilot's messages (IMU to the estimator), then keep the link alive
@@ -353,7 +356,7 @@ class Onboard:
         cpu.mark("autopilot")
         self._read_mocap(now)
         cpu.mark("mocap")
-        self._read_neighbours(now)
+        self._read_neighbours(self._team_now_s)
         cpu.mark("neighbours")
         est = self.estimator.estimate(now)
         if self.faults is not None:
@@ -389,7 +392,7 @@ class Onboard:
         self.latency_ms.add(latency_ms)
         if out is not None:
             self.solve_ms.add(out.solve_ms)
-        self._broadcast(now, est)
+        self._broadcast(self._team_now_s, est)
         cpu.mark("broadcast")
         self._log_row(now, est, ref_pos, ref_vel, out, rates, collective, motors, loop_dt_ms, latency_ms)
         cpu.mark("log")
@@ -414,7 +417,7 @@ class Onboard:
     def _others(self, now: float) -> list[Other]:
         since_start = self.phases.mission_time(now)
         t_mission = 0.0 if since_start is None else max(0.0, since_start)
-        others = list(self.table.others(now)) if self.table is not None else []
+        others = list(self.table.others(self._team_now_s)) if self.table is not None else []
         others.extend(Other(pos_enu_m=np.asarray(obstacle.position_at(t_mission), dtype=float),
                             vel_enu_m_s=np.asarray(obstacle.velocity_at(t_mission), dtype=float),
                             radius_m=float(obstacle.radius_m), is_quadrotor=False, ident=obstacle.name)
@@ -473,7 +476,7 @@ class Onboard:
     def _log_row(self, now: float, est: Estimate, ref_pos: Array, ref_vel: Array, out: ControlOutput | None,
                  rates: Array, collective: float, motors: Array, loop_dt_ms: float, latency_ms: float) -> None:
         t_mission = self.phases.mission_time(now)
-        statuses = self.table.statuses(now) if self.table is not None else []
+        statuses = self.table.statuses(self._team_now_s) if self.table is not None else []
         silent = statuses.count(NeighbourStatus.SILENT)
         hazards = statuses.count(NeighbourStatus.HAZARD)
         nan4 = (math.nan,) * 4
@@ -536,6 +539,8 @@ class Onboard:
             "link": {"rx_bytes": self.px4.link.rx_bytes, "tx_packets": self.px4.link.tx_packets},
             "estimator_counters": dict(getattr(self.estimator, "counters", {})),
             "neighbour_counters": dict(self.channel.counters) if self.channel is not None else {},
+            "neighbour_clock_lead_ms": {str(vid): round(lead_s * 1e3, 3) for vid, lead_s
+                                        in sorted(self.channel.clock_lead_s.items())} if self.channel else {},
             "start": self.config.start,
             "start_counters": dict(self.starts.counters) if hasattr(self, "starts") else {},
             "neighbours": [r.as_row() for r in self.table.report(getattr(self, "_now_s", time.time()))]

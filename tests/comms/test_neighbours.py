@@ -1,5 +1,6 @@
-"""Neighbour state sharing: key files, transport strings, the wire format, the channel over real UDP sockets
-(unicast peers and loopback multicast) including hostile traffic, and the neighbour table's extrapolation law."""
+"""Neighbour state sharing: keyrings, transport strings, the wire format, the channel over real UDP sockets
+(unicast peers and loopback multicast) including hostile traffic and team members speaking as others, and the
+neighbour table's extrapolation law."""
 
 import logging
 import math
@@ -11,16 +12,25 @@ import time
 
 import numpy as np
 import pytest
+from team_keys import CONSOLE, KEY, TEAM, ring, sealed
 
 from flightstack import frames
+from flightstack.comms.keys import Keyring, keyring_file, load_keyring, make_team, write_keyring
 from flightstack.comms.mavlink import MavlinkCodec, TlogWriter, mav, read_tlog
 from flightstack.comms.neighbour_table import NeighbourStatus, NeighbourTable
-from flightstack.comms.neighbour_wire import COMPONENT_ID, NeighbourState, Phase, decode_states, encode_state
-from flightstack.comms.neighbours import NeighbourChannel, NeighbourChannelConfig, load_signing_key
+from flightstack.comms.neighbour_wire import (
+    COMPONENT_ID,
+    PAIR_TAGS_PAYLOAD_TYPE,
+    NeighbourState,
+    Phase,
+    decode_states,
+    encode_state,
+    seal,
+)
+from flightstack.comms.neighbours import NeighbourChannel, NeighbourChannelConfig
 from flightstack.comms.signing import SigningCodec, split_packets
 from flightstack.config import ConfigError
 
-KEY = bytes(range(1, 33))
 OTHER_KEY = bytes(range(101, 133))
 T0 = 1_800_000_000.0
 
@@ -55,7 +65,7 @@ def _receive(chan, datagrams, now_s=None, timeout_s=5.0):
 @pytest.fixture
 def receiver():
     """Vehicle 0's channel on an ephemeral port of 127.0.0.1, sending nowhere."""
-    chan = NeighbourChannel(NeighbourChannelConfig.parse("peers:127.0.0.1:9,bind=127.0.0.1:0", 0), 0, KEY)
+    chan = NeighbourChannel(NeighbourChannelConfig.parse("peers:127.0.0.1:9,bind=127.0.0.1:0", 0), 0, ring(0))
     yield chan
     chan.close()
 
@@ -68,42 +78,54 @@ def attacker():
 
 
 # --------------------------------------------------------------------------------------------------------------------
-# Key file
+# Keyrings
 
 
-@pytest.mark.parametrize("content", [KEY.hex().encode(), KEY.hex().upper().encode() + b"\n", b"  " + KEY.hex().encode()
-                                     + b"\r\n", KEY])
-def test_load_signing_key_hex_or_raw(tmp_path, content):
-    path = tmp_path / "team.key"
-    path.write_bytes(content)
-    os.chmod(path, 0o600)
-    assert load_signing_key(path) == KEY
+def test_a_team_shares_one_link_key_and_one_pair_key_per_pair_only():
+    team = make_team([0, 1, 2])
+    assert sorted(team) == [1, 2, 3, CONSOLE]
+    assert len({r.link_key for r in team.values()}) == 1
+    assert team[1].pair_keys[2] == team[2].pair_keys[1] and team[1].pair_keys[CONSOLE] == team[CONSOLE].pair_keys[1]
+    pair_keys = [key for r in team.values() for key in r.pair_keys.values()]
+    assert len(set(pair_keys)) == 6 and len(pair_keys) == 12  # 4 members: 6 pairs, each key held twice
+    assert team[3].peers == (1, 2, CONSOLE) and 3 not in team[3].pair_keys
 
 
-@pytest.mark.parametrize(("content", "expected"), [
-    (KEY.hex()[:-2].encode(), "62 hexadecimal digits"),
-    (KEY[:16].hex().encode(), "32 hexadecimal digits"),  # a 16-byte hex key is not mistaken for 32 raw bytes
-    (b"not a key at all", "16 bytes"),
-    (bytes(33), "33 bytes"),
-    (b"00" * 32, "all-zero"),
-])
-def test_load_signing_key_rejects_bad_files(tmp_path, content, expected):
-    path = tmp_path / "team.key"
-    path.write_bytes(content)
-    with pytest.raises(ConfigError, match=expected) as info:
-        load_signing_key(path)
-    assert str(path) in str(info.value) and "\n" not in str(info.value)
-
-
-def test_load_signing_key_missing_file_and_readable_file_warning(tmp_path, caplog):
-    with pytest.raises(ConfigError, match="cannot read the signing key"):
-        load_signing_key(tmp_path / "missing.key")
-    path = tmp_path / "team.key"
-    path.write_text(KEY.hex())
+def test_keyring_files_round_trip_with_mode_600_and_warn_when_readable(tmp_path, caplog):
+    team = make_team([0, 1])
+    path = keyring_file(tmp_path, 1)
+    write_keyring(path, team[2])
+    assert path.name == "v1.keys" and keyring_file(tmp_path, None).name == "console.keys"
+    assert (path.stat().st_mode & 0o777) == 0o600
+    assert load_keyring(path) == team[2]
     os.chmod(path, 0o644)
     with caplog.at_level(logging.WARNING):
-        assert load_signing_key(path) == KEY
+        load_keyring(path)
     assert "read by other users" in caplog.text
+
+
+@pytest.mark.parametrize(("change", "expected"), [
+    (lambda d: "not json", "not a flightstack keyring"),
+    (lambda d: {**d, "format": "flightstack-keyring/0"}, "not a flightstack keyring"),
+    (lambda d: {**d, "extra": 1}, "extra: unknown key"),
+    (lambda d: {**d, "link_key": d["link_key"][:-2]}, "link_key: not a key"),
+    (lambda d: {**d, "system_id": 0}, "system_id: not a MAVLink system id"),
+    (lambda d: {**d, "pair_keys": {"2": "00" * 32}}, "pair_keys.2: not a key"),
+    (lambda d: {**d, "pair_keys": {"x": d["link_key"]}}, "pair_keys: not a table"),
+    (lambda d: {**d, "pair_keys": {"1": d["link_key"]}}, "no pair key with itself"),
+])
+def test_bad_keyring_files_name_file_and_key(tmp_path, change, expected):
+    import json
+
+    path = tmp_path / "v0.keys"
+    write_keyring(path, make_team([0, 1])[1])
+    data = change(json.loads(path.read_text()))
+    path.write_text(data if isinstance(data, str) else json.dumps(data))
+    with pytest.raises(ConfigError, match=expected) as info:
+        load_keyring(path)
+    assert str(path) in str(info.value) and "\n" not in str(info.value)
+    with pytest.raises(ConfigError, match="cannot read the keyring"):
+        load_keyring(tmp_path / "missing.keys")
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -157,11 +179,17 @@ def test_phase_codes_round_trip_and_unknown_codes():
     assert Phase("landing") is Phase.LANDING and Phase.MISSION == "mission"
 
 
-def test_wire_format_is_signed_standard_odometry_and_debug_vect():
+def test_wire_format_is_signed_standard_odometry_debug_vect_and_tunnel_of_tags():
     q_enu_flu = frames.quat_from_euler(0.1, -0.2, 0.7)
     state = _state(vehicle_id=4, t_s=T0 + 0.123456, q_enu_flu_wxyz=q_enu_flu, pos_std_m=0.02, phase="hold")
-    datagram = encode_state(SigningCodec(5, COMPONENT_ID, KEY), state, now_s=T0)
-    odometry, companion = MavlinkCodec(1, 1).decode(datagram).messages  # a plain tool reads it without the key
+    team = make_team([0, 4])  # vehicle 4 (system id 5) with vehicle 0 and the console
+    codec = SigningCodec(5, COMPONENT_ID, team[5].link_key)
+    datagram = seal(codec, team[5], encode_state(codec, state, now_s=T0), T0)
+    odometry, companion, tunnel = MavlinkCodec(1, 1).decode(datagram).messages  # a plain tool reads it
+    assert tunnel.get_type() == "TUNNEL" and tunnel.payload_type == PAIR_TAGS_PAYLOAD_TYPE
+    assert tunnel.payload_length == 18 and (tunnel.payload[0], tunnel.payload[9]) == (1, CONSOLE)
+    for msg in (odometry, companion, tunnel):
+        assert (msg.get_srcSystem(), msg.get_srcComponent()) == (5, mav.MAV_COMP_ID_ONBOARD_COMPUTER)
     for msg in (odometry, companion):
         assert (msg.get_srcSystem(), msg.get_srcComponent()) == (5, mav.MAV_COMP_ID_ONBOARD_COMPUTER)
         assert msg.get_header().incompat_flags & mav.MAVLINK_IFLAG_SIGNED
@@ -214,8 +242,8 @@ def test_state_rejects_impossible_values(changes):
 def test_peers_channels_exchange_states_and_write_tlogs(tmp_path):
     team = f"peers:127.0.0.1:{_free_port()},127.0.0.1:{_free_port()}"
     tlog = TlogWriter(tmp_path / "v0.tlog")
-    with NeighbourChannel(NeighbourChannelConfig.parse(team, 0), 0, KEY, tlog=tlog) as v0, \
-            NeighbourChannel(NeighbourChannelConfig.parse(team, 1), 1, KEY) as v1:
+    with NeighbourChannel(NeighbourChannelConfig.parse(team, 0), 0, ring(0), tlog=tlog) as v0, \
+            NeighbourChannel(NeighbourChannelConfig.parse(team, 1), 1, ring(1)) as v1:
         assert v0.send(_state(vehicle_id=0, t_s=time.time(), phase="takeoff"))
         (got,) = _receive(v1, 1)
         assert got.vehicle_id == 0 and got.phase is Phase.TAKEOFF
@@ -227,20 +255,26 @@ def test_peers_channels_exchange_states_and_write_tlogs(tmp_path):
             v0.send(_state(vehicle_id=1))
     tlog.close()
     kinds = [(msg.get_type(), msg.get_srcSystem()) for _, msg in read_tlog(tmp_path / "v0.tlog")]
-    assert kinds == [("ODOMETRY", 1), ("DEBUG_VECT", 1), ("ODOMETRY", 2), ("DEBUG_VECT", 2)]
-    assert (v0.counters["tx"], v0.counters["accepted"], v1.counters["states"]) == (1, 2, 1)
+    assert kinds == [(kind, sysid) for sysid in (1, 2) for kind in ("ODOMETRY", "DEBUG_VECT", "TUNNEL", "TUNNEL",
+                                                                       "TUNNEL")]  # 40 others: 3 TUNNELs of tags
+    assert (v0.counters["tx"], v0.counters["authenticated"], v1.counters["states"]) == (1, 1, 1)
+
+
+def test_a_channel_refuses_another_members_keyring():
+    with pytest.raises(ConfigError, match="the keyring is another member's"):
+        NeighbourChannel(NeighbourChannelConfig.parse("peers:127.0.0.1:9,bind=127.0.0.1:0", 0), 0, ring(1))
 
 
 def test_multicast_loopback_every_vehicle_hears_the_others_not_itself():
     spec = f"mcast:239.255.145.51:{_free_port()},iface=127.0.0.1"
-    chans = [NeighbourChannel(NeighbourChannelConfig.parse(spec, i), i, KEY) for i in range(3)]
+    chans = [NeighbourChannel(NeighbourChannelConfig.parse(spec, i), i, ring(i)) for i in range(3)]
     try:
         for i, chan in enumerate(chans):
             chan.send(_state(vehicle_id=i, t_s=time.time(), pos=(float(i), 0.0, 1.0)))
         for i, chan in enumerate(chans):
             states = _receive(chan, 3)  # its own datagram comes back too (loopback)
             assert sorted(s.vehicle_id for s in states) == [j for j in range(3) if j != i]
-            assert chan.counters["own"] == 2 and chan.counters["accepted"] == 4
+            assert chan.counters["own"] == 5 and chan.counters["authenticated"] == 2
     finally:
         for chan in chans:
             chan.close()
@@ -256,45 +290,45 @@ def test_unsigned_wrong_key_and_own_packets_are_dropped(receiver, attacker):
     unsigned = MavlinkCodec(2, COMPONENT_ID)
     plain = unsigned.encode(unsigned.mav.debug_vect_encode(b"FS_NBR", 1, 0.2, 2.0, 0.0))
     forged = encode_state(SigningCodec(2, COMPONENT_ID, OTHER_KEY), _state(t_s=now), now)
-    own = encode_state(SigningCodec(1, COMPONENT_ID, KEY), _state(vehicle_id=0, t_s=now), now)
+    own = sealed(SigningCodec(1, COMPONENT_ID, KEY), _state(vehicle_id=0, t_s=now), now)
     _send(attacker, receiver, plain, forged, own)
     assert _receive(receiver, 3) == []
     c = receiver.counters
-    assert (c["unsigned"], c["bad_signature"], c["own"], c["accepted"]) == (1, 2, 2, 0)
+    assert (c["unsigned"], c["bad_signature"], c["own"], c["accepted"]) == (1, 2, 5, 0)
     assert receiver.verifier.stream_count == 0
 
 
 def test_exact_replay_and_reordered_datagrams_are_dropped(receiver, attacker):
     now = time.time()
     codec = SigningCodec(2, COMPONENT_ID, KEY)
-    older = encode_state(codec, _state(t_s=now), now)
-    newer = encode_state(codec, _state(t_s=now + 0.01), now + 0.01)
+    older = sealed(codec, _state(t_s=now), now)
+    newer = sealed(codec, _state(t_s=now + 0.01), now + 0.01)
     _send(attacker, receiver, newer, newer, older)
     states = _receive(receiver, 3, now_s=now + 0.02)
     assert [s.t_s for s in states] == [pytest.approx(now + 0.01, abs=1e-6)]
-    assert receiver.counters["replayed"] == 4 and receiver.counters["accepted"] == 2
+    assert receiver.counters["replayed"] == 10 and receiver.counters["authenticated"] == 1
 
 
 def test_forged_far_future_datagram_does_not_lock_out_the_real_sender(receiver, attacker):
     now = time.time()
     real = SigningCodec(2, COMPONENT_ID, KEY)
     forged = encode_state(SigningCodec(2, COMPONENT_ID, OTHER_KEY), _state(t_s=now), now + 86400.0)
-    _send(attacker, receiver, encode_state(real, _state(t_s=now), now), forged,
-          encode_state(real, _state(t_s=now + 0.02), now + 0.02))
+    _send(attacker, receiver, sealed(real, _state(t_s=now), now), forged,
+          sealed(real, _state(t_s=now + 0.02), now + 0.02))
     states = _receive(receiver, 3, now_s=now + 0.03)
     assert len(states) == 2 and receiver.counters["bad_signature"] == 2
 
 
 def test_future_signing_timestamp_and_future_state_time_rejected(receiver, attacker):
-    """Signed beyond the clock-offset bound (0.1 s), a state stamped ahead of its own packet, and a state within the
+    """Signed beyond the clock-offset bound (0.05 s), a state stamped ahead of its own packet, and a state within the
     skew of its packet but beyond the bound: all dropped, each under its own counter."""
     now = time.time()
-    signed_ahead = encode_state(SigningCodec(2, COMPONENT_ID, KEY), _state(t_s=now), now + 0.2)
-    state_ahead = encode_state(SigningCodec(3, COMPONENT_ID, KEY), _state(vehicle_id=2, t_s=now + 4.9), now)
-    edge = encode_state(SigningCodec(4, COMPONENT_ID, KEY), _state(vehicle_id=3, t_s=now + 0.18), now + 0.09)
+    signed_ahead = sealed(SigningCodec(2, COMPONENT_ID, KEY), _state(t_s=now), now + 0.2)
+    state_ahead = sealed(SigningCodec(3, COMPONENT_ID, KEY), _state(vehicle_id=2, t_s=now + 4.9), now)
+    edge = sealed(SigningCodec(4, COMPONENT_ID, KEY), _state(vehicle_id=3, t_s=now + 0.09), now + 0.04)
     _send(attacker, receiver, signed_ahead, state_ahead, edge)
     assert _receive(receiver, 3, now_s=now) == []
-    assert receiver.counters["future"] == 2 and receiver.counters["state_time_mismatch"] == 1
+    assert receiver.counters["future"] == 5 and receiver.counters["state_time_mismatch"] == 1
     assert receiver.counters["future_state"] == 1
 
 
@@ -302,9 +336,9 @@ def test_a_state_stamped_ahead_of_its_packet_cannot_shadow_the_senders_genuine_u
     """A key holder signs a state of vehicle 1 at the right time but stamps the state 4.9 s ahead: dropped, and the
     real sender's next updates are taken."""
     now = time.time()
-    forged = encode_state(SigningCodec(2, COMPONENT_ID, KEY), _state(vehicle_id=1, t_s=now + 4.9), now)
+    forged = sealed(SigningCodec(2, COMPONENT_ID, KEY), _state(vehicle_id=1, t_s=now + 4.9), now)
     real = SigningCodec(2, COMPONENT_ID, KEY, link_id=1)
-    genuine = [encode_state(real, _state(vehicle_id=1, t_s=now + 0.01 * k), now + 0.01 * k) for k in (1, 2)]
+    genuine = [sealed(real, _state(vehicle_id=1, t_s=now + 0.01 * k), now + 0.01 * k) for k in (1, 2)]
     _send(attacker, receiver, forged, *genuine)
     states = _receive(receiver, 3, now_s=now + 0.03)
     assert [s.t_s for s in states] == pytest.approx([now + 0.01, now + 0.02], abs=1e-6)
@@ -313,13 +347,13 @@ def test_a_state_stamped_ahead_of_its_packet_cannot_shadow_the_senders_genuine_u
 
 def test_odometry_without_companion_uses_the_default_radius(attacker):
     cfg = NeighbourChannelConfig.parse("peers:127.0.0.1:9,bind=127.0.0.1:0", 0, default_radius_m=0.35)
-    with NeighbourChannel(cfg, 0, KEY) as chan:
+    with NeighbourChannel(cfg, 0, ring(0)) as chan:
         now = time.time()
         codec = SigningCodec(2, COMPONENT_ID, KEY)
-        odometry_only = split_packets(encode_state(codec, _state(t_s=now), now))[0][0]
-        wrong_frame = codec.encode(codec.mav.odometry_encode(
+        odometry_only = seal(codec, ring(1), split_packets(encode_state(codec, _state(t_s=now), now))[0][0], now)
+        wrong_frame = seal(codec, ring(1), codec.encode(codec.mav.odometry_encode(
             round(now * 1e6), mav.MAV_FRAME_BODY_FRD, mav.MAV_FRAME_LOCAL_NED, 0, 0, 0, [1, 0, 0, 0], 0, 0, 0,
-            0, 0, 0, [math.nan] * 21, [math.nan] * 21), now)
+            0, 0, 0, [math.nan] * 21, [math.nan] * 21), now), now)
         _send(attacker, chan, odometry_only, wrong_frame)
         (state,) = _receive(chan, 2)
         assert state.radius_m == pytest.approx(0.35) and state.phase is Phase.UNKNOWN
@@ -330,7 +364,7 @@ def test_garbage_truncated_oversized_and_empty_datagrams_are_counted(receiver, a
     rng = random.Random(7)
     now = time.time()
     codec = SigningCodec(2, COMPONENT_ID, KEY)
-    good = [encode_state(codec, _state(t_s=now + 0.01 * i), now) for i in range(4)]
+    good = [sealed(codec, _state(t_s=now + 0.01 * i), now) for i in range(4)]
     plain = MavlinkCodec(2, COMPONENT_ID)
     v1 = bytes(plain.mav.heartbeat_encode(6, 8, 0, 0, 0).pack(plain.mav, force_mavlink1=True))
     junk = [bytes(rng.randrange(256) for _ in range(rng.randrange(1, 300))) for _ in range(50)]
@@ -340,32 +374,76 @@ def test_garbage_truncated_oversized_and_empty_datagrams_are_counted(receiver, a
     assert _receive(receiver, len(hostile), now_s=now) == []
     c = receiver.counters
     assert c["oversized"] == 2 and c["malformed"] >= 3 and c["unsigned"] >= 1 and c["accepted"] == 0
-    # Authentic packets in a damaged datagram still count (each is signed); the damage is counted too.
+    # Bytes after the tags are not covered by them: a datagram with a few there, or cut in its last TUNNEL (our tag
+    # is in the first), still counts; the damage is counted too.
     _send(attacker, receiver, good[1][:-1], good[2] + b"\x00\x01")
     short, padded = _receive(receiver, 2, now_s=now)
-    assert short.radius_m == pytest.approx(0.2) and c["no_companion"] == 1 and c["malformed"] >= 5
-    assert padded.t_s > short.t_s
+    assert c["malformed"] >= 5 and padded.t_s > short.t_s
     _send(attacker, receiver, good[3])
     assert len(_receive(receiver, 1, now_s=now)) == 1
 
 
-def test_flood_of_signed_fake_ids_keeps_stream_and_neighbour_tables_bounded(receiver, attacker):
+def test_flood_of_signed_fake_ids_from_a_key_holder_changes_no_table(receiver, attacker):
+    """5000 streams signed with the team's key, untagged or tagged with a pair key of the wrong member: nothing
+    enters the stream table or the neighbour table."""
     now = time.time()
     table = NeighbourTable(own_id=0, v_max_m_s=1.5, max_neighbours=64)
-    total = 0
-    for link_id in range(20):  # 20 links x 250 system ids = 5000 fake streams, 2 packets each
+    insider = Keyring(99, CONSOLE, KEY, {1: ring(2).pair_keys[1]})  # vehicle 2's pair key with us, as system 99
+    for link_id in range(20):  # 20 links x 250 system ids = 5000 fake streams
         batch = []
         for sysid in range(2, 252):
             codec = SigningCodec(sysid, COMPONENT_ID, KEY, link_id=link_id)
-            batch.append(encode_state(codec, _state(vehicle_id=sysid - 1, t_s=now), now + 1e-3 * link_id))
+            data = encode_state(codec, _state(vehicle_id=sysid - 1, t_s=now), now + 1e-3 * link_id)
+            lying = Keyring(sysid, CONSOLE, KEY, {1: insider.pair_keys[1]}) if sysid != 3 else None
+            batch.append(data if lying is None else seal(codec, lying, data, now + 1e-3 * link_id))
         for start in range(0, len(batch), 50):
             _send(attacker, receiver, *batch[start:start + 50])
             for state in _receive(receiver, len(batch[start:start + 50]), now_s=now + 1.0):
                 table.update(state, now + 1.0)
-                total += 1
-    assert receiver.counters["accepted"] == 10_000 and total == 5000
-    assert receiver.verifier.stream_count == 256
-    assert len(table) == 64 and table.counters["full"] == 5000 - 64 - 19 * 64
+    c = receiver.counters
+    assert c["accepted"] == 20 * (249 * 3 + 2) and c["authenticated"] == 0
+    assert c["bad_tag"] == 20 * 39 and c["unknown_sender"] == 20 * 210 and c["untagged"] == 20
+    assert receiver.verifier.stream_count == 0 and len(table) == 0
+
+
+def test_a_member_cannot_speak_as_another_member(receiver, attacker):
+    """Vehicle 2 holds the team's signing key and its own pair keys: states it sends as vehicle 1, signed at the
+    right time, fail the pair tag; vehicle 1's own states pass, and so do vehicle 2's as itself."""
+    now = time.time()
+    as_v1 = SigningCodec(2, COMPONENT_ID, KEY, link_id=9)
+    forged = seal(as_v1, Keyring(2, CONSOLE, KEY, {1: ring(2).pair_keys[1]}),
+                  encode_state(as_v1, _state(vehicle_id=1, t_s=now, pos=(9.0, 9.0, 1.0)), now), now)
+    genuine = sealed(SigningCodec(2, COMPONENT_ID, KEY), _state(vehicle_id=1, t_s=now + 0.01), now + 0.01)
+    itself = sealed(SigningCodec(3, COMPONENT_ID, KEY), _state(vehicle_id=2, t_s=now + 0.01), now + 0.01)
+    _send(attacker, receiver, forged, genuine, itself)
+    states = _receive(receiver, 3, now_s=now + 0.02)
+    assert [(s.vehicle_id, s.pos_enu_m[0]) for s in states] == [(1, pytest.approx(1.0)), (2, pytest.approx(1.0))]
+    assert receiver.counters["bad_tag"] == 1 and receiver.counters["authenticated"] == 2
+    assert receiver.verifier.stream_timestamp(9, 2, COMPONENT_ID) is None  # the forger's stream was never stored
+
+
+def test_commands_are_taken_from_the_console_only(receiver, attacker):
+    now = time.time()
+    packets = []
+    for sysid, compid in ((CONSOLE, mav.MAV_COMP_ID_MISSIONPLANNER), (3, COMPONENT_ID)):
+        codec = SigningCodec(sysid, compid, KEY)
+        start = codec.mav.command_long_encode(0, 0, mav.MAV_CMD_MISSION_START, 0, 0, 0, 0, 0, 1, 2, 3)
+        packets.append(seal(codec, TEAM[sysid], codec.encode(start, now), now))
+    _send(attacker, receiver, *packets)
+    _receive(receiver, 2, now_s=now)
+    assert [msg.get_srcSystem() for msg, _ in receiver.take_commands()] == [CONSOLE]
+    assert receiver.counters["command_not_from_console"] == 1
+
+
+def test_packets_outside_the_tags_cover_fail_the_datagram(receiver, attacker):
+    """A key holder appends a signed state of its own after another member's tags: the whole datagram is dropped."""
+    now = time.time()
+    codec = SigningCodec(2, COMPONENT_ID, KEY)
+    genuine = sealed(codec, _state(t_s=now), now)
+    extra = encode_state(codec, _state(t_s=now, pos=(5.0, 5.0, 1.0)), now + 0.001)
+    _send(attacker, receiver, genuine + extra)
+    assert _receive(receiver, 1, now_s=now) == []
+    assert receiver.counters["untagged"] == 1 and receiver.verifier.stream_count == 0
 
 
 # --------------------------------------------------------------------------------------------------------------------

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from team_keys import TEAM, ring
 
 from flightstack.comms.mavlink import MavlinkCodec, TlogWriter, UdpEndpoint, decode_mocap_pose
 from flightstack.comms.neighbours import NeighbourChannel, NeighbourChannelConfig
@@ -361,12 +362,14 @@ def test_a_timed_impairment_switches_a_live_proxy_on_and_off(mission):
 
 
 @pytest.mark.parametrize("attack, rejected", [("wrong-key", ("bad_signature",)),
-                                              ("junk", ("unsigned", "oversized", "malformed"))])
+                                              ("junk", ("unsigned", "oversized", "malformed")),
+                                              ("insider", ("bad_tag",)),
+                                              ("time-forgery", ("future", "state_time_mismatch", "too_old"))])
 def test_attackers_reach_the_channel_and_are_rejected(mission, tmp_path, attack, rejected):
-    key = bytes(range(32))
-    channel = NeighbourChannel(NeighbourChannelConfig("peers", bind=(HOST, 0), peers=((HOST, 9),)), own_id=0, key=key)
+    channel = NeighbourChannel(NeighbourChannelConfig("peers", bind=(HOST, 0), peers=((HOST, 9),)), own_id=0,
+                               keyring=ring(0))
     ports = PortPlan(HOST, 24540, 24640, channel.address[1])
-    plan = FlyFaults(parse_faults([f"hostile:attack={attack},to=0,rate_hz=100"]), mission, ports)
+    plan = FlyFaults(parse_faults([f"hostile:attack={attack},to=0,rate_hz=100"]), mission, ports, TEAM)
     states = []
     try:
         plan.start()

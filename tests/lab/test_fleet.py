@@ -17,11 +17,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from team_keys import CONSOLE, KEY, ring
+from team_keys import TEAM as KEYRINGS
 
 from flightstack import frames
 from flightstack.bridge.px4 import CommandResult, Px4Link
+from flightstack.comms.keys import keyring_file, write_keyring
 from flightstack.comms.mavlink import PX4_MAIN_OFFBOARD, MavlinkCodec, MavlinkLink, UdpEndpoint, mav, nan_params
-from flightstack.comms.neighbour_wire import NeighbourState, Phase
+from flightstack.comms.neighbour_wire import NeighbourState, Phase, seal
 from flightstack.comms.neighbours import NeighbourChannel, NeighbourChannelConfig
 from flightstack.comms.signing import SigningCodec
 from flightstack.comms.team_start import STALE_AFTER_S, StartListener, decode_ack, decode_start, encode_start
@@ -40,8 +43,7 @@ HOVER_M = 1.0
 # Short climbs; no auto-disarm of the vehicle armed on the ground while the test looks at it.
 EMULATOR = EmulatorConfig(param_overrides={"MIS_TAKEOFF_ALT": HOVER_M, "COM_DISARM_PRFLT": -1.0})
 WAIT_S = 30.0
-KEY = bytes(range(32))
-OTHER_KEY = bytes(range(1, 33))
+OTHER_KEY = bytes(range(101, 133))
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -201,12 +203,12 @@ def test_hold_and_land_all_while_the_companions_keep_streaming(lab: _Lab) -> Non
 
 def test_neighbour_columns_phase_distance_and_margin() -> None:
     config = FleetConfig(vehicle_ids=(0, 1, 2), listen=(HOST, 0),
-                         neighbours=NeighbourChannelConfig(transport="peers", bind=(HOST, 0)), key=KEY,
-                         safety_distance_m=0.4)
+                         neighbours=NeighbourChannelConfig(transport="peers", bind=(HOST, 0)),
+                         keyring=KEYRINGS[CONSOLE], safety_distance_m=0.4)
     with Fleet(config) as fleet:
         assert fleet.channel is not None
         senders = [NeighbourChannel(NeighbourChannelConfig(transport="peers", bind=(HOST, 0),
-                                                           peers=(fleet.channel.address,), link_id=k), k, KEY)
+                                                           peers=(fleet.channel.address,), link_id=k), k, ring(k))
                    for k in range(2)]
         try:
             t0 = time.time()
@@ -231,29 +233,35 @@ def test_neighbour_columns_phase_distance_and_margin() -> None:
 
 
 def test_config_from_site_and_errors(tmp_path: Path) -> None:
-    (tmp_path / "team.key").write_text(KEY.hex() + "\n")
-    (tmp_path / "team.key").chmod(0o600)
+    (tmp_path / "keys").mkdir()
+    write_keyring(keyring_file(tmp_path / "keys", None), KEYRINGS[CONSOLE])
     data = {"name": "lab", "ground": {"address": "127.0.0.1"}, "mocap": {"kind": "relay"},
-            "neighbours": {"transport": "mcast", "key_file": "team.key"},
+            "neighbours": {"transport": "mcast", "key_dir": "keys"},
             "vehicles": [{"id": 0, "body": "a", "companion": "192.168.10.20", "px4": "udpout:127.0.0.1:14550"},
                          {"id": 2, "body": "b", "companion": "192.168.10.22", "px4": "/dev/ttyS1,921600"}]}
     config = FleetConfig.from_site(site_from_dict(data, base_dir=tmp_path), gcs_port=0)
-    assert config.vehicle_ids == (0, 2) and config.listen == ("127.0.0.1", 0) and config.key == KEY
+    assert config.vehicle_ids == (0, 2) and config.listen == ("127.0.0.1", 0)
+    assert config.keyring == KEYRINGS[CONSOLE] and config.gcs_system_id == CONSOLE
     assert config.remotes == {0: ("192.168.10.20", 14550), 2: ("192.168.10.22", 14550)}
     assert config.neighbours is not None and config.neighbours.iface == "127.0.0.1"
     assert config.start_to == (("239.255.145.51", 14700),)  # the team start goes to the multicast group
-    peers = site_from_dict({**data, "neighbours": {"transport": "peers", "key_file": "team.key"}}, base_dir=tmp_path)
+    peers = site_from_dict({**data, "neighbours": {"transport": "peers", "key_dir": "keys"}}, base_dir=tmp_path)
     assert FleetConfig.from_site(peers).neighbours is None
     assert FleetConfig.from_site(peers).start_to == (("192.168.10.20", 14700), ("192.168.10.22", 14700))
-    assert FleetConfig.from_site(peers).key == KEY
+    assert FleetConfig.from_site(peers).keyring == KEYRINGS[CONSOLE]
     with pytest.raises(ConfigError, match="team start is signed"):
         FleetConfig(vehicle_ids=(0,), start_to=(("239.255.145.51", 14700),))
     with pytest.raises(ConfigError, match="vehicle_ids"):
         FleetConfig(vehicle_ids=(1, 1))
     with pytest.raises(ConfigError, match="gcs_system_id"):
         FleetConfig(vehicle_ids=(249,))
-    with pytest.raises(ConfigError, match="key"):
+    with pytest.raises(ConfigError, match="keyring"):
         FleetConfig(vehicle_ids=(0,), neighbours=NeighbourChannelConfig(transport="peers", bind=(HOST, 0)))
+    with pytest.raises(ConfigError, match="not the console's"):
+        FleetConfig(vehicle_ids=(0,), keyring=ring(1))
+    (tmp_path / "keys" / "console.keys").unlink()
+    with pytest.raises(ConfigError, match="cannot read the keyring"):
+        FleetConfig.from_site(peers)
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -315,24 +323,27 @@ def test_team_start_wire_format_and_the_vehicle_rules() -> None:
 
 def test_team_start_is_authenticated_and_replays_are_dropped_on_the_receive_path() -> None:
     """The onboard receive path: the neighbour channel verifies, then hands the commands over."""
-    with NeighbourChannel(NeighbourChannelConfig(transport="peers", bind=(HOST, 0)), 0, KEY) as channel:
+    with NeighbourChannel(NeighbourChannelConfig(transport="peers", bind=(HOST, 0)), 0, ring(0)) as channel:
         sender = UdpEndpoint(HOST, 0)
         now = time.time()
-        console = SigningCodec(250, mav.MAV_COMP_ID_MISSIONPLANNER, KEY)
+        console = SigningCodec(CONSOLE, mav.MAV_COMP_ID_MISSIONPLANNER, KEY)
         start = encode_start(console, now + 1.0)
-        datagram = console.encode(start, now)
-        forged = SigningCodec(250, mav.MAV_COMP_ID_MISSIONPLANNER, OTHER_KEY).encode(start, now)
-        unsigned = MavlinkCodec(250, mav.MAV_COMP_ID_MISSIONPLANNER).encode(start)
-        stale = console.encode(encode_start(console, now - 1.0), now)
+        datagram = seal(console, KEYRINGS[CONSOLE], console.encode(start, now), now)
+        forged = SigningCodec(CONSOLE, mav.MAV_COMP_ID_MISSIONPLANNER, OTHER_KEY).encode(start, now)
+        unsigned = MavlinkCodec(CONSOLE, mav.MAV_COMP_ID_MISSIONPLANNER).encode(start)
+        untagged = console.encode(start, now)  # the team's key, but not the console's pair key
+        stale = seal(console, KEYRINGS[CONSOLE], console.encode(encode_start(console, now - 1.0), now), now)
         try:
-            for data in (datagram, datagram, forged, unsigned, stale):
+            for data in (datagram, datagram, forged, unsigned, untagged, stale):
                 sender.send(data, channel.address)
-            _until("five datagrams", lambda: channel.counters["rx"] == 5, lambda: channel.poll())
+            _until("six datagrams", lambda: channel.counters["rx"] == 6, lambda: channel.poll())
         finally:
             sender.close()
         commands = channel.take_commands()
         counters = channel.counters
-    assert (counters["replayed"], counters["bad_signature"], counters["unsigned"], counters["commands"]) == (1, 1, 1, 2)
+    assert (counters["bad_signature"], counters["unsigned"], counters["untagged"], counters["commands"]) == \
+        (1, 1, 1, 2)
+    assert counters["replayed"] == 4  # the start and its three TUNNELs of tags
     assert channel.take_commands() == []
     listener = StartListener(0)
     answers = [listener.handle(msg, now, Phase.READY) for msg, _ in commands]
@@ -348,7 +359,8 @@ class _Companion(threading.Thread):
     def __init__(self, vehicle_id: int, *, mode: str = "operator", ready_after_first_start_s: float = 0.0,
                  silent: bool = False) -> None:
         super().__init__(daemon=True)
-        self.channel = NeighbourChannel(NeighbourChannelConfig(transport="peers", bind=(HOST, 0)), vehicle_id, KEY)
+        self.channel = NeighbourChannel(NeighbourChannelConfig(transport="peers", bind=(HOST, 0)), vehicle_id,
+                                        ring(vehicle_id))
         self.listener = StartListener(vehicle_id, mode=mode)
         self.ready_after_s = ready_after_first_start_s
         self.silent = silent
@@ -383,7 +395,7 @@ def test_start_mission_over_peers_reaches_every_companion_and_reports_each() -> 
                   _Companion(3, silent=True)]
     for companion in companions:
         companion.start()
-    config = FleetConfig(vehicle_ids=(0, 1, 2, 3), listen=(HOST, 0), key=KEY,
+    config = FleetConfig(vehicle_ids=(0, 1, 2, 3), listen=(HOST, 0), keyring=KEYRINGS[CONSOLE],
                          start_to=tuple(c.channel.address for c in companions))
     try:
         with Fleet(config) as fleet:
@@ -429,7 +441,7 @@ def test_operator_start_settings_of_the_onboard_process_and_the_site(tmp_path: P
         with pytest.raises(ConfigError, match="start"):
             OnboardConfig(**bad)
     site = site_from_dict({"name": "lab", "ground": {"address": "10.0.0.2", "start": "operator"},
-                           "mocap": {"kind": "relay"}, "neighbours": {"transport": "mcast", "key_file": "/k"},
+                           "mocap": {"kind": "relay"}, "neighbours": {"transport": "mcast", "key_dir": "/k"},
                            "vehicles": [{"id": 0, "body": "a", "companion": "10.0.0.20", "px4": "udpin:0.0.0.0:1"},
                                         {"id": 1, "body": "b", "companion": "10.0.0.21", "px4": "udpin:0.0.0.0:1"}]})
     assert onboard_argv(site, 0, mission_path="m.yaml", team_ids=[0, 1])[-2:] == ["--start", "operator"]
@@ -494,11 +506,12 @@ def _operator_team(tmp_path: Path, n: int, *extra: str) -> Iterator[tuple[Fleet,
     mission_path = _team_mission(tmp_path / "team.yaml", n)
     mission = load_mission(mission_path)
     make_controller(mission.vehicles[0], mission)  # the compiled controller is cached before the processes load it
-    key_file = tmp_path / "team.key"
-    key_file.write_text(KEY.hex() + "\n")
-    key_file.chmod(0o600)
+    (tmp_path / "keys").mkdir()
+    for k in range(n):
+        write_keyring(keyring_file(tmp_path / "keys", k), ring(k))
     api, mocap, gcs, channel = _free_ports(n), _free_ports(n), free_udp_port(), free_udp_port()
-    config = FleetConfig(vehicle_ids=tuple(range(n)), listen=(HOST, gcs), key=KEY, start_to=((GROUP, channel),),
+    config = FleetConfig(vehicle_ids=tuple(range(n)), listen=(HOST, gcs), keyring=KEYRINGS[CONSOLE],
+                         start_to=((GROUP, channel),),
                          neighbours=NeighbourChannelConfig(transport="mcast", group=GROUP, port=channel, iface=HOST))
     onboard: list[subprocess.Popen[bytes]] = []
     emulator: list[subprocess.Popen[bytes]] = []
@@ -509,7 +522,8 @@ def _operator_team(tmp_path: Path, n: int, *extra: str) -> Iterator[tuple[Fleet,
                 onboard.append(_popen(["onboard", "--mission", str(mission_path), "--vehicle", str(k),
                                        "--px4", f"udpin:{HOST}:{api + k}", "--mocap", f"udp:{HOST}:{mocap + k}",
                                        "--neighbours", f"mcast:{GROUP}:{channel},iface={HOST}",
-                                       "--key-file", str(key_file), "--start", "operator", "--out", str(folder),
+                                       "--key-file", str(keyring_file(tmp_path / "keys", k)), "--start", "operator",
+                                       "--out", str(folder),
                                        "--time-limit", "150", *extra], folder))
             # the emulator starts once the onboard processes have loaded (as flightstack fly does it)
             _until("the onboard processes loaded", lambda: all(

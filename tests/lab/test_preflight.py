@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import select
 import threading
 import time
@@ -20,6 +19,7 @@ import pytest
 
 from flightstack import frames
 from flightstack.cli import main
+from flightstack.comms.keys import Keyring, keyring_file, make_team, write_keyring
 from flightstack.comms.mavlink import (
     MOCAP_COMPONENT_ID,
     MOCAP_SYSTEM_ID,
@@ -37,8 +37,11 @@ from flightstack.lab.preflight import CHECKS, PreflightReport, cpu_check, cpu_he
 from flightstack.lab.site import SiteConfig, neighbour_spec, site_from_dict
 
 MISSIONS = Path(__file__).resolve().parents[2] / "missions"
-KEY = bytes(range(1, 33))
-OTHER_KEY = bytes(range(2, 34))
+TEAM = make_team([0, 1])
+#: Vehicle 1's keyring of another team (another signing key), and one of this team's signing key but not its pair
+#: keys (a keyring made for another team by someone who had this team's signing key).
+OTHER_TEAM = make_team([0, 1])[2]
+FOREIGN_PAIRS = Keyring(2, TEAM[2].console_system_id, TEAM[2].link_key, make_team([0, 1])[2].pair_keys)
 WINDOW_S = 1.5
 MOCAP_LATENCY_S = 0.005
 #: The setup a mocap lab needs and the emulator's defaults lack: land when offboard setpoints stop.
@@ -52,9 +55,12 @@ def mission() -> MissionConfig:
 
 @pytest.fixture()
 def key_file(tmp_path: Path) -> Path:
-    path = tmp_path / "team.key"
-    path.write_text(KEY.hex() + "\n")
-    os.chmod(path, 0o600)
+    """The site's key folder: both vehicles' keyrings and the console's."""
+    path = tmp_path / "keys"
+    path.mkdir()
+    for keyring in TEAM.values():
+        vehicle = None if keyring.system_id == keyring.console_system_id else keyring.system_id - 1
+        write_keyring(keyring_file(path, vehicle), keyring)
     return path
 
 
@@ -105,10 +111,10 @@ class MocapForwarder:
 class FakeNeighbour:
     """Vehicle 1's companion on the neighbour channel: broadcasts its signed state at 20 Hz."""
 
-    def __init__(self, site: SiteConfig, key: bytes) -> None:
+    def __init__(self, site: SiteConfig, keyring: Keyring) -> None:
         spec = neighbour_spec(site, 1, [0, 1])
         assert spec is not None
-        self.channel = NeighbourChannel(NeighbourChannelConfig.parse(spec, own_id=1), own_id=1, key=key)
+        self.channel = NeighbourChannel(NeighbourChannelConfig.parse(spec, own_id=1), own_id=1, keyring=keyring)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
@@ -133,7 +139,7 @@ def lab_site(key_file: Path, api_port: int, mocap_port: int, *, transport: str =
         "ground": {"address": "127.0.0.1"},
         "mocap": {"kind": "relay", "latency_s": MOCAP_LATENCY_S},
         "clock": {"max_offset_s": 0.05, "expected_latency_s": MOCAP_LATENCY_S},
-        "neighbours": {"transport": transport, "key_file": str(key_file), "port": free_udp_port()},
+        "neighbours": {"transport": transport, "key_dir": str(key_file), "port": free_udp_port()},
         "vehicles": [
             {"id": 0, "body": "quad0", "companion": "127.0.0.1", "px4": f"udpin:127.0.0.1:{api_port}",
              "mocap_port": mocap_port, "neighbour_port": free_udp_port()},
@@ -148,7 +154,7 @@ def lab_site(key_file: Path, api_port: int, mocap_port: int, *, transport: str =
 
 @contextmanager
 def emulated_lab(tmp_path: Path, mission: MissionConfig, key_file: Path, *, params: dict | None = None,
-                 mocap: str = "pass", neighbour_key: bytes | None = KEY, transport: str = "peers"
+                 mocap: str = "pass", neighbour_key: Keyring | None = TEAM[2], transport: str = "peers"
                  ) -> Iterator[tuple[SiteConfig, dict]]:
     """The emulator flying vehicle 0 of ``mission``, its mocap stream through a :class:`MocapForwarder`, and a
     fake vehicle 1 on the neighbour channel (``neighbour_key=None``: none); yields the site and its data."""
@@ -192,7 +198,8 @@ def test_a_correct_setup_passes(tmp_path, mission, key_file):
     ("vision fusion off", {"params": {"EKF2_EV_CTRL": 0}}, {"EKF2_EV_CTRL", "vision"}, "fuses nothing"),
     ("vision in the wrong frame", {"mocap": "wrong_frame"}, {"vision"}, "no LOCAL_POSITION_NED"),
     ("mocap silent", {"mocap": "silent"}, {"mocap"}, "no pose of body 'quad0'"),
-    ("wrong signing key", {"neighbour_key": OTHER_KEY}, {"neighbours"}, "wrong signing key"),
+    ("another team's keys", {"neighbour_key": OTHER_TEAM}, {"neighbours"}, "keys of another team"),
+    ("another team's pair keys", {"neighbour_key": FOREIGN_PAIRS}, {"neighbours"}, "pair-tag check"),
     ("thrust-curve mismatch", {"params": {"THR_MDL_FAC": 0.6}}, {"THR_MDL_FAC"}, "the vehicle file says 0.3"),
     ("clock offset 300 ms", {"mocap": "stale"}, {"clock"}, "clock offset to the mocap clock about +3"),
 ])

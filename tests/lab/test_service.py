@@ -58,7 +58,7 @@ def test_unit_keys_restart_policy_and_realtime(site, mission):
     assert "/opt/fs/.venv/bin/flightstack onboard --mission " + str((ROOT / "missions" / "two_swap.yaml").resolve()) \
         in exec_start
     assert "--neighbours mcast:239.255.145.51:14700,iface=192.168.10.20" in exec_start
-    assert "--key-file " + str((ROOT / "sites" / "team.key").resolve()) in exec_start
+    assert "--key-file " + str((ROOT / "sites" / "keys" / "v0.keys").resolve()) in exec_start
     assert "refuses to take control of a vehicle that is" in text and "already armed" in text
     assert "never enable it at boot" in text
 

@@ -27,7 +27,7 @@ BASE = {
     "name": "lab",
     "ground": {"address": "10.0.0.2"},
     "mocap": {"kind": "relay", "system": "vicon", "host": "10.0.0.3"},
-    "neighbours": {"transport": "peers", "key_file": "team.key", "port": 14700},
+    "neighbours": {"transport": "peers", "key_dir": "keys", "port": 14700},
     "vehicles": [
         {"id": 0, "body": "quad0", "companion": "10.0.0.20", "px4": "udpin:0.0.0.0:14540"},
         {"id": 1, "body": "quad1", "companion": "10.0.0.21", "px4": "/dev/ttyS1,921600", "neighbour_port": 14701},
@@ -60,11 +60,11 @@ def test_the_example_site_loads_with_every_section(two_swap):
     assert (s.mocap.kind, s.mocap.system, s.mocap.up_axis, s.mocap.reader_spec) == ("relay", "vicon", "z",
                                                                                        "vicon:192.168.10.3")
     assert s.clock.max_offset_s == pytest.approx(0.005)
-    assert s.neighbours is not None and s.neighbours.key_file == EXAMPLE.parent / "team.key"
+    assert s.neighbours is not None and s.neighbours.key_dir == EXAMPLE.parent / "keys"
     assert [v.px4 for v in s.vehicles] == ["udpout:127.0.0.1:14550", "/dev/ttyS1,921600"]
     assert s.preflight.offboard_loss_actions == ("land", "hold")
     text = EXAMPLE.read_text()
-    for key in ("kind:", "system:", "up_axis:", "latency_s:", "max_offset_s:", "key_file:", "companion:", "px4:",
+    for key in ("kind:", "system:", "up_axis:", "latency_s:", "max_offset_s:", "key_dir:", "companion:", "px4:",
                 "mocap_port:", "address:"):  # every key is documented on the lines before it
         line = next(i for i, row in enumerate(text.splitlines()) if row.strip().startswith(key))
         assert text.splitlines()[line - 1].strip().startswith("#"), key
@@ -77,11 +77,11 @@ def test_onboard_arguments_are_what_flightstack_onboard_accepts(two_swap):
     args = onboard_arguments(s, two_swap, 0, out_dir="runs/v0")
     assert args == ["onboard", "--mission", str(two_swap.source), "--vehicle", "0", "--px4", "udpin:0.0.0.0:14540",
                     "--mocap", "udp:0.0.0.0:14640", "--mocap-body", "quad0",
-                    "--neighbours", "peers:bind=10.0.0.20:14700,10.0.0.21:14701", "--key-file", "/lab/team.key",
+                    "--neighbours", "peers:bind=10.0.0.20:14700,10.0.0.21:14701", "--key-file", "/lab/keys/v0.keys",
                     "--out", "runs/v0"]
     parsed = build_parser().parse_args(args)
     assert (parsed.vehicle, parsed.px4, parsed.mocap_body, parsed.key_file) == (0, "udpin:0.0.0.0:14540", "quad0",
-                                                                                Path("/lab/team.key"))
+                                                                                Path("/lab/keys/v0.keys"))
     config = OnboardConfig(**onboard_settings(s, two_swap, 1, out_dir="runs/v1"))
     assert (config.px4, config.mocap, config.mocap_body) == ("/dev/ttyS1,921600", "udp:0.0.0.0:14640", "quad1")
     assert config.neighbours == "peers:bind=10.0.0.21:14701,10.0.0.20:14700"
@@ -111,7 +111,7 @@ def test_direct_mocap_and_lone_vehicles():
     ({"mocap__options": {"port": 22223}}, "mocap.options.port: option names and values must be text"),
     ({"ground__address": "groundpc"}, "ground.address: not an IPv4 address"),
     ({"neighbours__transport": "mcast", "neighbours__group": "10.0.0.1"}, "neighbours.group: not a multicast"),
-    ({"neighbours__key_file": KeyError}, "neighbours.key_file: missing required key"),
+    ({"neighbours__key_dir": KeyError}, "neighbours.key_dir: missing required key"),
     ({"vehicles__1__id": 0}, "vehicles[1].id: same id as vehicles[0]"),
     ({"vehicles__1__body": "quad0"}, "vehicles[1].body: same body as vehicles[0]"),
     ({"vehicles__1__companion": "10.0.0.20", "vehicles__1__neighbour_port": KeyError},

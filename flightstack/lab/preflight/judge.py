@@ -24,7 +24,7 @@ MIN_PX4_VERSION = (1, 14)
 _THRUST_FACTOR_TOLERANCE = 0.02
 _EKF2_HGT_REF_VISION = 3
 #: Verifier verdicts that mean "signed with another key" and "clocks apart".
-_KEY_VERDICTS = ("bad_signature",)
+_KEY_VERDICTS = ("bad_signature", "bad_tag", "untagged", "unknown_sender")
 _CLOCK_VERDICTS = ("too_old", "future", "future_state")
 
 
@@ -303,10 +303,10 @@ class Judge:
             return skip_result("neighbours", "the vehicle flies alone")
         if "neighbours" in skip:
             return skip_result("neighbours", "skipped on request")
-        key_file = self.site.neighbours.key_file if self.site.neighbours is not None else None
+        key_dir = self.site.neighbours.key_dir if self.site.neighbours is not None else None
         if seen.neighbour_error is not None:
             return CheckResult("neighbours", "fail", seen.neighbour_error,
-                               f"check the neighbours section of the site and the key file {key_file}")
+                               f"check the neighbours section of the site and the keyrings in {key_dir}")
         counters = seen.neighbour_counters
         bad_key = sum(counters[k] for k in _KEY_VERDICTS)
         clock = sum(counters[k] for k in _CLOCK_VERDICTS)
@@ -314,9 +314,10 @@ class Judge:
         data = {"spec": seen.neighbour_spec, "heard": heard, "probes_back": seen.probes_back,
                 "counters": dict(counters)}
         if bad_key:
-            return CheckResult("neighbours", "fail", f"wrong signing key: {bad_key} packets failed signature "
-                               f"verification (another vehicle signs with a different key)",
-                               f"copy the same team key file ({key_file}) to every companion", data)
+            return CheckResult("neighbours", "fail", f"keys of another team: {bad_key} packets failed the signature "
+                               "or pair-tag check (another vehicle holds a keyring that is not this one's team)",
+                               f"copy each vehicle's keyring of one `flightstack keys make` ({key_dir}) to its "
+                               "companion", data)
         if clock:
             return CheckResult("neighbours", "fail", f"{clock} correctly signed packets have timestamps outside the "
                                "accepted window: the vehicles' clocks disagree", "synchronize every companion with "

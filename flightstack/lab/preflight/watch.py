@@ -17,9 +17,10 @@ import numpy as np
 from flightstack import frames
 from flightstack.bridge.px4 import Px4Link
 from flightstack.bridge.setpoints import vision_odometry_message
+from flightstack.comms.keys import keyring_file, load_keyring
 from flightstack.comms.mavlink import DecodeResult, MavlinkCodec, MavlinkError, MavlinkLink, mav, nan_params
-from flightstack.comms.neighbour_wire import MAX_VEHICLE_ID, NeighbourState, Phase
-from flightstack.comms.neighbours import NeighbourChannel, NeighbourChannelConfig, load_signing_key
+from flightstack.comms.neighbour_wire import NeighbourState, Phase
+from flightstack.comms.neighbours import NeighbourChannel, NeighbourChannelConfig
 from flightstack.config import ConfigError
 from flightstack.estimation.config import EstimatorConfig
 from flightstack.estimation.mocap import MocapSample, MocapSource, MocapSourceError, open_mocap_source
@@ -125,14 +126,14 @@ class Watch:
             return
         assert site.neighbours is not None  # neighbour_spec
         try:
-            key = load_signing_key(site.neighbours.key_file)
+            keyring = load_keyring(keyring_file(site.neighbours.key_dir, self.vehicle_id))
             config = NeighbourChannelConfig.parse(seen.neighbour_spec, own_id=self.vehicle_id)
-            self.channel = NeighbourChannel(config, own_id=self.vehicle_id, key=key)
+            self.channel = NeighbourChannel(config, own_id=self.vehicle_id, keyring=keyring)
             if self.radius_m is None:  # no mission: the size receivers assume for a vehicle that sends none
                 self.radius_m = config.default_radius_m
             self._register(self.channel)
             if config.transport == "mcast":  # a second member of the group hears the own probes
-                self.listener = NeighbourChannel(config, own_id=MAX_VEHICLE_ID, key=key)
+                self.listener = NeighbourChannel(config, own_id=self.vehicle_id, keyring=keyring)
                 self._register(self.listener)
                 seen.probes_back = 0
         except (ConfigError, MavlinkError) as exc:
@@ -192,7 +193,8 @@ class Watch:
             for state in self.channel.poll(now):
                 seen.heard[state.vehicle_id] += 1
         if self.listener is not None and seen.probes_back is not None:
-            seen.probes_back += sum(1 for s in self.listener.poll(now) if s.vehicle_id == self.vehicle_id)
+            self.listener.poll(now)
+            seen.probes_back = self.listener.counters["own"]  # our datagrams, delivered back by the group
 
     def _message(self, msg: Any, now: float) -> None:
         seen = self.seen
