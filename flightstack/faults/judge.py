@@ -334,6 +334,40 @@ def check_counter_covers_emulator(vehicle_id: int, path: Sequence[str], emulator
     return check
 
 
+def check_counter_covers_attacker(vehicle_id: int, path: Sequence[str], attack: str, sent: Sequence[str],
+                                  fraction: float, label: str, unit: str = "datagrams") -> Check:
+    """The vehicle's ``onboard.json`` counter at ``path`` is at least ``fraction`` of the datagrams of kinds
+    ``sent`` that the attacker of fault ``attack`` (a fault specification string) sent, which must be some: the
+    receiver's own count of what it dropped, against the attacker's (datagrams sent before the receiver was up or
+    after it ended are not received, hence the fraction). ``unit``: what the receiver's counter counts
+    (``"packets"`` for the signature verdicts, several per datagram)."""
+    def check(run: Run) -> CheckResult:
+        name = vehicle_name(vehicle_id)
+        counters = (run.fault_report.get("attackers") or {}).get(str(FaultSpec.parse(attack)))
+        seen = _value(run.onboard.get(vehicle_id), path)
+        if seen is None or not isinstance(counters, Mapping):
+            return CheckResult(False, f"{name} {label}: not reported")
+        made = sum(int(counters.get(kind, 0)) for kind in sent)
+        return CheckResult(made > 0 and seen >= fraction * made,
+                           f"{name} {label}: {seen:g} {unit} of {made:g} datagrams sent")
+    return check
+
+
+def check_clock_lead(vehicle_id: int, other_id: int, expected_s: float, tolerance_s: float) -> Check:
+    """The largest lead of ``other_id``'s signing times over the vehicle's clock (``onboard.json``
+    ``neighbour_clock_lead_ms``: the other's clock offset less the shortest delivery time) is within
+    ``[expected_s - tolerance_s, expected_s]`` plus 1 ms of rounding."""
+    def check(run: Run) -> CheckResult:
+        name = vehicle_name(vehicle_id)
+        leads = (run.onboard.get(vehicle_id) or {}).get("neighbour_clock_lead_ms")
+        lead_ms = leads.get(str(other_id)) if isinstance(leads, Mapping) else None
+        if not isinstance(lead_ms, (int, float)):
+            return CheckResult(False, f"{name}: no clock lead of {vehicle_name(other_id)} reported")
+        ok = (expected_s - tolerance_s) * 1e3 <= lead_ms <= expected_s * 1e3 + 1.0
+        return CheckResult(ok, f"{name} sees {vehicle_name(other_id)}'s clock {lead_ms:+.1f} ms ahead")
+    return check
+
+
 def check_emulator_loop(key: str, op: str, value: float, label: str) -> Check:
     """A figure of the emulator's loop (its summary's ``loop``; absent from it = 0) compared with ``value``; fails
     without a summary."""
@@ -412,13 +446,15 @@ def check_setpoints_finite(vehicle_id: int) -> Check:
     return check
 
 
-def check_saw_silent(vehicle_id: int, other_id: int) -> Check:
-    """Whether the vehicle held ``other_id`` as a silent or hazard neighbour at some point (its table)."""
+def check_saw_silent(vehicle_id: int, other_id: int, present: bool = True) -> Check:
+    """Whether the vehicle held ``other_id`` as a silent or hazard neighbour at some point (its table);
+    ``present=False``: never during its mission (the rows of phase ``mission``, of which there must be some)."""
     def check(run: Run) -> CheckResult:
-        rows = run.table(vehicle_id)
+        rows = run.table(vehicle_id) if present else [r for r in run.table(vehicle_id) if r.get("phase") == "mission"]
         seen = any(int(r.get("silent") or 0) + int(r.get("hazards") or 0) > 0 for r in rows)
-        return CheckResult(seen, f"{vehicle_name(vehicle_id)} {'held' if seen else 'never held'} "
-                                 f"{vehicle_name(other_id)} as silent")
+        during = "" if present else " during its mission"
+        return CheckResult(seen == present and bool(rows), f"{vehicle_name(vehicle_id)} "
+                           f"{'held' if seen else 'never held'} {vehicle_name(other_id)} as silent{during}")
     return check
 
 

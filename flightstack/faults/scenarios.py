@@ -47,6 +47,7 @@ _CLOSE = "faults_close.yaml"
 _LAB = "lab_demo.yaml"
 _NOT_RUN = "not run"
 _KILL_EMULATOR = "kill-emulator:at_s=4"
+_TIME_FORGERY = "hostile:attack=time-forgery,to=0"
 #: Below this emulator real-time factor a failing run is put down to the machine's load.
 _LOADED_RTF = 0.97
 
@@ -171,6 +172,47 @@ SCENARIOS: tuple[Scenario, ...] = (
         _nominal(j.check_counter(0, ("neighbour_counters", "unsigned"), ">", 0, "unsigned packets dropped"),
                  j.check_counter(0, ("neighbour_counters", "oversized"), ">", 0, "oversized datagrams dropped"),
                  j.check_no_foreign_neighbours(0), j.check_no_foreign_neighbours(1)), mission=_CLOSE),
+    Scenario(
+        "insider-impersonation", "hostile input", "A holder of the console's keyring (the team's signing key and "
+        "the console's own pair keys) sends v0 states of v1 at 50 Hz, correctly signed at the right time, placed on "
+        "v0's lane.", ("hostile:attack=insider,to=0",),
+        "Every forged datagram passes the signature check but fails v0's pair tag (made with the console's pair key, "
+        "not v1's): dropped before any state or stream time is stored; v0 never takes the phantom and keeps v1's "
+        "genuine states. " + _NORMAL,
+        _nominal(j.check_counter_covers_attacker(0, ("neighbour_counters", "bad_tag"), "hostile:attack=insider,to=0",
+                                                 ("impersonated",), 0.8, "forged datagrams failing the pair tag"),
+                 j.check_counter(0, ("neighbour_counters", "authenticated"), ">", 1000, "genuine datagrams taken"),
+                 j.check_saw_silent(0, 1, present=False), j.check_no_foreign_neighbours(0)), mission=_CLOSE),
+    Scenario(
+        "future-timestamp", "hostile input", "A copy of v1's own keyring (a cloned companion) sends v0 states of v1 "
+        "at 50 Hz with times inside the old 5 s window but outside today's, in turn: signed 0.3-4.9 s ahead; signed "
+        "now, the state stamped that far ahead; signed that far behind on v1's own stream; and on a new stream.",
+        ("hostile:attack=time-forgery,to=0",),
+        "Each kind is dropped by its own check: signing time beyond the 0.05 s window ahead (future), state time not "
+        "its signing time (state_time_mismatch), older than v1's last packet (replayed), a new stream more than "
+        "0.25 s behind (too_old). None locks v1's genuine stream out: v0 keeps taking v1's states and never holds it "
+        "as silent. " + _NORMAL,
+        _nominal(*(j.check_counter_covers_attacker(0, ("neighbour_counters", counter), _TIME_FORGERY, (sent,), 0.8,
+                                                   f"{label} dropped as {counter}", unit)
+                   for counter, sent, label, unit in (
+                       ("future", "signed_ahead", "signed ahead", "packets"),
+                       ("state_time_mismatch", "stamped_ahead", "stamped ahead", "states"),
+                       ("replayed", "signed_behind_own_stream", "signed behind", "packets"),
+                       ("too_old", "signed_behind_new_stream", "new streams behind", "packets"))),
+                 j.check_counter(0, ("neighbour_counters", "authenticated"), ">", 1000, "genuine datagrams taken"),
+                 j.check_saw_silent(0, 1, present=False)), mission=_CLOSE),
+    Scenario(
+        "clock-skew", "hostile input", "v1's companion clock runs 30 ms ahead of v0's, the whole run: its neighbour "
+        "channel signs and stamps in v0's future, and judges v0's packets by its own clock.",
+        ("clock-skew:vehicle=1,offset_s=0.03",),
+        "Inside the 0.05 s window both take each other's states; each measures the other's offset from the signing "
+        "times (v0: v1 about 30 ms ahead, less the delivery time; v1: v0 about 30 ms behind), so a skew that grows "
+        "shows before it drops packets. " + _NORMAL,
+        _nominal(j.check_clock_lead(0, 1, 0.03, 0.01), j.check_clock_lead(1, 0, -0.03, 0.01),
+                 j.check_counter(0, ("neighbour_counters", "future"), "==", 0, "packets beyond the window"),
+                 j.check_counter(0, ("neighbour_counters", "authenticated"), ">", 1000, "v1's datagrams taken"),
+                 j.check_counter(1, ("neighbour_counters", "authenticated"), ">", 1000, "v0's datagrams taken")),
+        mission=_CLOSE),
     # ------------------------------------------------------------------------------------------ mocap
     Scenario(
         "mocap-dropout-50ms", "mocap", "No mocap frames for v0 for 50 ms, as the vehicles pass each other.",

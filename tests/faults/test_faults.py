@@ -279,6 +279,16 @@ def test_onboard_faults_act_in_their_window_on_the_mission_clock():
     assert faults.counters == {"fault_nan-estimate_steps": 2, "fault_qp-fail_steps": 1}
 
 
+def test_clock_skew_moves_the_team_clock_only_and_counts_its_steps():
+    faults = OnboardFaults(parse_faults(["clock-skew:vehicle=1,offset_s=0.03"]), 1)
+    assert faults.team_clock(1000.0) == pytest.approx(1000.03) and faults.team_clock(1000.01) == pytest.approx(1000.04)
+    assert faults.counters == {"fault_clock-skew_steps": 2}
+    assert OnboardFaults((), 1).team_clock(1000.0) == 1000.0
+    assert FaultSpec.parse("clock-skew:vehicle=1,offset_s=0.03").at_s is None
+    with pytest.raises(ConfigError, match="offset_s"):
+        FaultSpec.parse("clock-skew:vehicle=1")
+
+
 def test_a_failed_qp_is_handled_by_the_nmpc_and_never_raises(mission):
     from flightstack.control.reference import MinimumJerkReference
     from flightstack.mission import make_controller
@@ -638,13 +648,22 @@ def test_lockstep_takes_the_faults_on_simulated_time_and_refuses_the_wall_clock_
     from flightstack.fly import FlyConfig, fly
 
     assert {"mocap-dropout", "mocap-wrong-body", "qp-fail", "pilot-mode"} <= LOCKSTEP_KINDS
-    assert not {"stall", "reboot", "kill", "neighbours", "px4-link", "hostile"} & LOCKSTEP_KINDS
+    assert not {"stall", "reboot", "kill", "neighbours", "px4-link", "hostile", "clock-skew"} & LOCKSTEP_KINDS
     by_name = {s.name: s for s in SCENARIOS}
     assert by_name["mocap-wrong-body"].lockstep_capable and by_name["baseline"].lockstep_capable
     assert not by_name["lab-demo-loss-delay"].lockstep_capable
     with pytest.raises(ConfigError, match="wall clock"):
         fly(FlyConfig(mission_path=PASS_MISSION, out_dir=tmp_path / "run", lockstep=True,
                       faults=(FaultSpec.parse("neighbours:loss=0.3"),)))
+
+
+def test_the_trust_rows_inject_what_their_names_say():
+    faults = {s.name: [FaultSpec.parse(f) for f in s.faults] for s in select(
+        ["insider-impersonation", "future-timestamp", "clock-skew", "mocap-wrong-body"])}
+    assert [(f.kind, f.get("attack")) for f in faults["insider-impersonation"]] == [("hostile", "insider")]
+    assert [(f.kind, f.get("attack")) for f in faults["future-timestamp"]] == [("hostile", "time-forgery")]
+    assert [(f.kind, f.vehicle) for f in faults["clock-skew"]] == [("clock-skew", 1)]
+    assert [(f.kind, f.get("body")) for f in faults["mocap-wrong-body"]] == [("mocap-wrong-body", 1)]
 
 
 def test_rejudging_reads_the_run_folders_again_and_keeps_the_runs_commit(mission, tmp_path):
@@ -664,6 +683,29 @@ def test_rejudging_reads_the_run_folders_again_and_keeps_the_runs_commit(mission
     assert result["runs"][1]["failures"] == ["v0 exited 1 (expected 0)"] and result["commit"] == "abc1234"
     assert json.loads((row / "verdict.json").read_text())["judged_by"] == result["judged_by"]
     assert rejudge_scenario(_scenario("qp-failure"), tmp_path) is None  # never flown
+
+
+def test_attacker_and_clock_checks_compare_the_receivers_counts_and_fail_on_missing_ones(mission, tmp_path):
+    root = _synthetic_run(tmp_path, mission)
+    attack = "hostile:attack=insider,to=0"
+    covers = j.check_counter_covers_attacker(0, ("neighbour_counters", "bad_tag"), attack, ("impersonated",), 0.8,
+                                             "forged")
+    lead = j.check_clock_lead(0, 1, 0.03, 0.01)
+    assert not covers(j.Run(root, mission)).ok  # no attacker report: fails
+    assert not lead(j.Run(root, mission)).ok  # no clock lead reported: fails
+    _update_json(root / "summary.json", faults={"attackers": {attack: {"impersonated": 100}}})
+    _update_json(root / "vehicle0" / "onboard.json", neighbour_counters={"bad_tag": 79},
+                 neighbour_clock_lead_ms={"1": 25.5})
+    result = covers(j.Run(root, mission))
+    assert not result.ok and result.text == "v0 forged: 79 datagrams of 100 datagrams sent"
+    _update_json(root / "vehicle0" / "onboard.json", neighbour_counters={"bad_tag": 80},
+                 neighbour_clock_lead_ms={"1": 25.5})
+    assert covers(j.Run(root, mission)).ok and lead(j.Run(root, mission)).ok
+    for lead_ms in (19.9, 31.1):
+        _update_json(root / "vehicle0" / "onboard.json", neighbour_clock_lead_ms={"1": lead_ms})
+        assert not lead(j.Run(root, mission)).ok
+    _update_json(root / "summary.json", faults={"attackers": {attack: {"impersonated": 0}}})
+    assert not covers(j.Run(root, mission)).ok  # nothing sent: the fault did not act
 
 
 def test_a_hard_landing_or_a_slow_real_time_loop_fails_a_run_unless_the_row_expects_it(mission, tmp_path):
