@@ -190,6 +190,14 @@ def _cmd_bench_hil(args: argparse.Namespace) -> int:
     return 0 if ok else 1
 
 
+def _cmd_bench_auth(args: argparse.Namespace) -> int:
+    from flightstack.comms.auth_bench import bench_auth, format_auth_report
+
+    report = bench_auth(args.neighbours, args.rate, args.datagrams)
+    print(json.dumps(report) if args.json else format_auth_report(report))
+    return 0
+
+
 def add_sim(sub: argparse._SubParsersAction) -> None:
     """The ``sim`` subcommand's arguments."""
     p = sub.add_parser("sim", help="in-process team simulation of a mission on simulated time")
@@ -235,6 +243,13 @@ def add_bench(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--seed", type=int, default=0, help="emulator noise seed")
     b.add_argument("--json", action="store_true", help="print one JSON object")
     b.set_defaults(func=_cmd_bench_hil)
+    b = bench_sub.add_parser("auth", help="the neighbour channel's signing and pair tags per datagram and their "
+                                          "share of a core, beside Ed25519 signatures")
+    b.add_argument("--neighbours", type=int, default=9, help="other vehicles each one hears")
+    b.add_argument("--rate", type=float, default=100.0, help="broadcast rate of each vehicle, Hz")
+    b.add_argument("--datagrams", type=int, default=2000, help="datagrams timed per figure")
+    b.add_argument("--json", action="store_true", help="print one JSON object")
+    b.set_defaults(func=_cmd_bench_auth)
 
 
 def add_emulate(sub: argparse._SubParsersAction) -> None:

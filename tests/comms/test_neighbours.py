@@ -563,3 +563,14 @@ def test_own_not_allowed_and_full_are_rejected_without_evicting_anyone():
 def test_table_parameters_are_validated(kwargs):
     with pytest.raises(ConfigError):
         NeighbourTable(own_id=0, **kwargs)
+
+
+def test_the_authentication_benchmark_checks_real_datagrams_and_reports_both_schemes():
+    from flightstack.comms.auth_bench import bench_auth, format_auth_report
+
+    report = bench_auth(neighbours=3, rate_hz=100.0, datagrams=50)
+    assert report["tags_per_datagram"] == 4 and report["datagram_bytes"] > 313  # the state and one TUNNEL
+    figures = report["pair_tags"]
+    assert figures["send_us"] > 0 and figures["receive_us"] > 0
+    assert figures["core_share"] == pytest.approx(100.0 * (figures["send_us"] + 3 * figures["receive_us"]) * 1e-6)
+    assert "pair tags (flightstack)" in format_auth_report(report)
