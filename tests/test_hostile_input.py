@@ -145,14 +145,15 @@ def test_a_correctly_signed_timestamp_ahead_locks_its_stream_at_most_for_the_tol
 def test_a_captured_session_replayed_is_dropped_now_and_after_a_restart(receiver, attacker):
     now = time.time()
     codec = SigningCodec(2, COMPONENT_ID, KEY)
-    capture = [sealed(codec, _state(1, now + 0.01 * i), now + 0.01 * i) for i in range(50)]
-    assert len(_deliver(receiver, attacker, capture, now + 0.5)) == 50
-    assert _deliver(receiver, attacker, capture[::-1] + capture, now + 0.5) == []
-    assert receiver.counters["replayed"] == 2 * 5 * 50
-    # A receiver that starts more than its window (1 s) later has no stream state, and still takes none of it.
+    capture = [sealed(codec, _state(1, now + 0.01 * i), now + 0.01 * i) for i in range(20)]
+    assert len(_deliver(receiver, attacker, capture, now + 0.2)) == 20
+    assert _deliver(receiver, attacker, capture[::-1] + capture, now + 0.2) == []
+    assert receiver.counters["replayed"] == 2 * 5 * 20
+    # A receiver that starts more than its window for new streams (0.25 s) later has no stream state, and still
+    # takes none of it.
     with _channel() as restarted:
         assert _deliver(restarted, attacker, capture, now + 1.6) == []
-        assert restarted.counters["too_old"] == 5 * 50 and restarted.verifier.stream_count == 0
+        assert restarted.counters["too_old"] == 5 * 20 and restarted.verifier.stream_count == 0
 
 
 def test_a_datagram_cut_at_every_length_never_yields_a_partial_packet(receiver, attacker):

@@ -78,7 +78,7 @@ def pair_tag(pair_key: bytes, sender_system_id: int, receiver_system_id: int, da
     bytes
         ``TAG_LEN`` bytes: the first of HMAC-SHA256(pair_key, sender id, receiver id, data).
     """
-    return hmac.digest(pair_key, bytes((sender_system_id, receiver_system_id)) + data, hashlib.sha256)[:TAG_LEN]
+    return hmac.digest(pair_key, bytes((sender_system_id, receiver_system_id)) + data, "sha256")[:TAG_LEN]
 
 
 def key_fingerprint(key: bytes) -> str:

@@ -65,6 +65,7 @@ from flightstack.comms.signing import SignatureVerifier, SigningCodec, Verdict, 
 from flightstack.config import ConfigError, check_numbers
 
 __all__ = [
+    "COUNTER_NAMES",
     "NeighbourChannel",
     "NeighbourChannelConfig",
 ]
@@ -80,6 +81,13 @@ _MIN_DATAGRAM_BYTES = 480
 _COMMAND_TYPES = frozenset({"COMMAND_LONG", "COMMAND_ACK"})
 _STATE_TYPES = frozenset({"ODOMETRY", "DEBUG_VECT"})  # the two messages of a state, both stamped with its time
 _MAX_COMMANDS = 64
+#: Every counter of a channel, reported from the start with its zeros (a count that is not there was never made,
+#: which a check must not read as 0).
+COUNTER_NAMES = (
+    "rx", "oversized", "tx", "tx_messages", "send_errors", "own", *(v.value for v in Verdict), "undecodable",
+    "authenticated", "untagged", "bad_tag", "unknown_sender", "mixed_senders", "command_not_from_console",
+    "states", "no_companion", "bad_state", "unknown_phase", "future_state", "state_time_mismatch", "ignored",
+    "commands")
 
 # --------------------------------------------------------------------------------------------------------------------
 # Channel configuration
@@ -331,19 +339,18 @@ class NeighbourChannel:
     Attributes
     ----------
     counters : Counter
-        Datagrams: ``rx`` received, ``oversized`` dropped unread, ``tx`` sent, ``send_errors`` (a destination
-        could not be sent to). Packets: ``own`` (our system id, skipped unverified), the
-        :class:`~flightstack.comms.signing.Verdict` names ``accepted``, ``unsigned``, ``bad_signature``,
-        ``replayed``, ``too_old``, ``future``, ``malformed`` (also a datagram with bytes that are not a complete
-        packet, e.g. truncated), ``undecodable`` (accepted but not a message of the dialect). Datagrams again:
-        ``authenticated`` (its pair tag for us checked), ``untagged`` (no tag for us), ``bad_tag`` (a tag that
-        the claimed sender's pair key does not give: another member, or an outsider, speaking as it),
-        ``unknown_sender`` (no pair key with it), ``mixed_senders`` (packets of several system ids).
-        ``command_not_from_console``: a ``COMMAND_LONG`` from a vehicle. States: ``states``,
-        ``no_companion``, ``bad_state``, ``unknown_phase``, ``future_state`` (state time beyond
-        ``future_tolerance_s``), ``state_time_mismatch`` (state time not its packet's signing time), ``ignored``
-                (other accepted messages). ``commands``: accepted ``COMMAND_LONG`` and ``COMMAND_ACK`` messages (kept
-        for :meth:`take_commands`).
+        Every name of :data:`COUNTER_NAMES`, from 0. Datagrams: ``rx`` received, ``oversized`` dropped unread, ``tx``
+        sent, ``tx_messages`` (commands and answers sent), ``send_errors`` (a destination could not be sent to).
+        Packets: ``own`` (our system id, skipped unverified), the :class:`~flightstack.comms.signing.Verdict` names
+        ``accepted``, ``unsigned``, ``bad_signature``, ``replayed``, ``too_old``, ``future``, ``malformed`` (also a
+        datagram with bytes that are not a complete packet, e.g. truncated), ``undecodable`` (accepted but not a message
+        of the dialect). Datagrams again: ``authenticated`` (its pair tag for us checked), ``untagged`` (no tag for us),
+        ``bad_tag`` (a tag that the claimed sender's pair key does not give: another member, or an outsider, speaking as
+        it), ``unknown_sender`` (no pair key with it), ``mixed_senders`` (packets of several system ids).
+        ``command_not_from_console``: a ``COMMAND_LONG`` from a vehicle. States: ``states``, ``no_companion``,
+        ``bad_state``, ``unknown_phase``, ``future_state`` (state time beyond ``future_tolerance_s``),
+        ``state_time_mismatch`` (state time not its packet's signing time), ``ignored`` (other accepted messages).
+        ``commands``: accepted ``COMMAND_LONG`` and ``COMMAND_ACK`` messages (kept for :meth:`take_commands`).
     verifier : SignatureVerifier
         The incoming signature check (``verifier.stream_count`` is the stream table's size).
     clock_lead_s : dict of int to float
@@ -367,7 +374,7 @@ class NeighbourChannel:
         self.verifier = SignatureVerifier(keyring.link_key, max_streams=config.max_streams,
                                           max_behind_s=config.max_stream_age_s, max_ahead_s=config.future_tolerance_s)
         self.tlog = tlog
-        self.counters: Counter[str] = Counter()
+        self.counters: Counter[str] = Counter(dict.fromkeys(COUNTER_NAMES, 0))
         self.clock_lead_s: dict[int, float] = {}
         self.commands: deque[tuple[Any, tuple[str, int]]] = deque(maxlen=_MAX_COMMANDS)
         self._reported: set[str] = set()

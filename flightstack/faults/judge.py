@@ -289,19 +289,17 @@ MIN_LOOP_HZ = 80.0
 
 
 def _value(data: Mapping[str, Any] | None, path: Sequence[str]) -> float | None:
-    """The number at ``path``: a key missing from a counter table that is there reads as 0 (the counters hold only
-    what happened), a table that is not there (no summary, no such section) as ``None``."""
+    """The number at ``path``, or ``None`` when it is not there (no summary, no such table, no such counter): a
+    check of a count that was not reported fails, whatever it compares with."""
     for key in path[:-1]:
         data = data.get(key) if isinstance(data, Mapping) else None
-    if not isinstance(data, Mapping):
-        return None
-    leaf = data.get(path[-1], 0)
-    return float(leaf) if isinstance(leaf, (int, float)) else None
+    leaf = data.get(path[-1]) if isinstance(data, Mapping) else None
+    return float(leaf) if isinstance(leaf, (int, float)) and not isinstance(leaf, bool) else None
 
 
 def check_counter(vehicle_id: int, path: Sequence[str], op: str, value: float, label: str) -> Check:
-    """A number in the vehicle's ``onboard.json`` (``path`` of keys; absent from its table = 0) compared with
-    ``value``; fails when the table itself is missing (a comparison with nothing reported cannot pass)."""
+    """A number in the vehicle's ``onboard.json`` (``path`` of keys) compared with ``value``; fails when it was not
+    reported (a comparison with nothing reported cannot pass)."""
     def check(run: Run) -> CheckResult:
         seen = _value(run.onboard.get(vehicle_id), path)
         if seen is None:
@@ -369,8 +367,8 @@ def check_clock_lead(vehicle_id: int, other_id: int, expected_s: float, toleranc
 
 
 def check_emulator_loop(key: str, op: str, value: float, label: str) -> Check:
-    """A figure of the emulator's loop (its summary's ``loop``; absent from it = 0) compared with ``value``; fails
-    without a summary."""
+    """A figure of the emulator's loop (its summary's ``loop``) compared with ``value``; fails when it was not
+    reported."""
     def check(run: Run) -> CheckResult:
         seen = _value(run.emulator, ("loop", key))
         if seen is None:

@@ -398,8 +398,8 @@ def test_flood_of_signed_fake_ids_from_a_key_holder_changes_no_table(receiver, a
             batch.append(data if lying is None else seal(codec, lying, data, now + 1e-3 * link_id))
         for start in range(0, len(batch), 50):
             _send(attacker, receiver, *batch[start:start + 50])
-            for state in _receive(receiver, len(batch[start:start + 50]), now_s=now + 1.0):
-                table.update(state, now + 1.0)
+            for state in _receive(receiver, len(batch[start:start + 50]), now_s=now + 0.1):
+                table.update(state, now + 0.1)
     c = receiver.counters
     assert c["accepted"] == 20 * (249 * 3 + 2) and c["authenticated"] == 0
     assert c["bad_tag"] == 20 * 39 and c["unknown_sender"] == 20 * 210 and c["untagged"] == 20

@@ -17,7 +17,7 @@ import pytest
 from team_keys import TEAM, ring
 
 from flightstack.comms.mavlink import MavlinkCodec, TlogWriter, UdpEndpoint, decode_mocap_pose
-from flightstack.comms.neighbours import NeighbourChannel, NeighbourChannelConfig
+from flightstack.comms.neighbours import COUNTER_NAMES, NeighbourChannel, NeighbourChannelConfig
 from flightstack.config import ConfigError, load_mission
 from flightstack.emulator.autopilot import MODE_LAND
 from flightstack.emulator.config import EmulatorConfig
@@ -570,10 +570,13 @@ def test_scenario_checks_on_synthetic_logs(mission, tmp_path):
     assert j.check_phase(0, "mission")(run).ok and j.check_phase(0, "failsafe", present=False)(run).ok
     assert j.check_counter(0, ("neighbour_counters", "accepted"), ">", 10, "accepted")(run).text == "v0 accepted 50"
     assert not j.check_counter(0, ("neighbour_counters", "replayed"), ">", 0, "replayed")(run).ok
-    assert j.check_counter(0, ("neighbour_counters", "replayed"), "==", 0, "replayed")(run).ok  # none happened
-    # "== 0" on a table nobody wrote cannot pass: it is "not reported", not zero.
+    # "== 0" on a count nobody reported cannot pass, whether its table or only the counter is missing: it is "not
+    # reported", not zero. The neighbour channel reports every counter it has, zeros included.
     missing = j.check_counter(0, ("no_such_table", "replayed"), "==", 0, "replayed")(run)
     assert not missing.ok and missing.text == "v0 replayed: not reported"
+    assert not j.check_counter(0, ("neighbour_counters", "replayed"), "==", 0, "replayed")(run).ok
+    _update_json(root / "vehicle0" / "onboard.json", neighbour_counters=dict.fromkeys(COUNTER_NAMES, 0))
+    assert j.check_counter(0, ("neighbour_counters", "replayed"), "==", 0, "replayed")(j.Run(root, mission)).ok
     assert not j.check_counter(7, ("neighbour_counters", "replayed"), "==", 0, "replayed")(run).ok
     assert not j.check_saw_silent(0, 1)(run).ok and j.check_no_foreign_neighbours(0)(run).ok
     assert not j.check_hard_landing(0, True)(run).ok and j.check_hard_landing(0, False)(run).ok
