@@ -51,7 +51,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from flightstack.comms.keys import keyring_file, make_team, write_keyring
+from flightstack.comms.keys import keyring_file, make_team, write_team
 from flightstack.comms.mavlink import (
     PORT_API_LOCAL,
     PORT_API_REMOTE,
@@ -242,9 +242,7 @@ def fly(config: FlyConfig) -> dict[str, Any]:
     key_dir = run_dir / "keys"
     key_dir.mkdir(exist_ok=True)
     keyrings = make_team([e.id for e in mission.vehicles])
-    for keyring in keyrings.values():
-        vehicle_id = None if keyring.system_id == keyring.console_system_id else keyring.system_id - 1
-        write_keyring(keyring_file(key_dir, vehicle_id), keyring)
+    write_team(key_dir, keyrings)
     injector = FlyFaults([f for f in faults if f.layer == "fly"], mission,
                          PortPlan(config.host, _API_BASE + offset, _MOCAP_BASE + offset, _NEIGHBOUR_BASE + offset),
                          keyrings)

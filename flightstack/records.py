@@ -43,6 +43,10 @@ _INDEX = {name: i for i, name in enumerate(VEHICLE_COLUMNS)}
 _IS_INTEGER = tuple(name in INTEGER_COLUMNS for name in VEHICLE_COLUMNS)
 
 
+#: How a float cell is written: 9 significant digits.
+_FLOAT_FORMAT = ".9g"
+
+
 def format_cell(value: Any, integer: bool = False) -> str:
     """One cell: a float with 9 significant digits (``integer``: as a whole number), empty when not finite;
     anything else as its text."""
@@ -50,7 +54,7 @@ def format_cell(value: Any, integer: bool = False) -> str:
         number = float(value)
         if number != number or number in (math.inf, -math.inf):
             return ""
-        return str(int(number)) if integer else format(number, ".9g")
+        return str(int(number)) if integer else format(number, _FLOAT_FORMAT)
     return str(value)
 
 
@@ -66,7 +70,7 @@ def format_row(values: Sequence[Any]) -> list[str]:
     row = []
     for value, integer in zip(values, _IS_INTEGER, strict=True):
         if type(value) is float and not integer:  # most cells: format_cell's first case, inline
-            row.append(format(value, ".9g") if value - value == 0.0 else "")  # inf - inf and nan - nan are nan
+            row.append(format(value, _FLOAT_FORMAT) if value - value == 0.0 else "")  # inf - inf, nan - nan: nan
         else:
             row.append(format_cell(value, integer))
     return row

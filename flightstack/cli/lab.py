@@ -128,7 +128,7 @@ def _cmd_netem(args: argparse.Namespace) -> int:
 
 
 def _cmd_keys_make(args: argparse.Namespace) -> int:
-    from flightstack.comms.keys import keyring_file, make_team, write_keyring
+    from flightstack.comms.keys import make_team, write_team
     from flightstack.config import ConfigError
     from flightstack.lab.site import load_site
 
@@ -146,10 +146,7 @@ def _cmd_keys_make(args: argparse.Namespace) -> int:
         raise ConfigError("where to write the keyrings", key_path="keys make", allowed="--out FOLDER")
     out.mkdir(parents=True, exist_ok=True)
     team = make_team(vehicle_ids, console_system_id=args.console_system_id)
-    for keyring in team.values():
-        vehicle_id = None if keyring.system_id == keyring.console_system_id else keyring.system_id - 1
-        path = keyring_file(out, vehicle_id)
-        write_keyring(path, keyring)
+    for path, keyring in zip(write_team(out, team), team.values(), strict=True):
         print(f"{path}: system id {keyring.system_id}, pair keys with {list(keyring.peers)}")
     print("copy each vehicle's file, and only that one, to its companion; console.keys stays on the ground PC")
     return 0

@@ -47,6 +47,7 @@ __all__ = [
     "make_team",
     "pair_tag",
     "write_keyring",
+    "write_team",
 ]
 
 log = logging.getLogger(__name__)
@@ -201,6 +202,22 @@ def write_keyring(path: Path, keyring: Keyring) -> None:
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
     with os.fdopen(fd, "w") as stream:
         stream.write(text + "\n")
+
+
+def write_team(key_dir: Path, team: Mapping[int, Keyring]) -> list[Path]:
+    """Write every keyring of ``team`` (:func:`make_team`) into ``key_dir`` under its :func:`keyring_file` name.
+
+    Returns
+    -------
+    list of Path
+        The files written, in the order of ``team``.
+    """
+    paths = []
+    for keyring in team.values():
+        vehicle_id = None if keyring.system_id == keyring.console_system_id else keyring.system_id - 1
+        paths.append(keyring_file(key_dir, vehicle_id))
+        write_keyring(paths[-1], keyring)
+    return paths
 
 
 def _hex_key(value: object, key_path: str, path: Path) -> bytes:

@@ -27,7 +27,7 @@ from flightstack.config.rules import (
 )
 
 __all__ = ["CONTROLLER_PROFILES", "DEADLOCK_MODES", "DETECTION_RANGE_KEYS", "RELATIVE_VELOCITY_MODES",
-           "ControllerConfig", "WeightsConfig", "auto_detection_ranges"]
+           "ControllerConfig", "WeightsConfig", "auto_detection_ranges", "parse_detection_range"]
 
 #: Allowed ``controller.deadlock`` values (see :mod:`flightstack.control.deadlock`).
 DEADLOCK_MODES = ("detect", "right_hand", "off")
@@ -253,8 +253,28 @@ def auto_detection_ranges(controller: ControllerConfig, *, max_vehicle_radius_m:
     return float(quad.non_conservative_discrete_m), float(obstacle.non_conservative_discrete_m)
 
 
-def _detection_value(value: Any, path: str) -> tuple[str, float]:
-    """A detection range as written in a file -> (spec, number); ``auto`` gives ``inf`` until resolved."""
+def parse_detection_range(value: Any, path: str) -> tuple[str, float]:
+    """A detection range as written in a file -> (spec, number); ``auto`` gives ``inf`` until resolved.
+
+    Parameters
+    ----------
+    value : str or float
+        ``auto``, ``inf`` / ``.inf`` or a number of metres > 0.
+    path : str
+        Its key path, for the error message.
+
+    Returns
+    -------
+    spec : str
+        ``"auto"``, ``"inf"`` or the number as written back.
+    range_m : float
+        The range, m (``inf`` for ``auto`` and ``inf``).
+
+    Raises
+    ------
+    ConfigError
+        On anything else.
+    """
     if isinstance(value, str) and value.strip().lower() in ("auto", "inf", ".inf"):
         word = value.strip().lower().lstrip(".")
         return word, math.inf

@@ -13,7 +13,7 @@ from typing import Any
 
 import yaml
 
-from flightstack.config.controller import DETECTION_RANGE_KEYS, ControllerConfig, _detection_value
+from flightstack.config.controller import DETECTION_RANGE_KEYS, ControllerConfig, parse_detection_range
 from flightstack.config.rules import (
     _TEXT,
     ConfigError,
@@ -180,7 +180,7 @@ def _vehicle_file_loader(base_dir: Path, mission_file: Path | None) -> Callable[
 def _controller(data: Any) -> ControllerConfig:
     kwargs, _ = _read_section({} if data is None else data, "controller", ControllerConfig, raw=DETECTION_RANGE_KEYS)
     for key in DETECTION_RANGE_KEYS:
-        spec, range_m = _detection_value(kwargs.get(key, "auto"), f"controller.{key}")
+        spec, range_m = parse_detection_range(kwargs.get(key, "auto"), f"controller.{key}")
         kwargs[key] = range_m
         kwargs[key.removesuffix("_m") + "_spec"] = spec
     return _construct(ControllerConfig, "controller", kwargs)

@@ -112,7 +112,7 @@ class CompiledFunction:
         """
         if len(inputs) != len(self._in):
             raise CodegenError(f"{len(inputs)} inputs given, {len(self._in)} expected")
-        for buf, flat, value in zip(self._in, self._in_flat, inputs, strict=True):
+        for buf, flat, value in zip(self._in, self._in_flat, inputs, strict=False):  # counts checked above
             shape = getattr(value, "shape", None)
             if shape == buf.shape:
                 buf[...] = value

@@ -19,7 +19,7 @@ import pytest
 
 from flightstack import frames
 from flightstack.cli import main
-from flightstack.comms.keys import Keyring, keyring_file, make_team, write_keyring
+from flightstack.comms.keys import Keyring, make_team, write_team
 from flightstack.comms.mavlink import (
     MOCAP_COMPONENT_ID,
     MOCAP_SYSTEM_ID,
@@ -58,9 +58,7 @@ def key_file(tmp_path: Path) -> Path:
     """The site's key folder: both vehicles' keyrings and the console's."""
     path = tmp_path / "keys"
     path.mkdir()
-    for keyring in TEAM.values():
-        vehicle = None if keyring.system_id == keyring.console_system_id else keyring.system_id - 1
-        write_keyring(keyring_file(path, vehicle), keyring)
+    write_team(path, TEAM)
     return path
 
 
