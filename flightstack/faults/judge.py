@@ -236,6 +236,18 @@ def log_problems(run: Run, killed: Sequence[str] = ()) -> list[str]:
     return problems
 
 
+def _proxy_of(spec: FaultSpec, proxy: str) -> bool:
+    """Whether the proxy named ``proxy`` (``"px4-link v0"``, ``"neighbours v1->v0"``) carries the links ``spec``
+    impairs."""
+    kind, _, link = proxy.partition(" v")
+    if kind != spec.kind:
+        return False
+    if kind != "neighbours":
+        return link == str(spec.vehicle)
+    sender, _, receiver = link.partition("->v")
+    return spec.get("from") in (None, int(sender)) and spec.get("to") in (None, int(receiver))
+
+
 def fault_evidence(run: Run, spec: FaultSpec) -> str | None:
     """How the run shows that ``spec`` was injected (``None``: it was not).
 
@@ -266,10 +278,9 @@ def fault_evidence(run: Run, spec: FaultSpec) -> str | None:
         counters = (report.get("attackers") or {}).get(str(spec)) or {}
         sent = {k: v for k, v in counters.items() if k not in ("ticks", "recorded") and v}
         return ", ".join(f"{v} {k}" for k, v in sorted(sent.items())) + " datagrams sent" if sent else None
-    prefix = "neighbours v" if spec.kind == "neighbours" else f"{spec.kind} v"
     totals: dict[str, int] = {}
     for name, counters in (report.get("proxies") or {}).items():
-        if name.startswith(prefix):
+        if _proxy_of(spec, name):
             for key, value in counters.items():
                 totals[key] = totals.get(key, 0) + int(value)
     carried = totals.get("forward_in", 0) + totals.get("reverse_in", 0)

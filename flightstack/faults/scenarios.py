@@ -202,7 +202,7 @@ SCENARIOS: tuple[Scenario, ...] = (
                  j.check_counter(0, ("neighbour_counters", "authenticated"), ">", 1000, "genuine datagrams taken"),
                  j.check_saw_silent(0, 1, present=False)), mission=_CLOSE),
     Scenario(
-        "clock-skew", "hostile input", "v1's companion clock runs 30 ms ahead of v0's, the whole run: its neighbour "
+        "clock-skew", "clock", "v1's companion clock runs 30 ms ahead of v0's, the whole run: its neighbour "
         "channel signs and stamps in v0's future, and judges v0's packets by its own clock.",
         ("clock-skew:vehicle=1,offset_s=0.03",),
         "Inside the 0.05 s window both take each other's states; each measures the other's offset from the signing "
@@ -357,6 +357,16 @@ SCENARIOS: tuple[Scenario, ...] = (
         j.Expectation(exits={"v0": 1}, reasons={"v0": _LANDED_AFTER_FAILSAFE}, legs={"v0": 0, "v1": 0},
                       checks=(j.check_phase(0, "failsafe"), j.check_saw_silent(1, 0))),
         mission=_CLOSE),
+    Scenario(
+        "network-partition", "combined", "The three-vehicle lab mission with v0 cut off from v1 and v2, both ways, "
+        "for 3 s from 6 s into the mission (a partition of the team's network; v1 and v2 still hear each other).",
+        ("neighbours:from=0,loss=1,at_s=6,for_s=3", "neighbours:to=0,loss=1,at_s=6,for_s=3"),
+        "Each side holds the other as silent neighbours whose possible positions grow at v_max, and gives way to "
+        "them rather than pass blindly; once the network heals the fresh states replace them. No collision, no "
+        "barrier violation; every vehicle lands and every process exits 0, possibly without finishing its legs.",
+        j.Expectation(legs={"v0": 0, "v1": 0, "v2": 0},
+                      checks=(j.check_saw_silent(0, 1), j.check_saw_silent(1, 0), j.check_saw_silent(2, 0))),
+        mission=_LAB),
     Scenario(
         "lab-demo-loss-delay", "combined", "The three-vehicle lab mission (missions/lab_demo.yaml, 4 legs past two "
         "obstacles) with 30 % neighbour loss and 100 ms neighbour delay on every link, the whole run.",

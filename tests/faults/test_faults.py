@@ -556,6 +556,20 @@ def test_fault_evidence_per_layer(mission, tmp_path):
     assert j.judge(run, j.Expectation(), (dropout, qp, silent, attack, kill)).passed
 
 
+def test_each_network_fault_is_evidenced_by_the_proxies_of_its_own_links(mission, tmp_path):
+    root = _synthetic_run(tmp_path, mission)
+    _update_json(root / "summary.json", faults={"proxies": {
+        "neighbours v0->v1": {"forward_in": 10, "forward_dropped": 4, "reverse_in": 0},
+        "neighbours v1->v0": {"forward_in": 20, "forward_dropped": 0, "reverse_in": 0},
+        "px4-link v1": {"forward_in": 7, "reverse_in": 1}}})
+    run = j.Run(root, mission)
+    evidence = [j.fault_evidence(run, FaultSpec.parse(text)) for text in (
+        "neighbours:from=0,loss=1", "neighbours:to=0,loss=1", "neighbours:loss=0.1", "px4-link:vehicle=1,loss=1",
+        "px4-link:vehicle=0,loss=1")]
+    assert evidence == ["proxies carried 10 datagrams: 4 dropped", "proxies carried 20 datagrams",
+                        "proxies carried 30 datagrams: 4 dropped", "proxies carried 8 datagrams", None]
+
+
 def test_scenario_checks_on_synthetic_logs(mission, tmp_path):
     root = _synthetic_run(tmp_path, mission)
     run = j.Run(root, mission)
