@@ -362,17 +362,22 @@ def check_counter_covers_attacker(vehicle_id: int, path: Sequence[str], attack: 
     return check
 
 
+#: How far a measured clock lead may exceed the offset, s: a receiver reads its clock at the start of its tick and
+#: the channel a few milliseconds later, so a packet signed in between arrives "early" by up to that much.
+_TICK_READ_DELAY_S = 0.005
+
+
 def check_clock_lead(vehicle_id: int, other_id: int, expected_s: float, tolerance_s: float) -> Check:
     """The largest lead of ``other_id``'s signing times over the vehicle's clock (``onboard.json``
     ``neighbour_clock_lead_ms``: the other's clock offset less the shortest delivery time) is within
-    ``[expected_s - tolerance_s, expected_s]`` plus 1 ms of rounding."""
+    ``[expected_s - tolerance_s, expected_s + 5 ms]`` (see ``_TICK_READ_DELAY_S``)."""
     def check(run: Run) -> CheckResult:
         name = vehicle_name(vehicle_id)
         leads = (run.onboard.get(vehicle_id) or {}).get("neighbour_clock_lead_ms")
         lead_ms = leads.get(str(other_id)) if isinstance(leads, Mapping) else None
         if not isinstance(lead_ms, (int, float)):
             return CheckResult(False, f"{name}: no clock lead of {vehicle_name(other_id)} reported")
-        ok = (expected_s - tolerance_s) * 1e3 <= lead_ms <= expected_s * 1e3 + 1.0
+        ok = (expected_s - tolerance_s) * 1e3 <= lead_ms <= (expected_s + _TICK_READ_DELAY_S) * 1e3
         return CheckResult(ok, f"{name} sees {vehicle_name(other_id)}'s clock {lead_ms:+.1f} ms ahead")
     return check
 

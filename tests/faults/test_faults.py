@@ -718,7 +718,7 @@ def test_attacker_and_clock_checks_compare_the_receivers_counts_and_fail_on_miss
     _update_json(root / "vehicle0" / "onboard.json", neighbour_counters={"bad_tag": 80},
                  neighbour_clock_lead_ms={"1": 25.5})
     assert covers(j.Run(root, mission)).ok and lead(j.Run(root, mission)).ok
-    for lead_ms in (19.9, 31.1):
+    for lead_ms in (19.9, 35.1):
         _update_json(root / "vehicle0" / "onboard.json", neighbour_clock_lead_ms={"1": lead_ms})
         assert not lead(j.Run(root, mission)).ok
     _update_json(root / "summary.json", faults={"attackers": {attack: {"impersonated": 0}}})
